@@ -1,0 +1,45 @@
+# demoforge: `make demo` runs every pipeline on the embedded dataset, `make test` runs the tests.
+# Both set up .venv from nothing first.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.setup-stamp
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+export HF_HUB_OFFLINE := 1
+export HF_DATASETS_OFFLINE := 1
+
+.PHONY: setup demo test lint bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@PY312=$$(command -v python3.12 >/dev/null 2>&1 && python3.12 -c 'import sys' 2>/dev/null && command -v python3.12); \
+	if [ -z "$$PY312" ] && command -v pyenv >/dev/null 2>&1; then \
+	  PY312=$$(ls -d "$$(pyenv root)"/versions/3.12.*/bin/python3.12 2>/dev/null | sort -V | tail -n 1); \
+	fi; \
+	if [ -z "$$PY312" ]; then \
+	  echo "error: demoforge needs Python 3.12 (lerobot 0.6 requires >= 3.12); none found on PATH or in pyenv." >&2; \
+	  echo "       install one (e.g. 'pyenv install 3.12') and run 'make setup' again." >&2; exit 1; \
+	fi; \
+	echo "using $$PY312"; \
+	[ -x $(PY) ] || $$PY312 -m venv $(VENV); \
+	$(PY) -m pip install --quiet --upgrade pip && \
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/demoforge demo --out runs/demo
+
+test: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest
+
+lint: setup
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+
+bench: setup
+	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf runs/ .pytest_cache

@@ -1,0 +1,1 @@
+"""Dataset cards: README.md at a dataset root, rendered from the data and its provenance."""

@@ -1,0 +1,177 @@
+"""Rendering a Hugging Face-style dataset card from a dataset's files.
+
+Everything a card says comes from two sources, so the card can always be regenerated:
+``meta/info.json`` (features, episodes, frames, fps) and ``meta/demoforge.json`` (description,
+feature definitions, conventions, limitations and the provenance chain, appended to by each
+demoforge step that writes the dataset).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import shlex
+import sys
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+
+import jinja2
+import yaml
+
+CARD_META = Path("meta") / "demoforge.json"
+_TEMPLATE = Path(__file__).parent / "templates" / "dataset_card.md"
+_TRACKED_PACKAGES = ("demoforge", "lerobot", "robosuite", "mujoco", "numpy", "torch")
+
+
+@dataclass
+class ProvenanceStep:
+    """One step that wrote or changed the dataset."""
+
+    step: str
+    command: str
+    parameters: dict
+    input_fingerprint: str | None = None
+    figures: dict = field(default_factory=dict)
+    version: str = ""
+    versions: dict = field(default_factory=dict)
+    time: str = ""
+
+    def __post_init__(self) -> None:
+        self.version = self.version or package_version("demoforge")
+        self.versions = self.versions or tool_versions()
+        self.time = self.time or datetime.now(UTC).isoformat(timespec="seconds")
+
+
+@dataclass
+class FeatureDoc:
+    units: str = ""
+    definition: str = ""
+
+
+@dataclass
+class CardMeta:
+    """The card's hand-written parts, stored in ``meta/demoforge.json``."""
+
+    title: str
+    description: str
+    feature_docs: dict[str, FeatureDoc] = field(default_factory=dict)
+    conventions: list[str] = field(default_factory=list)
+    limitations: list[str] = field(default_factory=list)
+    summary_extra: dict[str, str] = field(default_factory=dict)
+    provenance: list[ProvenanceStep] = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> CardMeta:
+        raw = json.loads(text)
+        raw["feature_docs"] = {k: FeatureDoc(**v) for k, v in raw.get("feature_docs", {}).items()}
+        raw["provenance"] = [ProvenanceStep(**p) for p in raw.get("provenance", [])]
+        return cls(**raw)
+
+
+def package_version(name: str) -> str:
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def tool_versions() -> dict[str, str]:
+    versions = {name: package_version(name) for name in _TRACKED_PACKAGES}
+    versions["python"] = platform.python_version()
+    return versions
+
+
+def command_line() -> str:
+    return " ".join(shlex.quote(a) for a in ["demoforge", *sys.argv[1:]])
+
+
+def fingerprint(root: Path) -> str:
+    """A short content hash of a dataset's metadata and data files (not its videos)."""
+    digest = hashlib.sha256()
+    root = Path(root)
+    files = sorted(
+        list((root / "meta").rglob("*.json*")) + list((root / "data").rglob("*.parquet"))
+    )
+    for path in files:
+        if path.name in ("demoforge.json",):
+            continue
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return f"{root.name}@sha256:{digest.hexdigest()[:16]}"
+
+
+def read_card_meta(root: Path) -> CardMeta | None:
+    path = Path(root) / CARD_META
+    return CardMeta.from_json(path.read_text(encoding="utf-8")) if path.exists() else None
+
+
+def write_card_meta(root: Path, meta: CardMeta) -> None:
+    (Path(root) / CARD_META).write_text(meta.to_json(), encoding="utf-8")
+
+
+def dataset_summary(info: dict, tasks: list[str]) -> dict:
+    return {
+        "episodes": info["total_episodes"],
+        "frames": info["total_frames"],
+        "fps": info["fps"],
+        "robot_type": info.get("robot_type") or "unknown",
+        "tasks": tasks,
+    }
+
+
+def front_matter(info: dict) -> dict:
+    data_files = "data/*/*.parquet"
+    return {
+        "license": "apache-2.0",
+        "task_categories": ["robotics"],
+        "tags": ["LeRobot", "demoforge"],
+        "configs": [{"config_name": "default", "data_files": data_files}],
+        "codebase_version": info.get("codebase_version"),
+    }
+
+
+def render_card(root: Path, info: dict, tasks: list[str], meta: CardMeta) -> str:
+    """The README.md text for the dataset at ``root``."""
+    features = []
+    for key, spec in info["features"].items():
+        doc = meta.feature_docs.get(key, FeatureDoc())
+        names = spec.get("names")
+        if isinstance(names, dict):
+            names = next(iter(names.values()), None)
+        features.append(
+            {
+                "key": key,
+                "dtype": spec["dtype"],
+                "shape": "x".join(str(s) for s in spec["shape"]),
+                "names": ", ".join(map(str, names)) if isinstance(names, list) else "",
+                "units": doc.units,
+                "definition": doc.definition,
+            }
+        )
+    summary = dataset_summary(info, tasks) | {"extra": meta.summary_extra}
+    steps = [
+        asdict(s)
+        | {
+            "parameters_json": json.dumps(s.parameters, sort_keys=True),
+            "versions_text": ", ".join(f"{k} {v}" for k, v in s.versions.items()),
+        }
+        for s in meta.provenance
+    ]
+    template = jinja2.Template(_TEMPLATE.read_text(encoding="utf-8"), keep_trailing_newline=True)
+    return template.render(
+        front_matter=yaml.safe_dump(front_matter(info), sort_keys=False),
+        title=meta.title,
+        description=meta.description,
+        summary=summary,
+        features=features,
+        conventions=meta.conventions,
+        provenance=steps,
+        limitations=meta.limitations,
+        root_name=Path(root).name,
+    )

@@ -1,0 +1,1 @@
+"""Policies, simulation environments, rollouts, success criteria and statistics."""

@@ -1,0 +1,1 @@
+"""Policy adapters: ``reset()``, ``act(observation) -> action``."""

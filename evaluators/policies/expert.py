@@ -1,0 +1,158 @@
+"""A scripted expert for doors: reads the handle and the hinge from the simulator, grasps
+the handle from above and swings the door open along the circle about the hinge axis.
+
+Phases: ``approach`` (above the handle), ``descend``, ``grasp`` (close for a few steps),
+``pull`` (move the grasped handle along the opening tangent), ``hold`` once open.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from extractors.doors import Door, find_eef
+from extractors.doors import frame_body as frame_body_id
+from extractors.handle_features import (
+    door_openness,
+    frame_pos,
+    frame_rotation,
+    frame_xaxis,
+    opening_axis,
+)
+
+POS_SCALE = 0.05  # metres per unit action of robosuite's OSC_POSE delta controller
+ROT_SCALE = 0.5  # radians per unit action
+GRIPPER_OPEN, GRIPPER_CLOSED = -1.0, 1.0
+
+
+@dataclass
+class ExpertParams:
+    standoff: float = 0.10  # m in front of the handle before moving in
+    grasp_inset: float = 0.035  # m from the handle site toward the bar's middle
+    reach_tolerance: float = 0.01  # m
+    rotation_tolerance: float = 0.15  # rad
+    grasp_steps: int = 8
+    pull_step_rad: float = 0.08  # target lead angle along the opening circle
+    open_target: float = 0.98  # openness at which the expert stops pulling
+    gain: float = 1.5
+    rotation_gain: float = 1.0
+
+
+def _rotation_error(current: np.ndarray, desired: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (3,) of ``desired @ current.T`` (world frame), both (3, 3)."""
+    delta = desired @ current.T
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, delta.reshape(-1))
+    rotvec = np.empty(3)
+    mujoco.mju_quat2Vel(rotvec, quat, 1.0)
+    return rotvec
+
+
+def _frame(finger_axis: np.ndarray, approach: np.ndarray) -> np.ndarray:
+    """Orthonormal (3, 3) columns [finger, approach x finger, approach]."""
+    z = approach / np.linalg.norm(approach)
+    y = finger_axis - np.dot(finger_axis, z) * z
+    y /= np.linalg.norm(y)
+    return np.stack([y, np.cross(z, y), z], axis=1)
+
+
+class DoorExpert:
+    """Scripted door opener. Bind it to a live robosuite env with ``reset(env)``.
+
+    The gripper approaches the handle bar horizontally, pointing into the door, and pinches
+    the bar between fingers that close vertically; the hand thus stays clear of the panel.
+    """
+
+    name = "expert"
+
+    def __init__(self, door: Door | None = None, params: ExpertParams | None = None):
+        self.params = params or ExpertParams()
+        self._door_override = door
+        self.phase = "approach"
+
+    def reset(self, env) -> None:
+        from extractors.doors import discover_doors
+
+        self.model, self.data = env.sim.model._model, env.sim.data._data
+        self.door = self._door_override or discover_doors(self.model)[0]
+        self.eef = find_eef(self.model)
+        self._finger_joint = mujoco.mj_name2id(
+            self.model, mujoco.mjtObj.mjOBJ_JOINT, "gripper0_right_finger_joint1"
+        )
+        self.phase, self._grasp_count = "approach", 0
+
+    def _approach_axis(self) -> np.ndarray:
+        """Horizontal unit vector (3,) from the handle bar into the door, world frame: the
+        handle body's y axis (robosuite's handle bar stands off the panel along -y)."""
+        body = frame_body_id(self.model, self.door.handle)
+        into_door = self.data.xmat[body].reshape(3, 3)[:, 1].copy()
+        into_door[2] = 0.0
+        return into_door / np.linalg.norm(into_door)
+
+    def _grasp_point(self) -> np.ndarray:
+        handle = frame_pos(self.data, self.door.handle)
+        return handle - self.params.grasp_inset * frame_xaxis(self.data, self.door.handle)
+
+    def _desired_rotation(self, current: np.ndarray) -> np.ndarray:
+        approach = self._approach_axis()
+        options = [_frame(np.array([0.0, 0.0, s]), approach) for s in (1.0, -1.0)]
+        finger_now = self.data.xaxis[self._finger_joint]
+        current_frame = _frame(finger_now, current[:, 2])
+        return min(options, key=lambda d: np.linalg.norm(_rotation_error(current_frame, d)))
+
+    def _command(self, target: np.ndarray, gripper: float) -> tuple[np.ndarray, float, float]:
+        """Action toward ``target`` (3,) and the desired orientation; also returns the position
+        and rotation errors (m, rad)."""
+        eef = frame_pos(self.data, self.eef)
+        current = frame_rotation(self.data, self.eef)
+        finger_now = self.data.xaxis[self._finger_joint]
+        current_frame = _frame(finger_now, current[:, 2])
+        rot_err = _rotation_error(current_frame, self._desired_rotation(current))
+        action = np.zeros(7)
+        action[:3] = np.clip(self.params.gain * (target - eef) / POS_SCALE, -1.0, 1.0)
+        action[3:6] = np.clip(self.params.rotation_gain * rot_err / ROT_SCALE, -1.0, 1.0)
+        action[6] = gripper
+        return action, float(np.linalg.norm(target - eef)), float(np.linalg.norm(rot_err))
+
+    def act(self, observation: dict | None = None) -> np.ndarray:
+        """The next 7-d OSC_POSE delta action; ``observation`` is unused (the expert reads the sim)."""
+        p = self.params
+        grasp = self._grasp_point()
+        if self.phase == "approach":
+            standoff = grasp - p.standoff * self._approach_axis()
+            action, pos_err, rot_err = self._command(standoff, GRIPPER_OPEN)
+            if pos_err < 1.5 * p.reach_tolerance and rot_err < p.rotation_tolerance:
+                self.phase = "insert"
+            return action
+        if self.phase == "insert":
+            action, pos_err, _ = self._command(grasp, GRIPPER_OPEN)
+            if pos_err < p.reach_tolerance:
+                self.phase = "grasp"
+            return action
+        if self.phase == "grasp":
+            self._grasp_count += 1
+            if self._grasp_count >= p.grasp_steps:
+                self.phase = "pull"
+            return self._command(grasp, GRIPPER_CLOSED)[0]
+        eef = frame_pos(self.data, self.eef)
+        if float(door_openness(self.data.qpos, self.door)) >= p.open_target:
+            self.phase = "hold"
+        if self.phase == "hold":
+            return self._command(eef.copy(), GRIPPER_CLOSED)[0]
+        return self._command(self._lead_point(eef), GRIPPER_CLOSED)[0]
+
+    def _lead_point(self, eef: np.ndarray) -> np.ndarray:
+        """The eef position rotated by ``pull_step_rad`` about the hinge axis (opening sense)."""
+        anchor = self.data.xanchor[self.door.joint_id]
+        axis = opening_axis(self.data, self.door)
+        radius = eef - anchor
+        angle = self.params.pull_step_rad
+        # Rodrigues' rotation of the radius vector about the opening axis
+        rotated = (
+            radius * np.cos(angle)
+            + np.cross(axis, radius) * np.sin(angle)
+            + axis * np.dot(axis, radius) * (1 - np.cos(angle))
+        )
+        return anchor + rotated

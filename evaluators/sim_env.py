@@ -1,0 +1,143 @@
+"""robosuite's Door task as demoforge records and evaluates it.
+
+One place defines the environment settings, the 16-d proprioceptive state, the 7-d action
+and the camera frames, so that ``collect`` and ``eval sim`` can never disagree.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+STATE_NAMES: list[str] = (
+    ["eef_pos_x", "eef_pos_y", "eef_pos_z"]
+    + ["eef_quat_x", "eef_quat_y", "eef_quat_z", "eef_quat_w"]
+    + ["gripper_qpos_left", "gripper_qpos_right"]
+    + [f"joint_pos_{i}" for i in range(1, 8)]
+)
+ACTION_NAMES: list[str] = [
+    "delta_eef_x",
+    "delta_eef_y",
+    "delta_eef_z",
+    "delta_eef_rot_x",
+    "delta_eef_rot_y",
+    "delta_eef_rot_z",
+    "gripper",
+]
+STATE_UNITS = "m (eef_pos), xyzw quaternion (eef_quat), m (gripper_qpos), rad (joint_pos)"
+ACTION_UNITS = (
+    "OSC_POSE delta in [-1, 1]: x 0.05 m, rotation x 0.5 rad per step; gripper -1 open, +1 close"
+)
+SUPPORTED_ENVS = ("door",)
+
+
+@dataclass(frozen=True)
+class DoorEnvConfig:
+    """Settings of the Door task. ``cameras`` empty means no rendering at all."""
+
+    cameras: tuple[str, ...] = ("agentview",)
+    image_size: int = 128
+    use_latch: bool = False
+    control_freq: int = 20
+    horizon: int = 500
+    robot: str = "Panda"
+    # door placement ranges, relative to the table centre (robosuite's defaults, widened)
+    placement_x: tuple[float, float] = (0.05, 0.11)
+    placement_y: tuple[float, float] = (-0.04, 0.04)
+    placement_yaw: tuple[float, float] = (-np.pi / 2.0 - 0.25, -np.pi / 2.0 + 0.05)
+    env_name: str = field(default="Door", init=False)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["cameras"] = list(self.cameras)
+        return d
+
+
+def _quiet_robosuite() -> None:
+    for name in ("robosuite", "robosuite_logs"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def make_door_env(cfg: DoorEnvConfig):
+    """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller."""
+    _quiet_robosuite()
+    import robosuite
+    from robosuite.controllers import load_composite_controller_config
+    from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    _quiet_robosuite()
+    controller = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
+    controller["body_parts"] = {"right": controller["body_parts"]["right"]}
+    env = robosuite.make(
+        "Door",
+        robots=cfg.robot,
+        controller_configs=controller,
+        use_latch=cfg.use_latch,
+        has_renderer=False,
+        has_offscreen_renderer=bool(cfg.cameras),
+        use_camera_obs=bool(cfg.cameras),
+        camera_names=list(cfg.cameras) or "agentview",
+        camera_heights=cfg.image_size,
+        camera_widths=cfg.image_size,
+        control_freq=cfg.control_freq,
+        horizon=cfg.horizon,
+        ignore_done=True,
+        hard_reset=True,
+    )
+    env.placement_initializer = UniformRandomSampler(
+        name="ObjectSampler",
+        mujoco_objects=env.door,
+        x_range=list(cfg.placement_x),
+        y_range=list(cfg.placement_y),
+        rotation=cfg.placement_yaw,
+        rotation_axis="z",
+        ensure_object_boundary_in_range=False,
+        ensure_valid_placement=True,
+        reference_pos=env.table_offset,
+    )
+    return env
+
+
+def reset_door_env(env, seed: int) -> dict:
+    """Reset with the door placement and robot noise drawn from ``seed`` (robosuite draws
+    from numpy's global generator, so seeding it makes the episode reproducible)."""
+    np.random.seed(seed)
+    return env.reset()
+
+
+def proprio_state(obs: dict) -> np.ndarray:
+    """The 16-d ``observation.state`` (float32) in ``STATE_NAMES`` order from env obs."""
+    return np.concatenate(
+        [
+            obs["robot0_eef_pos"],
+            obs["robot0_eef_quat"],
+            obs["robot0_gripper_qpos"],
+            obs["robot0_joint_pos"],
+        ]
+    ).astype(np.float32)
+
+
+def camera_frames(obs: dict, cameras: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """``{camera: (H, W, 3) uint8}`` upright images (robosuite renders them upside down)."""
+    return {cam: np.ascontiguousarray(obs[f"{cam}_image"][::-1]) for cam in cameras}
+
+
+def flat_state(env) -> np.ndarray:
+    """robosuite's flattened MjSimState ``[time, qpos, qvel]`` (1+nq+nv,), float64."""
+    return np.asarray(env.sim.get_state().flatten(), dtype=np.float64)
+
+
+def door_placement(env) -> dict:
+    """Where the door body ended up this episode: world position (m) and yaw (rad)."""
+    import mujoco
+
+    model, data = env.sim.model._model, env.sim.data._data
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "Door_main")
+    xmat = data.xmat[body].reshape(3, 3)
+    return {"pos": data.xpos[body].tolist(), "yaw": float(np.arctan2(xmat[1, 0], xmat[0, 0]))}

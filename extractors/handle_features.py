@@ -1,0 +1,112 @@
+"""Per-frame handle features of a door, read from MuJoCo data after ``mj_kinematics``.
+
+Conventions (also written in every data card):
+- positions are world-frame metres;
+- ``handle_to_eef_pos = handle_pos - eef_pos`` (as robosuite's observable of that name);
+- ``door_openness = (q - lo) / (hi - lo)`` in [0, 1], flipped to ``(hi - q) / (hi - lo)``
+  when ``lo < 0`` (doors that open toward negative angles), so 0 is closed and 1 fully open;
+- ``handle_xaxis`` is the x axis of the handle frame in world coordinates (unit vector);
+- ``hinge_direction`` is +1 when the door opens counter-clockwise seen from above (its
+  opening rotation vector points to world +z) and -1 when it opens clockwise; for a hinge
+  whose axis is not vertical, the sign of the opening rotation's largest world component.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from extractors.doors import Door, Frame
+
+HANDLE_FEATURE_NAMES: dict[str, list[str]] = {
+    "observation.handle_pos": ["handle_pos_x", "handle_pos_y", "handle_pos_z"],
+    "observation.handle_to_eef_pos": [
+        "handle_to_eef_pos_x",
+        "handle_to_eef_pos_y",
+        "handle_to_eef_pos_z",
+    ],
+    "observation.door_openness": ["door_openness"],
+    "observation.handle_xaxis": ["handle_xaxis_x", "handle_xaxis_y", "handle_xaxis_z"],
+    "observation.hinge_direction": ["hinge_direction"],
+}
+HANDLE_FEATURE_UNITS: dict[str, str] = {
+    "observation.handle_pos": "m, world frame",
+    "observation.handle_to_eef_pos": "m, world frame (handle - eef)",
+    "observation.door_openness": "fraction of hinge range, 0 closed .. 1 open",
+    "observation.handle_xaxis": "unit vector, world frame",
+    "observation.hinge_direction": "+1 opens counter-clockwise about world +z, -1 clockwise",
+}
+HANDLE_DIM = sum(len(v) for v in HANDLE_FEATURE_NAMES.values())  # 11
+
+
+def frame_pos(data: mujoco.MjData, frame: Frame) -> np.ndarray:
+    """World position (3,) in metres of a site, body or geom."""
+    if frame.kind == "site":
+        return data.site_xpos[frame.id]
+    if frame.kind == "body":
+        return data.xpos[frame.id]
+    return data.geom_xpos[frame.id]
+
+
+def frame_rotation(data: mujoco.MjData, frame: Frame) -> np.ndarray:
+    """World rotation (3, 3) of a site, body or geom frame; columns are its axes."""
+    if frame.kind == "site":
+        return data.site_xmat[frame.id].reshape(3, 3)
+    if frame.kind == "body":
+        return data.xmat[frame.id].reshape(3, 3)
+    return data.geom_xmat[frame.id].reshape(3, 3)
+
+
+def frame_xaxis(data: mujoco.MjData, frame: Frame) -> np.ndarray:
+    """World x axis (3,) of a site, body or geom frame (first column of its rotation)."""
+    return frame_rotation(data, frame)[:, 0]
+
+
+def door_openness(qpos: np.ndarray, door: Door) -> np.ndarray:
+    """Openness in [0, 1] of ``door`` for joint positions ``qpos`` (..., nq), in radians."""
+    q = qpos[..., door.qpos_adr]
+    span = door.range_hi - door.range_lo
+    if span <= 0:
+        raise ValueError(
+            f"door joint {door.joint_name!r} has no range (lo={door.range_lo}, hi={door.range_hi})"
+        )
+    fraction = (q - door.range_lo) / span
+    if door.opens_negative:
+        fraction = 1.0 - fraction
+    return np.clip(fraction, 0.0, 1.0)
+
+
+def opening_axis(data: mujoco.MjData, door: Door) -> np.ndarray:
+    """Unit world vector (3,) about which the door rotates as it opens (right-hand rule)."""
+    axis = np.array(data.xaxis[door.joint_id], dtype=np.float64)
+    return -axis if door.opens_negative else axis
+
+
+def hinge_direction(data: mujoco.MjData, door: Door) -> float:
+    """+1 or -1, as defined in this module's docstring."""
+    omega = opening_axis(data, door)
+    component = omega[2] if abs(omega[2]) >= 0.5 else omega[int(np.argmax(np.abs(omega)))]
+    return 1.0 if component >= 0 else -1.0
+
+
+def handle_features(data: mujoco.MjData, door: Door, eef: Frame) -> np.ndarray:
+    """The 11 handle features of one frame, float64, in ``HANDLE_FEATURE_NAMES`` order:
+    handle_pos (3), handle_to_eef_pos (3), door_openness (1), handle_xaxis (3),
+    hinge_direction (1). ``data`` must hold kinematics for the frame."""
+    handle_pos = frame_pos(data, door.handle)
+    out = np.empty(HANDLE_DIM, dtype=np.float64)
+    out[0:3] = handle_pos
+    out[3:6] = handle_pos - frame_pos(data, eef)
+    out[6] = door_openness(data.qpos, door)
+    out[7:10] = frame_xaxis(data, door.handle)
+    out[10] = hinge_direction(data, door)
+    return out
+
+
+def split_handle_features(values: np.ndarray) -> dict[str, np.ndarray]:
+    """Split (T, 11) stacked features into the named LeRobot features, float32 each."""
+    out, start = {}, 0
+    for key, feature_names in HANDLE_FEATURE_NAMES.items():
+        out[key] = values[:, start : start + len(feature_names)].astype(np.float32)
+        start += len(feature_names)
+    return out

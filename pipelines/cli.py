@@ -1,0 +1,134 @@
+"""The ``demoforge`` command line: one subcommand per pipeline."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from pathlib import Path  # noqa: E402
+from typing import Annotated  # noqa: E402
+
+import typer  # noqa: E402
+
+from pipelines import __version__  # noqa: E402
+from pipelines.progress import console, progress_bar  # noqa: E402
+
+app = typer.Typer(
+    name="demoforge",
+    help="Turn demonstrations and videos into training-ready LeRobot datasets, and score policies.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"demoforge {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+) -> None:
+    """demoforge: dataset engineering and offline evaluation for robot learning."""
+
+
+def _fail(message: str) -> None:
+    console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code=2)
+
+
+def parse_cameras(text: str) -> tuple[str, ...]:
+    return tuple(c.strip() for c in text.split(",") if c.strip())
+
+
+@app.command()
+def collect(
+    out: Annotated[Path, typer.Option(help="Output dataset folder (must not exist).")],
+    env: Annotated[
+        str, typer.Option(help="Simulation task; only 'door' (robosuite Door, Panda).")
+    ] = "door",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes (one seed each).")] = 20,
+    seed: Annotated[
+        int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")
+    ] = 0,
+    image_size: Annotated[
+        int, typer.Option(min=16, help="Square camera resolution in pixels.")
+    ] = 128,
+    cameras: Annotated[
+        str,
+        typer.Option(help="Comma-separated robosuite cameras, e.g. agentview,robot0_eye_in_hand."),
+    ] = "agentview",
+    max_steps: Annotated[int, typer.Option(min=1, help="Frames per episode at most.")] = 300,
+    use_latch: Annotated[
+        bool, typer.Option(help="Use the Door's latch (the handle must be turned).")
+    ] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 1,
+) -> None:
+    """Record scripted-expert demonstrations of a door task as a LeRobot v3.0 dataset with
+    RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card."""
+    from evaluators.sim_env import SUPPORTED_ENVS, DoorEnvConfig
+    from pipelines.atomic import OutputExistsError
+    from pipelines.collect import CollectConfig
+    from pipelines.collect import collect as run_collect
+
+    if env not in SUPPORTED_ENVS:
+        _fail(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
+    cfg = CollectConfig(
+        out=out,
+        episodes=episodes,
+        seed=seed,
+        max_steps=max_steps,
+        workers=workers,
+        env=DoorEnvConfig(
+            cameras=parse_cameras(cameras), image_size=image_size, use_latch=use_latch
+        ),
+    )
+    try:
+        report = collect_with_progress(cfg, run_collect)
+    except OutputExistsError as exc:
+        _fail(str(exc))
+    console.print(
+        f"wrote {report.out}: {report.episodes} episodes, {report.frames} frames, "
+        f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})"
+    )
+
+
+def collect_with_progress(cfg, run_collect):
+    with progress_bar() as bar:
+        task = bar.add_task("collect", total=cfg.episodes, status="")
+        successes = [0]
+
+        def tick(rollout) -> None:
+            successes[0] += int(rollout.success)
+            bar.update(task, advance=1, status=f"success {successes[0]}")
+
+        return run_collect(cfg, on_episode=tick)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
+        "runs/demo"
+    ),
+    episodes: Annotated[int, typer.Option(min=2, help="Episodes of the demo dataset.")] = 20,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 2,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = True,
+) -> None:
+    """Run every pipeline on a dataset it collects itself and print a summary table."""
+    from pipelines.demo import run_demo
+
+    run_demo(out, episodes=episodes, workers=workers, overwrite=overwrite)
+
+
+if __name__ == "__main__":
+    app()

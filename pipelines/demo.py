@@ -1,0 +1,59 @@
+"""``demoforge demo``: every pipeline on the embedded Door dataset, ending with a table."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.table import Table
+
+from evaluators.sim_env import DoorEnvConfig
+from pipelines.collect import CollectConfig, collect
+from pipelines.progress import console
+
+
+@dataclass
+class StageResult:
+    stage: str
+    path: Path
+    figure: str
+    seconds: float
+
+
+def run_demo(
+    out: Path, episodes: int = 20, workers: int = 2, overwrite: bool = True
+) -> list[StageResult]:
+    from pipelines.cli import collect_with_progress
+
+    out = Path(out)
+    if out.exists() and overwrite:
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[StageResult] = []
+
+    start = time.perf_counter()
+    cfg = CollectConfig(
+        out=out / "door_demo", episodes=episodes, seed=0, workers=workers, env=DoorEnvConfig()
+    )
+    report = collect_with_progress(cfg, collect)
+    results.append(
+        StageResult(
+            "collect",
+            report.out,
+            f"expert success {report.success_rate:.0%} ({report.successes}/{report.episodes}), {report.frames} frames",
+            time.perf_counter() - start,
+        )
+    )
+    print_summary(results)
+    return results
+
+
+def print_summary(results: list[StageResult]) -> None:
+    table = Table(title="demoforge demo")
+    for column in ("stage", "wrote", "key figure", "time"):
+        table.add_column(column)
+    for r in results:
+        table.add_row(r.stage, str(r.path), r.figure, f"{r.seconds:.0f} s")
+    console.print(table)
