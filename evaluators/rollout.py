@@ -63,9 +63,9 @@ class Rollout:
         return bool(self.env_success[-1] and self.openness[-1] >= SUCCESS_OPENNESS)
 
 
-def observation_dict(obs: dict, cfg: DoorEnvConfig) -> dict:
+def observation_dict(env, obs: dict, cfg: DoorEnvConfig) -> dict:
     """The LeRobot-style observation of one step: state and camera images."""
-    out = {"observation.state": proprio_state(obs)}
+    out = {"observation.state": proprio_state(env)}
     for cam, image in camera_frames(obs, cfg.cameras).items():
         out[f"observation.images.{cam}"] = image
     return out
@@ -86,7 +86,7 @@ def run_episode(
     placement = door_placement(env)
     settled = 0
     for _ in range(max_steps):
-        observation = observation_dict(obs, cfg)
+        observation = observation_dict(env, obs, cfg)
         states.append(flat_state(env))
         proprio.append(observation["observation.state"])
         for cam in cfg.cameras:

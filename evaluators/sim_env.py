@@ -111,14 +111,28 @@ def reset_door_env(env, seed: int) -> dict:
     return env.reset()
 
 
-def proprio_state(obs: dict) -> np.ndarray:
-    """The 16-d ``observation.state`` (float32) in ``STATE_NAMES`` order from env obs."""
+def proprio_state(env) -> np.ndarray:
+    """The 16-d ``observation.state`` (float32, ``STATE_NAMES`` order) of the current state.
+
+    Read from the simulator after ``mj_kinematics`` rather than from robosuite's observables,
+    which are computed before the last physics substep integrates and so lag the saved state
+    by one substep (about 1-2 mm of eef motion); this keeps the recorded state and a replay of
+    the saved ``[time, qpos, qvel]`` identical.
+    """
+    import mujoco
+
+    model, data = env.sim.model._model, env.sim.data._data
+    mujoco.mj_kinematics(model, data)
+    robot = env.robots[0]
+    eef_site = robot.eef_site_id["right"]
+    eef_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name["right"])
+    quat_wxyz = data.xquat[eef_body]
     return np.concatenate(
         [
-            obs["robot0_eef_pos"],
-            obs["robot0_eef_quat"],
-            obs["robot0_gripper_qpos"],
-            obs["robot0_joint_pos"],
+            data.site_xpos[eef_site],
+            quat_wxyz[[1, 2, 3, 0]],
+            data.qpos[robot._ref_gripper_joint_pos_indexes["right"]],
+            data.qpos[robot._ref_joint_pos_indexes],
         ]
     ).astype(np.float32)
 

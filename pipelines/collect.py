@@ -89,19 +89,18 @@ def rollout_frames(rollout: Rollout, cfg: DoorEnvConfig) -> list[dict]:
     return frames
 
 
-_WORKER_ENV = None
+_WORKER_ENVS: dict[DoorEnvConfig, object] = {}
 
 
 def _collect_one(args: tuple[DoorEnvConfig, int, int, int]) -> Rollout:
     """Worker entry point: one expert episode (the env is built once per process)."""
-    global _WORKER_ENV
     from evaluators.policies.expert import DoorExpert
     from evaluators.sim_env import make_door_env
 
     env_cfg, seed, max_steps, settle_steps = args
-    if _WORKER_ENV is None:
-        _WORKER_ENV = make_door_env(env_cfg)
-    return run_episode(_WORKER_ENV, env_cfg, DoorExpert(), seed, max_steps, settle_steps)
+    if env_cfg not in _WORKER_ENVS:
+        _WORKER_ENVS[env_cfg] = make_door_env(env_cfg)
+    return run_episode(_WORKER_ENVS[env_cfg], env_cfg, DoorExpert(), seed, max_steps, settle_steps)
 
 
 def iter_rollouts(cfg: CollectConfig) -> Iterator[Rollout]:

@@ -1,0 +1,35 @@
+"""The command line: version, help on every subcommand, clear errors."""
+
+from __future__ import annotations
+
+from typer.testing import CliRunner
+
+from pipelines import __version__
+from pipelines.cli import app
+
+runner = CliRunner()
+
+
+def test_version():
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0
+    assert __version__ in result.stdout
+
+
+def test_every_subcommand_has_help():
+    import typer.main
+
+    group = typer.main.get_command(app)
+    names = list(group.commands)
+    assert {"collect", "demo"} <= set(names)
+    for name in names:
+        result = runner.invoke(app, [name, "--help"])
+        assert result.exit_code == 0, name
+        assert "Usage" in result.stdout
+
+
+def test_unknown_env_is_a_clear_error(tmp_path):
+    result = runner.invoke(app, ["collect", "--env", "kitchen", "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2
+    assert "unknown env 'kitchen'" in result.output
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,109 @@
+"""The collected Door dataset, read back with lerobot's own LeRobotDataset and our reader."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from evaluators.sim_env import ACTION_NAMES, STATE_NAMES
+from extractors.doors import discover_doors, find_eef
+from extractors.replay import replay
+from extractors.scene import load_model
+from pipelines.atomic import OutputExistsError
+from pipelines.collect import TASK, CollectConfig, collect
+from pipelines.dataset_io import load_lerobot, open_dataset
+from tests.conftest import SMALL_ENV
+
+
+def test_lerobot_loads_collected_dataset(door_dataset):
+    ds = load_lerobot(door_dataset)
+    view = open_dataset(door_dataset)
+    assert ds.num_episodes == 3
+    assert len(ds) == sum(ep.length for ep in view.episodes) == view.info["total_frames"]
+    assert ds.meta.features["observation.state"]["names"] == STATE_NAMES
+    assert ds.meta.features["action"]["names"] == ACTION_NAMES
+    first, last = ds[0], ds[len(ds) - 1]
+    assert first["observation.state"].shape == (16,)
+    assert first["action"].shape == (7,)
+    assert first["task"] == TASK
+    image = first["observation.images.agentview"]
+    assert tuple(image.shape) == (3, 48, 48)
+    assert float(image.std()) > 0.01, "decoded frame is blank"
+    # the door moves during the episode, so first and last frames differ
+    assert float((first["observation.images.agentview"] - last["observation.images.agentview"]).abs().mean()) > 0.005
+    assert bool(last["next.done"]) and not bool(first["next.done"])
+
+
+def test_every_episode_opens_the_door(door_dataset):
+    view = open_dataset(door_dataset)
+    for ep in view.episodes:
+        meta = view.extras(ep.index).ep_meta
+        assert meta["success"], meta
+        assert meta["final_door_openness"] >= 0.9
+        assert meta["seed"] == ep.index
+        success = view.column(ep.index, "next.success")
+        assert success[-1] == 1
+
+
+def test_door_placement_varies_with_seed(door_dataset):
+    view = open_dataset(door_dataset)
+    placements = [view.extras(ep.index).ep_meta["door_placement"]["pos"] for ep in view.episodes]
+    assert len({tuple(np.round(p, 4)) for p in placements}) == len(placements)
+
+
+def test_replayed_states_reproduce_recorded_eef_position(door_dataset):
+    view = open_dataset(door_dataset)
+    worst = 0.0
+    for ep in view.episodes:
+        extras = view.extras(ep.index)
+        model = load_model(extras.model_path)
+        doors = discover_doors(model)
+        result = replay(model, extras.states, doors, 0, find_eef(model))
+        recorded = view.column(ep.index, "observation.state")[:, :3]
+        worst = max(worst, float(np.abs(result.eef_pos - recorded).max()))
+    print(f"max replay eef error: {worst:.2e} m")
+    assert worst < 1e-5  # float32 storage of the recorded state
+
+
+def test_states_are_recorded_for_every_frame(door_dataset):
+    view = open_dataset(door_dataset)
+    states = np.load(door_dataset / "extras" / "episode_000000" / "states.npz")["states"]
+    model = load_model(view.extras(0).model_path)
+    assert states.shape == (view.episode(0).length + 1, 1 + model.nq + model.nv)
+    meta = json.loads((door_dataset / "extras" / "dataset_meta.json").read_text())
+    assert meta["env_name"] == "Door" and meta["env_kwargs"]["use_latch"] is False
+
+
+def test_collect_refuses_existing_output_and_leaves_it(door_dataset, tmp_path):
+    target = tmp_path / "exists"
+    target.mkdir()
+    (target / "keep.txt").write_text("mine")
+    with pytest.raises(OutputExistsError):
+        collect(CollectConfig(out=target, episodes=1, env=SMALL_ENV))
+    assert (target / "keep.txt").read_text() == "mine"
+
+
+def test_failed_collect_leaves_nothing(tmp_path):
+    bad = CollectConfig(out=tmp_path / "bad", episodes=1, max_steps=5, env=SMALL_ENV.__class__(cameras=("no_such_camera",)))
+    with pytest.raises(Exception, match="no_such_camera"):
+        collect(bad)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_card_describes_collected_dataset(door_dataset):
+    card = (door_dataset / "README.md").read_text()
+    assert card.startswith("---\n")
+    assert "| episodes | 3 |" in card
+    assert "expert success rate | 100.0% (3/3)" in card
+    assert "`observation.state`" in card and "eef_pos_x" in card
+    assert "demoforge collect" in card or "command:" in card
+
+
+def test_copy_is_independent(door_dataset, tmp_path):
+    # a dataset folder is self-contained: a copy elsewhere still loads
+    copy = tmp_path / "copy"
+    shutil.copytree(door_dataset, copy)
+    assert load_lerobot(copy).num_episodes == 3

@@ -1,0 +1,92 @@
+"""Reading v3.0 and v2.1 layouts, and clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipelines.dataset_io import DatasetError, open_dataset
+from pipelines.extras import ExtrasError
+
+
+def make_v21_copy(v3_root: Path, out: Path) -> Path:
+    """Rewrite a v3.0 dataset in the v2.1 layout RoboCasa publishes (per-episode parquet and
+    mp4, jsonl metadata), keeping extras/."""
+    view = open_dataset(v3_root)
+    info = dict(view.info)
+    info["codebase_version"] = "v2.1"
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    info["video_path"] = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    info["chunks_size"] = 1000
+    (out / "meta").mkdir(parents=True)
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    with open(out / "meta" / "episodes.jsonl", "w") as f:
+        for ep in view.episodes:
+            f.write(json.dumps({"episode_index": ep.index, "tasks": ep.tasks, "length": ep.length}) + "\n")
+    with open(out / "meta" / "tasks.jsonl", "w") as f:
+        for index, task in view.tasks.items():
+            f.write(json.dumps({"task_index": index, "task": task}) + "\n")
+    for ep in view.episodes:
+        path = out / info["data_path"].format(episode_chunk=0, episode_index=ep.index)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(view.frames(ep.index), path)
+        for key in view.video_keys:
+            video = out / info["video_path"].format(episode_chunk=0, video_key=key, episode_index=ep.index)
+            video.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(ep.videos[key][0], video)  # stand-in bytes: the layout is what is tested
+    shutil.copytree(v3_root / "extras", out / "extras")
+    return out
+
+
+def test_v21_layout_reads_like_v3(door_dataset, tmp_path):
+    v21 = open_dataset(make_v21_copy(door_dataset, tmp_path / "v21"))
+    v3 = open_dataset(door_dataset)
+    assert v21.version == "v2.1"
+    assert [e.length for e in v21.episodes] == [e.length for e in v3.episodes]
+    assert v21.tasks == v3.tasks
+    for ep in v3.episodes:
+        np.testing.assert_array_equal(
+            v21.column(ep.index, "observation.state"), v3.column(ep.index, "observation.state")
+        )
+        np.testing.assert_array_equal(v21.extras(ep.index).states, v3.extras(ep.index).states)
+        assert v21.episode(ep.index).videos["observation.images.agentview"][0].name == f"episode_{ep.index:06d}.mp4"
+
+
+@pytest.fixture
+def scratch(door_dataset, tmp_path) -> Path:
+    copy = tmp_path / "scratch"
+    shutil.copytree(door_dataset, copy)
+    return copy
+
+
+def test_missing_extras_names_the_folder(scratch):
+    shutil.rmtree(scratch / "extras")
+    with pytest.raises(ExtrasError, match=r"extras.*no extras/ folder"):
+        open_dataset(scratch).extras(0)
+
+
+def test_states_length_mismatch_names_file_and_episode(scratch):
+    path = scratch / "extras" / "episode_000001" / "states.npz"
+    states = np.load(path)["states"]
+    np.savez(path, states=states[:-5])
+    with pytest.raises(ExtrasError, match=r"episode_000001/states\.npz: episode 1: states have \d+ rows"):
+        open_dataset(scratch).extras(1)
+    # other episodes still read
+    assert open_dataset(scratch).extras(0).states.shape[0] > 0
+
+
+def test_corrupt_parquet_names_file_and_episode(scratch):
+    data = scratch / "data" / "chunk-000" / "file-000.parquet"
+    data.write_bytes(data.read_bytes()[:200])
+    with pytest.raises(DatasetError, match=r"file-000\.parquet: episode 2: cannot read parquet"):
+        open_dataset(scratch).frames(2)
+
+
+def test_not_a_dataset(tmp_path):
+    with pytest.raises(DatasetError, match="meta/info.json is missing"):
+        open_dataset(tmp_path)
