@@ -1,6 +1,6 @@
 """Success rate of the scripted Door expert over N seeded episodes (no rendering).
 
-    python benchmarks/expert_success.py [--episodes 50] [--seed 0]
+python benchmarks/expert_success.py [--episodes 50] [--seed 0]
 """
 
 from __future__ import annotations
@@ -26,11 +26,15 @@ def main() -> None:
     args = parser.parse_args()
     cfg = DoorEnvConfig(cameras=(), use_latch=args.use_latch)
     env = make_door_env(cfg)
-    rollouts = [run_episode(env, cfg, DoorExpert(), args.seed + i, 300) for i in range(args.episodes)]
+    rollouts = [
+        run_episode(env, cfg, DoorExpert(), args.seed + i, 300) for i in range(args.episodes)
+    ]
     successes = sum(r.success for r in rollouts)
     steps = sorted(r.steps for r in rollouts)
-    print(f"expert success {successes}/{args.episodes} = {successes / args.episodes:.1%}; "
-          f"steps median {steps[len(steps) // 2]}, max {steps[-1]}")
+    print(
+        f"expert success {successes}/{args.episodes} = {successes / args.episodes:.1%}; "
+        f"steps median {steps[len(steps) // 2]}, max {steps[-1]}"
+    )
     failed = [r.seed for r in rollouts if not r.success]
     if failed:
         print(f"failed seeds: {failed}")

@@ -125,7 +125,9 @@ def proprio_state(env) -> np.ndarray:
     mujoco.mj_kinematics(model, data)
     robot = env.robots[0]
     eef_site = robot.eef_site_id["right"]
-    eef_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name["right"])
+    eef_body = mujoco.mj_name2id(
+        model, mujoco.mjtObj.mjOBJ_BODY, robot.robot_model.eef_name["right"]
+    )
     quat_wxyz = data.xquat[eef_body]
     return np.concatenate(
         [

@@ -116,6 +116,68 @@ def collect_with_progress(cfg, run_collect):
 
 
 @app.command()
+def augment(
+    source: Annotated[
+        Path, typer.Argument(help="Input LeRobot dataset (v3.0 or v2.1) with extras/.")
+    ],
+    out: Annotated[Path, typer.Argument(help="Output dataset folder (v3.0; must not exist).")],
+    concat_state: Annotated[
+        bool, typer.Option(help="Also append the 11 handle values to observation.state.")
+    ] = False,
+    episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes for replay.")] = 1,
+    resume: Annotated[
+        bool, typer.Option(help="Reuse finished episodes of an interrupted run.")
+    ] = False,
+    door_joint: Annotated[
+        str | None, typer.Option(help="Door hinge joint name (overrides discovery).")
+    ] = None,
+    handle: Annotated[
+        str | None, typer.Option(help="Handle site/body/geom name (overrides discovery).")
+    ] = None,
+    eef: Annotated[str | None, typer.Option(help="End-effector site/body name.")] = None,
+) -> None:
+    """Replay the saved MuJoCo states of every episode and write a new dataset with handle
+    features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction."""
+    from extractors.episode_features import Overrides
+    from pipelines.augment import AugmentConfig, parse_episode_spec
+    from pipelines.augment import augment as run_augment
+
+    cfg = AugmentConfig(
+        source=source,
+        out=out,
+        concat_state=concat_state,
+        episodes=parse_episode_spec(episodes),
+        workers=workers,
+        resume=resume,
+        overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef),
+    )
+    try:
+        report = augment_with_progress(cfg, run_augment)
+    except (ValueError, FileExistsError) as exc:
+        _fail(str(exc))
+    if report.skipped:
+        console.print(f"{out} is complete already (--resume): nothing to do")
+        return
+    for warning in report.warnings:
+        console.print(f"[yellow]warning:[/] {warning}")
+    error = report.max_eef_error
+    fidelity = f", max eef replay error {error:.2e} m" if error is not None else ""
+    console.print(f"wrote {report.out}: {len(report.episodes)} episodes augmented{fidelity}")
+
+
+def augment_with_progress(cfg, run_augment):
+    from pipelines.dataset_io import open_dataset
+
+    total = len(cfg.episodes) if cfg.episodes else len(open_dataset(cfg.source).episodes)
+    with progress_bar() as bar:
+        task = bar.add_task("augment", total=total, status="")
+        return run_augment(
+            cfg, on_episode=lambda ep: bar.update(task, advance=1, status=ep.target_door)
+        )
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
         "runs/demo"

@@ -33,7 +33,14 @@ def test_lerobot_loads_collected_dataset(door_dataset):
     assert tuple(image.shape) == (3, 48, 48)
     assert float(image.std()) > 0.01, "decoded frame is blank"
     # the door moves during the episode, so first and last frames differ
-    assert float((first["observation.images.agentview"] - last["observation.images.agentview"]).abs().mean()) > 0.005
+    assert (
+        float(
+            (first["observation.images.agentview"] - last["observation.images.agentview"])
+            .abs()
+            .mean()
+        )
+        > 0.005
+    )
     assert bool(last["next.done"]) and not bool(first["next.done"])
 
 
@@ -87,7 +94,12 @@ def test_collect_refuses_existing_output_and_leaves_it(door_dataset, tmp_path):
 
 
 def test_failed_collect_leaves_nothing(tmp_path):
-    bad = CollectConfig(out=tmp_path / "bad", episodes=1, max_steps=5, env=SMALL_ENV.__class__(cameras=("no_such_camera",)))
+    bad = CollectConfig(
+        out=tmp_path / "bad",
+        episodes=1,
+        max_steps=5,
+        env=SMALL_ENV.__class__(cameras=("no_such_camera",)),
+    )
     with pytest.raises(Exception, match="no_such_camera"):
         collect(bad)
     assert list(tmp_path.iterdir()) == []

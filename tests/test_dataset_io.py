@@ -16,29 +16,72 @@ from pipelines.extras import ExtrasError
 
 def make_v21_copy(v3_root: Path, out: Path) -> Path:
     """Rewrite a v3.0 dataset in the v2.1 layout RoboCasa publishes (per-episode parquet and
-    mp4, jsonl metadata), keeping extras/."""
+    mp4, jsonl metadata with per-episode stats), keeping extras/."""
+    from lerobot.datasets.compute_stats import compute_episode_stats
+    from lerobot.datasets.video_utils import encode_video_frames
+    from PIL import Image
+
+    from pipelines.dataset_io import load_lerobot
+
     view = open_dataset(v3_root)
+    lerobot_ds = load_lerobot(v3_root)
     info = dict(view.info)
     info["codebase_version"] = "v2.1"
     info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-    info["video_path"] = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    info["video_path"] = (
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    )
     info["chunks_size"] = 1000
+    info["total_chunks"] = 1
+    info["total_videos"] = len(view.video_keys) * len(view.episodes)
+    for v3_only in ("data_files_size_in_mb", "video_files_size_in_mb"):
+        info.pop(v3_only, None)
     (out / "meta").mkdir(parents=True)
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     with open(out / "meta" / "episodes.jsonl", "w") as f:
         for ep in view.episodes:
-            f.write(json.dumps({"episode_index": ep.index, "tasks": ep.tasks, "length": ep.length}) + "\n")
+            f.write(
+                json.dumps({"episode_index": ep.index, "tasks": ep.tasks, "length": ep.length})
+                + "\n"
+            )
     with open(out / "meta" / "tasks.jsonl", "w") as f:
         for index, task in view.tasks.items():
             f.write(json.dumps({"task_index": index, "task": task}) + "\n")
+    numeric = {
+        k: v for k, v in info["features"].items() if v["dtype"] not in ("video", "image", "string")
+    }
+    stats_file = open(out / "meta" / "episodes_stats.jsonl", "w")
+    start = 0
     for ep in view.episodes:
+        frames = view.frames(ep.index)
         path = out / info["data_path"].format(episode_chunk=0, episode_index=ep.index)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(view.frames(ep.index), path)
+        pq.write_table(frames, path)
+        columns = {k: np.asarray(frames[k].to_pylist(), dtype=np.float64) for k in numeric}
+        columns = {k: v if v.ndim > 1 else v[:, None] for k, v in columns.items()}
+        stats = compute_episode_stats(columns, numeric)
         for key in view.video_keys:
-            video = out / info["video_path"].format(episode_chunk=0, video_key=key, episode_index=ep.index)
+            video = out / info["video_path"].format(
+                episode_chunk=0, video_key=key, episode_index=ep.index
+            )
             video.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy(ep.videos[key][0], video)  # stand-in bytes: the layout is what is tested
+            images = video.parent / f"frames_{ep.index}"
+            images.mkdir()
+            for t in range(ep.length):
+                chw = lerobot_ds[start + t][key]
+                Image.fromarray((chw.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(
+                    images / f"frame-{t:06d}.png"
+                )
+            encode_video_frames(images, video, info["fps"])
+            shutil.rmtree(images)
+            stats[key] = {
+                k: np.full((3, 1, 1), 0.5) if k != "count" else np.array([ep.length])
+                for k in ("min", "max", "mean", "std", "count")
+            }
+        start += ep.length
+        serial = {k: {s: np.asarray(v).tolist() for s, v in st.items()} for k, st in stats.items()}
+        stats_file.write(json.dumps({"episode_index": ep.index, "stats": serial}) + "\n")
+    stats_file.close()
     shutil.copytree(v3_root / "extras", out / "extras")
     return out
 
@@ -54,7 +97,10 @@ def test_v21_layout_reads_like_v3(door_dataset, tmp_path):
             v21.column(ep.index, "observation.state"), v3.column(ep.index, "observation.state")
         )
         np.testing.assert_array_equal(v21.extras(ep.index).states, v3.extras(ep.index).states)
-        assert v21.episode(ep.index).videos["observation.images.agentview"][0].name == f"episode_{ep.index:06d}.mp4"
+        assert (
+            v21.episode(ep.index).videos["observation.images.agentview"][0].name
+            == f"episode_{ep.index:06d}.mp4"
+        )
 
 
 @pytest.fixture
@@ -74,7 +120,9 @@ def test_states_length_mismatch_names_file_and_episode(scratch):
     path = scratch / "extras" / "episode_000001" / "states.npz"
     states = np.load(path)["states"]
     np.savez(path, states=states[:-5])
-    with pytest.raises(ExtrasError, match=r"episode_000001/states\.npz: episode 1: states have \d+ rows"):
+    with pytest.raises(
+        ExtrasError, match=r"episode_000001/states\.npz: episode 1: states have \d+ rows"
+    ):
         open_dataset(scratch).extras(1)
     # other episodes still read
     assert open_dataset(scratch).extras(0).states.shape[0] > 0

@@ -1,0 +1,188 @@
+"""``augment`` on the collected Door dataset, checked against robosuite's own observables."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evaluators.sim_env import DoorEnvConfig, make_door_env
+from extractors.doors import DiscoveryError
+from extractors.episode_features import Overrides
+from extractors.handle_features import HANDLE_FEATURE_NAMES
+from extractors.replay import StateError
+from extractors.scene import read_model_xml
+from pipelines.augment import AugmentConfig, augment, parse_episode_spec
+from pipelines.dataset_io import load_lerobot, open_dataset
+from pipelines.extras import ExtrasError
+from tests.test_dataset_io import make_v21_copy
+
+NEW_FEATURES = list(HANDLE_FEATURE_NAMES)
+
+
+@pytest.fixture(scope="module")
+def augmented(door_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("augment") / "door_aug"
+    augment(AugmentConfig(source=door_dataset, out=out, concat_state=True))
+    return out
+
+
+def test_features_equal_robosuite_observables(door_dataset, augmented):
+    view = open_dataset(augmented)
+    env = make_door_env(DoorEnvConfig(cameras=()))
+    for ep in view.episodes[:2]:
+        extras = open_dataset(door_dataset).extras(ep.index)
+        env.reset_from_xml_string(read_model_xml(extras.model_path))
+        handle_pos = view.column(ep.index, "observation.handle_pos")
+        handle_to_eef = view.column(ep.index, "observation.handle_to_eef_pos")
+        for t in (0, ep.length // 2, ep.length - 1):
+            env.sim.set_state_from_flattened(extras.states[t])
+            env.sim.forward()
+            obs = env._get_observations(force_update=True)
+            np.testing.assert_allclose(handle_pos[t], obs["handle_pos"], atol=1e-6)
+            np.testing.assert_allclose(handle_to_eef[t], obs["handle_to_eef_pos"], atol=1e-6)
+
+
+def test_openness_is_zero_closed_and_one_open(augmented, door_dataset):
+    view = open_dataset(augmented)
+    openness = view.column(0, "observation.door_openness").reshape(-1)
+    assert openness[0] == pytest.approx(0.0, abs=1e-3)
+    assert openness[-1] == pytest.approx(1.0, abs=2e-2)
+    hinge = view.column(0, "observation.hinge_direction").reshape(-1)
+    assert set(hinge) == {1.0}  # robosuite's Door opens toward positive angles about +z
+
+
+def test_output_loads_with_lerobot_with_stats_and_names(augmented, door_dataset):
+    ds = load_lerobot(augmented)
+    assert ds.num_episodes == 3
+    info = json.loads((augmented / "meta" / "info.json").read_text())
+    for key in NEW_FEATURES:
+        assert info["features"][key]["names"] == HANDLE_FEATURE_NAMES[key]
+        assert key in ds.meta.stats, key
+        assert set(ds.meta.stats[key]) >= {"min", "max", "mean", "std", "count"}
+    assert info["features"]["observation.state"]["shape"] == [27]
+    assert info["features"]["observation.state"]["names"][16:19] == [
+        "handle_pos_x",
+        "handle_pos_y",
+        "handle_pos_z",
+    ]
+    item = ds[10]
+    assert item["observation.state"].shape == (27,)
+    np.testing.assert_allclose(
+        item["observation.state"][16:19].numpy(), item["observation.handle_pos"].numpy()
+    )
+    # per-episode stats columns exist for every new feature (so split/merge keep them)
+    import pyarrow.parquet as pq
+
+    columns = pq.read_table(
+        augmented / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    ).column_names
+    for key in [*NEW_FEATURES, "observation.state"]:
+        assert f"stats/{key}/mean" in columns
+    # stats match the data
+    values = open_dataset(augmented).column(1, "observation.door_openness")
+    assert ds.meta.stats["observation.door_openness"]["max"][0] == pytest.approx(1.0, abs=2e-2)
+    assert float(values.min()) >= 0.0
+    # source features and videos are unchanged; extras and card are carried over
+    src = open_dataset(door_dataset)
+    np.testing.assert_array_equal(
+        src.column(2, "action"), open_dataset(augmented).column(2, "action")
+    )
+    src_video = src.episode(0).videos["observation.images.agentview"][0]
+    assert (augmented / src_video.relative_to(door_dataset)).read_bytes() == src_video.read_bytes()
+    assert (augmented / "extras" / "episode_000002" / "states.npz").exists()
+    card = (augmented / "README.md").read_text()
+    assert "observation.handle_to_eef_pos" in card and "handle_pos - eef_pos" in card
+    assert "augment" in card and "Door_hinge" in card and "sha256" in card
+
+
+def test_v21_input_becomes_v30_output(door_dataset, tmp_path):
+    v21 = make_v21_copy(door_dataset, tmp_path / "v21")
+    before = sorted(p.relative_to(v21) for p in v21.rglob("*"))
+    out = tmp_path / "v21_aug"
+    report = augment(AugmentConfig(source=v21, out=out, episodes=[0, 2]))
+    assert sorted(p.relative_to(v21) for p in v21.rglob("*")) == before  # input untouched
+    ds = load_lerobot(out)
+    assert ds.meta.info["codebase_version"] == "v3.0"
+    assert ds.num_episodes == 2
+    for key in NEW_FEATURES:
+        assert key in ds.meta.stats
+    assert report.max_eef_error is not None and report.max_eef_error < 1e-4
+    # episode 2 of the input is episode 1 of the output; its extras moved with it
+    src_states = open_dataset(door_dataset).extras(2).states
+    np.testing.assert_array_equal(open_dataset(out).extras(1).states, src_states)
+    assert ds[0]["observation.images.agentview"].shape == (3, 48, 48)
+
+
+def test_parse_episode_spec():
+    assert parse_episode_spec("0,3,5-9") == [0, 3, 5, 6, 7, 8, 9]
+    assert parse_episode_spec(None) is None
+
+
+@pytest.fixture
+def scratch(door_dataset, tmp_path) -> Path:
+    copy = tmp_path / "src"
+    shutil.copytree(door_dataset, copy)
+    return copy
+
+
+def _assert_nothing_written(tmp_path: Path) -> None:
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+
+
+def test_frame_count_mismatch_is_an_error_naming_the_episode(scratch, tmp_path):
+    path = scratch / "extras" / "episode_000001" / "states.npz"
+    np.savez(path, states=np.load(path)["states"][:10])
+    with pytest.raises(ExtrasError, match="episode 1: states have 10 rows"):
+        augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
+    _assert_nothing_written(tmp_path)
+
+
+def test_nan_state_is_an_error_naming_episode_and_frame(scratch, tmp_path):
+    path = scratch / "extras" / "episode_000002" / "states.npz"
+    states = np.load(path)["states"]
+    states[7, 3] = np.nan
+    np.savez(path, states=states)
+    with pytest.raises(StateError, match="episode 2: frame 7: states contain NaN or inf"):
+        augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
+    _assert_nothing_written(tmp_path)
+
+
+def test_override_naming_nothing_is_an_error(scratch, tmp_path):
+    with pytest.raises(DiscoveryError, match="no joint named 'nope'.*Door_hinge"):
+        augment(
+            AugmentConfig(
+                source=scratch, out=tmp_path / "out", overrides=Overrides(door_joint="nope")
+            )
+        )
+    _assert_nothing_written(tmp_path)
+
+
+def test_missing_extras_is_an_error(scratch, tmp_path):
+    shutil.rmtree(scratch / "extras")
+    with pytest.raises(ValueError, match="no extras/ folder"):
+        augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
+    _assert_nothing_written(tmp_path)
+
+
+def test_resume_reuses_finished_episodes(door_dataset, tmp_path):
+    out = tmp_path / "out"
+    seen: list[int] = []
+
+    def interrupt_after_first(ep) -> None:
+        seen.append(ep.episode_index)
+        if len(seen) == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        augment(AugmentConfig(source=door_dataset, out=out), on_episode=interrupt_after_first)
+    assert not out.exists()
+    assert (tmp_path / ".out.partial" / "episode_000000.npz").exists()
+    report = augment(AugmentConfig(source=door_dataset, out=out, resume=True))
+    assert [e.episode_index for e in report.episodes] == [0, 1, 2]
+    assert load_lerobot(out).num_episodes == 3
+    assert not (tmp_path / ".out.partial").exists()
+    assert augment(AugmentConfig(source=door_dataset, out=out, resume=True)).skipped
