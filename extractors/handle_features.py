@@ -83,24 +83,52 @@ def opening_axis(data: mujoco.MjData, door: Door) -> np.ndarray:
 
 
 def hinge_direction(data: mujoco.MjData, door: Door) -> float:
-    """+1 or -1, as defined in this module's docstring."""
+    """+1 or -1, as defined in this module's docstring, for the frame ``data`` holds."""
     omega = opening_axis(data, door)
     component = omega[2] if abs(omega[2]) >= 0.5 else omega[int(np.argmax(np.abs(omega)))]
     return 1.0 if component >= 0 else -1.0
 
 
+def stack_features(
+    handle_pos: np.ndarray,
+    handle_rot: np.ndarray,
+    eef_pos: np.ndarray,
+    qpos: np.ndarray,
+    hinge_axis: np.ndarray,
+    door: Door,
+) -> np.ndarray:
+    """The 11 handle features of T frames, (T, 11) float64 in ``HANDLE_FEATURE_NAMES`` order.
+
+    handle_pos: (T, 3) world metres; handle_rot: (T, 3, 3) world rotation of the handle frame
+    (columns are its axes); eef_pos: (T, 3) world metres; qpos: (T, nq) joint positions;
+    hinge_axis: (T, 3) world axis of the door's hinge joint (``data.xaxis``).
+    """
+    opening = -hinge_axis if door.opens_negative else hinge_axis
+    vertical = np.abs(opening[:, 2]) >= 0.5
+    largest = opening[np.arange(len(opening)), np.argmax(np.abs(opening), axis=1)]
+    component = np.where(vertical, opening[:, 2], largest)
+    return np.concatenate(
+        [
+            handle_pos,
+            handle_pos - eef_pos,
+            door_openness(qpos, door)[:, None],
+            handle_rot[:, :, 0],
+            np.where(component >= 0, 1.0, -1.0)[:, None],
+        ],
+        axis=1,
+    )
+
+
 def handle_features(data: mujoco.MjData, door: Door, eef: Frame) -> np.ndarray:
-    """The 11 handle features of one frame, float64, in ``HANDLE_FEATURE_NAMES`` order:
-    handle_pos (3), handle_to_eef_pos (3), door_openness (1), handle_xaxis (3),
-    hinge_direction (1). ``data`` must hold kinematics for the frame."""
-    handle_pos = frame_pos(data, door.handle)
-    out = np.empty(HANDLE_DIM, dtype=np.float64)
-    out[0:3] = handle_pos
-    out[3:6] = handle_pos - frame_pos(data, eef)
-    out[6] = door_openness(data.qpos, door)
-    out[7:10] = frame_xaxis(data, door.handle)
-    out[10] = hinge_direction(data, door)
-    return out
+    """The 11 handle features (11,) of the frame whose kinematics ``data`` holds."""
+    return stack_features(
+        frame_pos(data, door.handle)[None],
+        frame_rotation(data, door.handle)[None],
+        frame_pos(data, eef)[None],
+        np.asarray(data.qpos)[None],
+        np.asarray(data.xaxis[door.joint_id])[None],
+        door,
+    )[0]
 
 
 def split_handle_features(values: np.ndarray) -> dict[str, np.ndarray]:

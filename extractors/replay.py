@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from extractors.doors import Door, Frame
-from extractors.handle_features import HANDLE_DIM, door_openness, frame_pos, handle_features
+from extractors.handle_features import door_openness, frame_pos, stack_features
 
 
 class StateError(ValueError):
@@ -52,6 +52,15 @@ def qpos_of(states: np.ndarray, model: mujoco.MjModel) -> np.ndarray:
     return states[:, 1 : 1 + model.nq]
 
 
+def _frame_arrays(data: mujoco.MjData, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+    """The (n, 3) position and (n, 9) rotation arrays of ``data`` that hold ``frame``."""
+    if frame.kind == "site":
+        return data.site_xpos, data.site_xmat
+    if frame.kind == "body":
+        return data.xpos, data.xmat
+    return data.geom_xpos, data.geom_xmat
+
+
 def replay(
     model: mujoco.MjModel,
     states: np.ndarray,
@@ -60,18 +69,30 @@ def replay(
     eef: Frame,
     data: mujoco.MjData | None = None,
 ) -> ReplayResult:
-    """Replay ``states`` (T, 1+nq+nv) and compute the target door's features per frame."""
+    """Replay ``states`` (T, 1+nq+nv) and compute the target door's features per frame.
+
+    The loop only runs ``mj_kinematics`` and copies four rows per frame; the features are
+    computed for all frames at once afterwards.
+    """
     data = mujoco.MjData(model) if data is None else data
     qpos = qpos_of(states, model)
     n = len(qpos)
-    handle = np.empty((n, HANDLE_DIM))
-    eef_pos = np.empty((n, 3))
-    target_door = doors[target]
+    door = doors[target]
+    handle_xpos, handle_xmat = _frame_arrays(data, door.handle)
+    eef_xpos, _ = _frame_arrays(data, eef)
+    handle_pos, handle_rot = np.empty((n, 3)), np.empty((n, 9))
+    eef_pos, hinge_axis = np.empty((n, 3)), np.empty((n, 3))
+    h, e, j = door.handle.id, eef.id, door.joint_id
     for t in range(n):
         data.qpos[:] = qpos[t]
         mujoco.mj_kinematics(model, data)
-        handle[t] = handle_features(data, target_door, eef)
-        eef_pos[t] = frame_pos(data, eef)
+        handle_pos[t] = handle_xpos[h]
+        handle_rot[t] = handle_xmat[h]
+        eef_pos[t] = eef_xpos[e]
+        hinge_axis[t] = data.xaxis[j]
+    handle = stack_features(
+        handle_pos, handle_rot.reshape(n, 3, 3), eef_pos, qpos, hinge_axis, door
+    )
     openness_all = np.stack([door_openness(qpos, d) for d in doors], axis=1)
     return ReplayResult(handle=handle, openness_all=openness_all, eef_pos=eef_pos)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gzip
 import importlib.util
 import re
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import mujoco
@@ -52,6 +53,34 @@ def rewrite_asset_paths(xml: str, roots: dict[str, Path] | None = None) -> tuple
     return _FILE_ATTR.sub(_rewrite, xml), missing
 
 
+def kinematic_xml(xml: str, keep: str = "handle") -> str:
+    """The XML reduced to what forward kinematics reads: bodies, joints, sites and the geoms
+    whose names contain ``keep``; textures and the other mesh geoms are dropped.
+
+    Textures and meshes only change how a model looks and collides, yet decoding textures and
+    building mesh hulls is almost all of the compile time of a robosuite/RoboCasa scene (about
+    0.8 s of 0.9 s for the Door). Body masses are bounded so that bodies left without geoms
+    still compile; joint layout, body frames and site frames are unchanged.
+    """
+    root = ET.fromstring(xml)
+    for asset in root.iter("asset"):
+        for texture in asset.findall("texture"):
+            asset.remove(texture)
+        for material in asset.findall("material"):
+            material.attrib.pop("texture", None)
+    for parent in root.iter():
+        for geom in parent.findall("geom"):
+            is_mesh = geom.get("type") == "mesh" or "mesh" in geom.attrib
+            if is_mesh and keep not in (geom.get("name") or "").lower():
+                parent.remove(geom)
+    compiler = root.find("compiler")
+    if compiler is None:
+        compiler = ET.SubElement(root, "compiler")
+    compiler.set("boundmass", "1e-6")
+    compiler.set("boundinertia", "1e-9")
+    return ET.tostring(root, encoding="unicode")
+
+
 def read_model_xml(path: Path) -> str:
     """The text of ``model.xml`` or ``model.xml.gz``."""
     if path.suffix == ".gz":
@@ -60,11 +89,19 @@ def read_model_xml(path: Path) -> str:
     return path.read_text(encoding="utf-8")
 
 
-def load_model(path: Path, roots: dict[str, Path] | None = None) -> mujoco.MjModel:
-    """Load an episode's model with asset paths rewritten; errors name the file and assets."""
+def load_model(
+    path: Path, roots: dict[str, Path] | None = None, kinematic: bool = True
+) -> mujoco.MjModel:
+    """Load an episode's model with asset paths rewritten; errors name the file and assets.
+
+    ``kinematic=True`` (the default, for replay) loads ``kinematic_xml`` of it: same joints,
+    body and site frames, a fraction of the compile time.
+    """
     try:
         xml = read_model_xml(path)
-    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        if kinematic:
+            xml = kinematic_xml(xml)
+    except (OSError, EOFError, UnicodeDecodeError, ET.ParseError) as exc:
         raise SceneError(f"{path}: cannot read model XML: {exc}") from exc
     xml, missing = rewrite_asset_paths(xml, roots)
     if missing:

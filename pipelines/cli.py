@@ -6,6 +6,12 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 (lerobot's default video codec): errors only
+
+import logging  # noqa: E402
+
+# lerobot logs a long traceback when torchcodec cannot load FFmpeg; we pick pyav explicitly.
+logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
 from pathlib import Path  # noqa: E402
 from typing import Annotated  # noqa: E402

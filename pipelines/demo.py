@@ -10,6 +10,7 @@ from pathlib import Path
 from rich.table import Table
 
 from evaluators.sim_env import DoorEnvConfig
+from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
 from pipelines.progress import console
 
@@ -25,7 +26,7 @@ class StageResult:
 def run_demo(
     out: Path, episodes: int = 20, workers: int = 2, overwrite: bool = True
 ) -> list[StageResult]:
-    from pipelines.cli import collect_with_progress
+    from pipelines.cli import augment_with_progress, collect_with_progress
 
     out = Path(out)
     if out.exists() and overwrite:
@@ -43,6 +44,24 @@ def run_demo(
             "collect",
             report.out,
             f"expert success {report.success_rate:.0%} ({report.successes}/{report.episodes}), {report.frames} frames",
+            time.perf_counter() - start,
+        )
+    )
+
+    start = time.perf_counter()
+    augmented = augment_with_progress(
+        AugmentConfig(
+            source=report.out, out=out / "door_demo_handles", concat_state=True, workers=workers
+        ),
+        augment,
+    )
+    error = augmented.max_eef_error
+    results.append(
+        StageResult(
+            "augment",
+            augmented.out,
+            f"+11 handle dims (state 16 -> 27), max eef replay error {error:.1e} m"
+            + (f", {len(augmented.warnings)} warnings" if augmented.warnings else ""),
             time.perf_counter() - start,
         )
     )
