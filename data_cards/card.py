@@ -136,8 +136,8 @@ def front_matter(info: dict) -> dict:
     }
 
 
-def render_card(root: Path, info: dict, tasks: list[str], meta: CardMeta) -> str:
-    """The README.md text for the dataset at ``root``."""
+def render_card(info: dict, tasks: list[str], meta: CardMeta) -> str:
+    """The README.md text of a dataset with this ``info.json``, tasks and card meta."""
     features = []
     for key, spec in info["features"].items():
         doc = meta.feature_docs.get(key, FeatureDoc())
@@ -173,5 +173,4 @@ def render_card(root: Path, info: dict, tasks: list[str], meta: CardMeta) -> str
         conventions=meta.conventions,
         provenance=steps,
         limitations=meta.limitations,
-        root_name=Path(root).name,
     )

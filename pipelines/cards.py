@@ -13,7 +13,7 @@ def card_text(root: Path, meta: CardMeta | None = None) -> str:
     """Render the card of the dataset at ``root`` from its files (and ``meta`` if given)."""
     view = open_dataset(root)
     meta = meta or read_card_meta(root) or CardMeta(title=Path(root).name, description="")
-    return render_card(root, view.info, sorted(view.tasks.values()), meta)
+    return render_card(view.info, sorted(view.tasks.values()), meta)
 
 
 def write_card(root: Path, meta: CardMeta | None = None) -> Path:
@@ -24,3 +24,21 @@ def write_card(root: Path, meta: CardMeta | None = None) -> Path:
     path = root / "README.md"
     write_text_atomic(path, card_text(root, meta))
     return path
+
+
+def check_card(root: Path) -> list[str]:
+    """Lines where README.md differs from the card the data renders; empty when it matches."""
+    import difflib
+
+    path = Path(root) / "README.md"
+    if not path.exists():
+        return [f"{path}: no data card"]
+    expected = card_text(root).splitlines()
+    actual = path.read_text(encoding="utf-8").splitlines()
+    return [
+        line
+        for line in difflib.unified_diff(
+            actual, expected, "README.md", "rendered from data", lineterm="", n=0
+        )
+        if not line.startswith("@@")
+    ]

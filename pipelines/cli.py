@@ -184,6 +184,31 @@ def augment_with_progress(cfg, run_augment):
 
 
 @app.command()
+def card(
+    path: Annotated[Path, typer.Argument(help="Dataset folder.")],
+    check: Annotated[
+        bool, typer.Option(help="Only verify that README.md matches the data.")
+    ] = False,
+) -> None:
+    """Regenerate a dataset's card (README.md) from its files and provenance, or check it."""
+    from pipelines.cards import check_card, write_card
+    from pipelines.dataset_io import DatasetError
+
+    try:
+        if check:
+            diff = check_card(path)
+            if diff:
+                console.print(f"[bold red]card does not match the data[/] in {path}:")
+                console.print("\n".join(diff[:40]), markup=False)
+                raise typer.Exit(code=1)
+            console.print(f"{path / 'README.md'} matches the data")
+            return
+        console.print(f"wrote {write_card(path)}")
+    except DatasetError as exc:
+        _fail(str(exc))
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
         "runs/demo"

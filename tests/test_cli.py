@@ -33,3 +33,18 @@ def test_unknown_env_is_a_clear_error(tmp_path):
     assert result.exit_code == 2
     assert "unknown env 'kitchen'" in result.output
     assert not (tmp_path / "x").exists()
+
+
+def test_card_check_passes_then_fails_on_an_edited_card(door_dataset, tmp_path):
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(door_dataset, copy)
+    assert runner.invoke(app, ["card", "--check", str(copy)]).exit_code == 0
+    card = copy / "README.md"
+    card.write_text(card.read_text().replace("| episodes | 3 |", "| episodes | 4 |"))
+    result = runner.invoke(app, ["card", "--check", str(copy)])
+    assert result.exit_code == 1
+    assert "episodes | 4" in result.output
+    assert runner.invoke(app, ["card", str(copy)]).exit_code == 0
+    assert runner.invoke(app, ["card", "--check", str(copy)]).exit_code == 0
