@@ -82,11 +82,17 @@ def opening_axis(data: mujoco.MjData, door: Door) -> np.ndarray:
     return -axis if door.opens_negative else axis
 
 
+def direction_sign(opening: np.ndarray) -> np.ndarray:
+    """+1/-1 (T,) for opening rotation vectors (T, 3): the sign of the world z component, or
+    of the largest component for hinges whose axis is not vertical."""
+    vertical = np.abs(opening[:, 2]) >= 0.5
+    largest = opening[np.arange(len(opening)), np.argmax(np.abs(opening), axis=1)]
+    return np.where(np.where(vertical, opening[:, 2], largest) >= 0, 1.0, -1.0)
+
+
 def hinge_direction(data: mujoco.MjData, door: Door) -> float:
     """+1 or -1, as defined in this module's docstring, for the frame ``data`` holds."""
-    omega = opening_axis(data, door)
-    component = omega[2] if abs(omega[2]) >= 0.5 else omega[int(np.argmax(np.abs(omega)))]
-    return 1.0 if component >= 0 else -1.0
+    return float(direction_sign(opening_axis(data, door)[None])[0])
 
 
 def stack_features(
@@ -104,16 +110,13 @@ def stack_features(
     hinge_axis: (T, 3) world axis of the door's hinge joint (``data.xaxis``).
     """
     opening = -hinge_axis if door.opens_negative else hinge_axis
-    vertical = np.abs(opening[:, 2]) >= 0.5
-    largest = opening[np.arange(len(opening)), np.argmax(np.abs(opening), axis=1)]
-    component = np.where(vertical, opening[:, 2], largest)
     return np.concatenate(
         [
             handle_pos,
             handle_pos - eef_pos,
             door_openness(qpos, door)[:, None],
             handle_rot[:, :, 0],
-            np.where(component >= 0, 1.0, -1.0)[:, None],
+            direction_sign(opening)[:, None],
         ],
         axis=1,
     )
