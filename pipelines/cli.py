@@ -209,6 +209,42 @@ def card(
 
 
 @app.command()
+def query(
+    paths: Annotated[
+        list[Path], typer.Argument(help="Datasets (v3.0 or v2.1) and/or eval run folders.")
+    ],
+    sql: Annotated[
+        str, typer.Option("--sql", "-q", help="SQL over the views frames, episodes, tasks, evals.")
+    ],
+    format: Annotated[str, typer.Option(help="table, csv, json or parquet.")] = "table",
+    out: Annotated[
+        Path | None, typer.Option(help="Write the result to this file (required for parquet).")
+    ] = None,
+) -> None:
+    """Run SQL over datasets and eval runs with DuckDB, reading the files in place.
+
+    Views: frames (one row per frame; vector elements also as "feature.name" columns),
+    episodes (joined with extras ep_meta.json), tasks, evals. Example:
+
+      demoforge query runs/demo/door_demo -q "SELECT success, avg(length) FROM episodes GROUP BY 1"
+    """
+    from pipelines.query import QueryError, format_table
+    from pipelines.query import query as run_query
+
+    if format not in ("table", "csv", "json", "parquet"):
+        _fail(f"unknown format {format!r}; use table, csv, json or parquet")
+    if format == "parquet" and out is None:
+        _fail("--format parquet needs --out FILE")
+    try:
+        table = run_query(paths, sql)
+    except (QueryError, ValueError) as exc:
+        _fail(str(exc))
+    text = format_table(table, format, out)
+    if text:
+        typer.echo(text)
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
         "runs/demo"

@@ -1,0 +1,86 @@
+"""DuckDB views over datasets, checked against pyarrow/numpy on the same files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from pipelines.dataset_io import open_dataset
+from pipelines.query import QueryError, query
+from tests.test_dataset_io import make_v21_copy
+
+
+@pytest.fixture(scope="module")
+def v21(door_dataset, tmp_path_factory):
+    return make_v21_copy(door_dataset, tmp_path_factory.mktemp("q") / "v21")
+
+
+@pytest.mark.parametrize("layout", ["v3", "v21"])
+def test_frames_and_episodes_match_pyarrow(layout, door_dataset, v21):
+    root = door_dataset if layout == "v3" else v21
+    view = open_dataset(root)
+    result = query(
+        [root],
+        'SELECT episode_index, count(*) AS n, avg("observation.state.eef_pos_z") AS z, '
+        'max("action"[7]) AS grip FROM frames GROUP BY 1 ORDER BY 1',
+    ).to_pydict()
+    for i, ep in enumerate(view.episodes):
+        state = view.column(ep.index, "observation.state")
+        action = view.column(ep.index, "action")
+        assert result["n"][i] == ep.length
+        assert result["z"][i] == pytest.approx(float(state[:, 2].mean()), rel=1e-6)
+        assert result["grip"][i] == pytest.approx(float(action[:, 6].max()))
+    episodes = query(
+        [root], "SELECT episode_index, length, success, seed FROM episodes ORDER BY 1"
+    ).to_pydict()
+    assert episodes["length"] == [ep.length for ep in view.episodes]
+    assert episodes["success"] == [view.extras(ep.index).ep_meta["success"] for ep in view.episodes]
+    assert episodes["seed"] == [0, 1, 2]
+    assert query([root], "SELECT task FROM tasks").to_pydict()["task"] == ["open the door"]
+
+
+def test_two_datasets_in_one_query(door_dataset, v21):
+    counts = query(
+        [door_dataset, v21], "SELECT dataset, count(*) AS n FROM frames GROUP BY 1 ORDER BY 1"
+    ).to_pydict()
+    total = pq.read_table(next((door_dataset / "data").glob("*/*.parquet"))).num_rows
+    assert counts["n"] == [total, total]
+
+
+def test_mean_length_by_success(door_dataset):
+    rows = query(
+        [door_dataset], "SELECT success, avg(length) AS mean_length FROM episodes GROUP BY 1"
+    ).to_pylist()
+    lengths = [ep.length for ep in open_dataset(door_dataset).episodes]
+    assert rows == [{"success": True, "mean_length": pytest.approx(np.mean(lengths))}]
+
+
+def test_bad_sql_and_missing_path_are_clear_errors(door_dataset, tmp_path):
+    with pytest.raises(QueryError, match="SQL error: .*syntax error"):
+        query([door_dataset], "SELEC 1")
+    with pytest.raises(QueryError, match="no_such: neither a LeRobot dataset"):
+        query([tmp_path / "no_such"], "SELECT 1")
+
+
+def test_cli_formats(door_dataset, tmp_path):
+    runner = CliRunner()
+    sql = "SELECT episode_index, length FROM episodes ORDER BY 1"
+    as_json = runner.invoke(app, ["query", str(door_dataset), "-q", sql, "--format", "json"])
+    assert as_json.exit_code == 0, as_json.output
+    lengths = [ep.length for ep in open_dataset(door_dataset).episodes]
+    assert [r["length"] for r in json.loads(as_json.stdout)] == lengths
+    out = tmp_path / "r.parquet"
+    assert (
+        runner.invoke(
+            app, ["query", str(door_dataset), "-q", sql, "--format", "parquet", "--out", str(out)]
+        ).exit_code
+        == 0
+    )
+    assert pq.read_table(out).column("length").to_pylist() == lengths
+    bad = runner.invoke(app, ["query", str(door_dataset), "-q", "SELEC"])
+    assert bad.exit_code == 2 and "SQL error" in bad.output
