@@ -27,6 +27,7 @@ class EpisodeFeatures:
     handle: (T, 11) target-door features (``HANDLE_FEATURE_NAMES`` order), float64.
     openness_all: (T, D) openness of every door (``door_names`` order), float64.
     eef_pos: (T, 3) replayed end-effector position, world metres.
+    hinge_anchor, hinge_axis: (T, 3) target hinge position (world m) and unit axis.
     eef_error: max |replayed - recorded| eef position in metres, or None when the dataset
         records no eef position.
     """
@@ -35,6 +36,8 @@ class EpisodeFeatures:
     handle: np.ndarray
     openness_all: np.ndarray
     eef_pos: np.ndarray
+    hinge_anchor: np.ndarray
+    hinge_axis: np.ndarray
     door_names: list[str]
     target_door: str
     target_rule: str
@@ -71,6 +74,8 @@ def episode_features(
         handle=result.handle,
         openness_all=result.openness_all,
         eef_pos=result.eef_pos,
+        hinge_anchor=result.hinge_anchor,
+        hinge_axis=result.hinge_axis,
         door_names=[d.joint_name for d in doors],
         target_door=doors[target].joint_name,
         target_rule=rule,

@@ -26,11 +26,15 @@ class ReplayResult:
     handle: (T, 11) float64 target-door features in ``HANDLE_FEATURE_NAMES`` order.
     openness_all: (T, D) float64 openness of every door, in ``doors`` order.
     eef_pos: (T, 3) float64 world-frame end-effector position, metres.
+    hinge_anchor, hinge_axis: (T, 3) float64 world position (m) and unit axis of the target
+        door's hinge joint.
     """
 
     handle: np.ndarray
     openness_all: np.ndarray
     eef_pos: np.ndarray
+    hinge_anchor: np.ndarray
+    hinge_axis: np.ndarray
 
 
 def check_states(states: np.ndarray, model: mujoco.MjModel, where: str) -> None:
@@ -81,7 +85,7 @@ def replay(
     handle_xpos, handle_xmat = _frame_arrays(data, door.handle)
     eef_xpos, _ = _frame_arrays(data, eef)
     handle_pos, handle_rot = np.empty((n, 3)), np.empty((n, 9))
-    eef_pos, hinge_axis = np.empty((n, 3)), np.empty((n, 3))
+    eef_pos, hinge_axis, hinge_anchor = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     h, e, j = door.handle.id, eef.id, door.joint_id
     for t in range(n):
         data.qpos[:] = qpos[t]
@@ -90,11 +94,12 @@ def replay(
         handle_rot[t] = handle_xmat[h]
         eef_pos[t] = eef_xpos[e]
         hinge_axis[t] = data.xaxis[j]
+        hinge_anchor[t] = data.xanchor[j]
     handle = stack_features(
         handle_pos, handle_rot.reshape(n, 3, 3), eef_pos, qpos, hinge_axis, door
     )
     openness_all = np.stack([door_openness(qpos, d) for d in doors], axis=1)
-    return ReplayResult(handle=handle, openness_all=openness_all, eef_pos=eef_pos)
+    return ReplayResult(handle, openness_all, eef_pos, hinge_anchor, hinge_axis)
 
 
 def first_frame_positions(

@@ -130,29 +130,17 @@ def compute_features(
             if path.exists():
                 with np.load(path, allow_pickle=False) as npz:
                     meta = json.loads(str(npz["meta"]))
-                    done[ep] = EpisodeFeatures(
-                        handle=npz["handle"],
-                        openness_all=npz["openness_all"],
-                        eef_pos=npz["eef_pos"],
-                        **meta,
-                    )
+                    arrays = {k: npz[k] for k in npz.files if k != "meta"}
+                    done[ep] = EpisodeFeatures(**arrays, **meta)
     todo = [ep for ep in episodes if ep not in done]
 
     def finish(result: EpisodeFeatures) -> None:
         done[result.episode_index] = result
         if cache is not None:
-            meta = {
-                k: v
-                for k, v in vars(result).items()
-                if k not in ("handle", "openness_all", "eef_pos")
-            }
-            np.savez(
-                cache / f"episode_{result.episode_index:06d}.npz",
-                handle=result.handle,
-                openness_all=result.openness_all,
-                eef_pos=result.eef_pos,
-                meta=json.dumps(meta),
-            )
+            arrays = {k: v for k, v in vars(result).items() if isinstance(v, np.ndarray)}
+            meta = {k: v for k, v in vars(result).items() if k not in arrays}
+            path = cache / f"episode_{result.episode_index:06d}.npz"
+            np.savez(path, meta=json.dumps(meta), **arrays)
         if on_episode:
             on_episode(result)
 

@@ -250,3 +250,24 @@ def write_dataset(
                 on_episode(index)
     finally:
         dataset.finalize()
+
+
+def read_video_frames(path: Path, from_s: float, to_s: float) -> np.ndarray:
+    """Decoded RGB frames (T, H, W, 3) uint8 of ``path`` with ``from_s <= pts < to_s``
+    (seconds), as an episode's slice of a LeRobot video file."""
+    import av
+
+    frames = []
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        container.seek(max(int(from_s / stream.time_base) - 1, 0), stream=stream, backward=True)
+        for frame in container.decode(stream):
+            t = float(frame.pts * stream.time_base)
+            if t < from_s - 1e-4:
+                continue
+            if t >= to_s - 1e-4:
+                break
+            frames.append(frame.to_ndarray(format="rgb24"))
+    if not frames:
+        raise DatasetError(f"{path}: no video frames between {from_s:.3f} s and {to_s:.3f} s")
+    return np.stack(frames)

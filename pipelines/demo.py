@@ -13,6 +13,8 @@ from evaluators.sim_env import DoorEnvConfig
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
 from pipelines.progress import console
+from pipelines.query import query
+from pipelines.view import view_dataset
 
 
 @dataclass
@@ -62,6 +64,34 @@ def run_demo(
             augmented.out,
             f"+11 handle dims (state 16 -> 27), max eef replay error {error:.1e} m"
             + (f", {len(augmented.warnings)} warnings" if augmented.warnings else ""),
+            time.perf_counter() - start,
+        )
+    )
+
+    start = time.perf_counter()
+    rrd = out / "door_demo_handles_episode0.rrd"
+    rows = view_dataset(augmented.out, 0, rrd=rrd)
+    results.append(
+        StageResult(
+            "view",
+            rrd,
+            f"{len(rows)} Rerun entities, {max(rows.values())} frames",
+            time.perf_counter() - start,
+        )
+    )
+
+    start = time.perf_counter()
+    table = query(
+        [augmented.out],
+        "SELECT count(*) AS episodes FROM (SELECT episode_index FROM frames GROUP BY ALL "
+        'HAVING max("observation.door_openness") >= 0.9)',
+    )
+    opened = table.column("episodes")[0].as_py()
+    results.append(
+        StageResult(
+            "query",
+            augmented.out,
+            f"{opened}/{report.episodes} episodes reach 90% openness (DuckDB)",
             time.perf_counter() - start,
         )
     )

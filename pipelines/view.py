@@ -1,0 +1,143 @@
+"""``demoforge view``: a dataset episode in Rerun, laid out like lerobot-dataset-viz (camera
+frames, ``state`` and ``action`` as named time series on ``frame_index`` and ``timestamp``)
+plus, for augmented datasets, the handle and end effector in 3D with the eef-to-handle arrow,
+the door's hinge axis and its openness."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
+
+HANDLE_KEYS = (
+    "observation.handle_pos",
+    "observation.handle_to_eef_pos",
+    "observation.door_openness",
+)
+HINGE_ARROW_M = 0.3  # drawn length of the hinge axis
+
+
+def _names(view: DatasetView, key: str) -> list[str]:
+    names = view.features[key].get("names")
+    return (
+        list(names)
+        if isinstance(names, list)
+        else [f"{key}_{i}" for i in range(view.features[key]["shape"][0])]
+    )
+
+
+def blueprint(view: DatasetView, has_handle: bool) -> rrb.Blueprint:
+    cameras = [
+        rrb.Spatial2DView(origin=key, name=key.rsplit(".", 1)[-1]) for key in view.video_keys
+    ]
+    series = [
+        rrb.TimeSeriesView(origin="state", name="observation.state"),
+        rrb.TimeSeriesView(origin="action", name="action"),
+    ]
+    columns: list = []
+    if cameras:
+        columns.append(rrb.Vertical(*cameras))
+    if has_handle:
+        columns.append(rrb.Spatial3DView(origin="world", name="world (m)"))
+        series.append(rrb.TimeSeriesView(origin="door", name="door openness"))
+    columns.append(rrb.Vertical(*series))
+    return rrb.Blueprint(rrb.Horizontal(*columns), collapse_panels=True)
+
+
+def _hinge(view: DatasetView, episode: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Hinge anchor and axis (T, 3) of the episode's target door, from its saved states."""
+    if not view.extras_dir.is_dir():
+        return None
+    from extractors.episode_features import episode_features
+
+    extras = view.extras(episode)
+    fixture = (extras.ep_meta.get("fixture_refs") or {}).get("fxtr")
+    features = episode_features(episode, extras.model_path, extras.states, fixture=fixture)
+    return features.hinge_anchor, features.hinge_axis
+
+
+def log_episode(view: DatasetView, episode: int, rec: rr.RecordingStream) -> dict[str, int]:
+    """Log one episode to ``rec``; returns rows logged per entity path."""
+    ep = view.episode(episode)
+    frames = view.frames(episode)
+    timestamps = np.asarray(frames["timestamp"].to_pylist(), dtype=np.float64)
+    series = {"state": "observation.state", "action": "action"}
+    values = {
+        path: view.column(episode, key) for path, key in series.items() if key in view.features
+    }
+    for path, key in series.items():
+        if key in view.features:
+            rec.log(path, rr.SeriesLines(names=_names(view, key)), static=True)
+    has_handle = all(k in view.features for k in HANDLE_KEYS)
+    handle = (
+        {k: view.column(episode, k).reshape(ep.length, -1) for k in HANDLE_KEYS}
+        if has_handle
+        else {}
+    )
+    hinge = _hinge(view, episode) if has_handle else None
+    if has_handle:
+        rec.log("door", rr.SeriesLines(names=["door_openness"]), static=True)
+    videos = {key: read_video_frames(*ep.videos[key]) for key in view.video_keys}
+    rows: dict[str, int] = {}
+
+    def log(path: str, archetype) -> None:
+        rec.log(path, archetype)
+        rows[path] = rows.get(path, 0) + 1
+
+    for t in range(ep.length):
+        rec.set_time("frame_index", sequence=t)
+        rec.set_time("timestamp", duration=float(timestamps[t]))
+        for key, video in videos.items():
+            if t < len(video):
+                log(key, rr.Image(video[t]))
+        for path, value in values.items():
+            log(path, rr.Scalars(value[t]))
+        if has_handle:
+            handle_pos = handle["observation.handle_pos"][t]
+            eef_pos = handle_pos - handle["observation.handle_to_eef_pos"][t]
+            log("world/handle", rr.Points3D([handle_pos], radii=0.012, colors=[255, 140, 0]))
+            log("world/eef", rr.Points3D([eef_pos], radii=0.012, colors=[30, 144, 255]))
+            log(
+                "world/eef_to_handle",
+                rr.Arrows3D(origins=[eef_pos], vectors=[handle_pos - eef_pos]),
+            )
+            log("door", rr.Scalars(handle["observation.door_openness"][t]))
+            if hinge is not None:
+                log(
+                    "world/hinge_axis",
+                    rr.Arrows3D(origins=[hinge[0][t]], vectors=[hinge[1][t] * HINGE_ARROW_M]),
+                )
+    return rows
+
+
+def view_dataset(
+    root: Path,
+    episode: int = 0,
+    rrd: Path | None = None,
+    spawn: bool = False,
+    serve_port: int | None = None,
+) -> dict[str, int]:
+    """Show one episode: write ``rrd``, spawn a viewer, or serve it on ``serve_port``."""
+    view = open_dataset(root)
+    has_handle = all(k in view.features for k in HANDLE_KEYS)
+    rec = rr.RecordingStream(
+        application_id="demoforge", recording_id=f"{Path(root).name}/episode_{episode}"
+    )
+    if rrd is not None:
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(rrd).with_name(f".{Path(rrd).name}.tmp")
+        rec.save(tmp, default_blueprint=blueprint(view, has_handle))
+    elif spawn:
+        rec.spawn(default_blueprint=blueprint(view, has_handle))
+    elif serve_port is not None:
+        rec.serve_grpc(grpc_port=serve_port, default_blueprint=blueprint(view, has_handle))
+    rows = log_episode(view, episode, rec)
+    rec.flush()
+    if rrd is not None:
+        rec.disconnect()
+        tmp.replace(rrd)
+    return rows
