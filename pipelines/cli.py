@@ -274,6 +274,164 @@ def query(
         typer.echo(text)
 
 
+eval_app = typer.Typer(
+    help="Score policies in simulation and offline, and compare runs.", no_args_is_help=True
+)
+app.add_typer(eval_app, name="eval")
+
+
+@eval_app.command("sim")
+def eval_sim_cmd(
+    policy: Annotated[
+        str,
+        typer.Option(
+            help="expert, zero, random, replay:DATASET[:EP], lerobot:PATH, python:mod:factory"
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
+    env: Annotated[str, typer.Option(help="Simulation task; only 'door'.")] = "door",
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes, one seed each.")] = 50,
+    seed: Annotated[
+        int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")
+    ] = 1000,
+    max_steps: Annotated[int, typer.Option(min=1, help="Steps per episode at most.")] = 500,
+    workers: Annotated[
+        int, typer.Option(min=1, help="Worker processes; results do not depend on it.")
+    ] = 1,
+    success: Annotated[
+        str, typer.Option(help="Success criterion: env, any-door or all-doors.")
+    ] = "env",
+    threshold: Annotated[
+        float, typer.Option(help="Openness threshold of any-door/all-doors.")
+    ] = 0.9,
+    videos: Annotated[int, typer.Option(min=0, help="Write videos of the first K episodes.")] = 0,
+    rrd: Annotated[
+        bool, typer.Option(help="Also write a Rerun recording of the rollouts.")
+    ] = False,
+    dataset: Annotated[
+        Path | None, typer.Option(help="Training dataset: observations follow its info.json.")
+    ] = None,
+) -> None:
+    """Roll a policy out on seeded episodes; writes episodes.parquet and summary.json (success
+    rate with a Wilson 95% interval), videos and a Rerun recording when asked."""
+    from evaluators.policies.registry import PolicySpecError
+    from pipelines.evaluate import SimEvalConfig, eval_sim
+
+    cfg = SimEvalConfig(
+        policy=policy,
+        out=out,
+        env=env,
+        episodes=episodes,
+        seed=seed,
+        max_steps=max_steps,
+        workers=workers,
+        success=success,
+        threshold=threshold,
+        videos=videos,
+        rrd=rrd,
+        dataset=dataset,
+    )
+    try:
+        summary = eval_sim_with_progress(cfg, eval_sim)
+    except (ValueError, FileExistsError, PolicySpecError) as exc:
+        _fail(str(exc))
+    low, high = summary["success_rate_wilson95"]
+    console.print(
+        f"wrote {out}: {policy} success {summary['successes']}/{summary['episodes']} = "
+        f"{summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, {high:.1%}]), median steps {summary['steps_median']:.0f}"
+    )
+
+
+def eval_sim_with_progress(cfg, run):
+    with progress_bar() as bar:
+        task = bar.add_task(f"eval {cfg.policy}", total=cfg.episodes, status="")
+        wins = [0]
+
+        def tick(result) -> None:
+            wins[0] += int(result.success)
+            bar.update(task, advance=1, status=f"success {wins[0]}")
+
+        return run(cfg, on_episode=tick)
+
+
+@eval_app.command("offline")
+def eval_offline_cmd(
+    policy: Annotated[str, typer.Option(help="Policy spec, as for eval sim.")],
+    dataset: Annotated[Path, typer.Option(help="Dataset with the held-out demonstrations.")],
+    out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
+    episodes: Annotated[str | None, typer.Option(help="Episodes to score, e.g. 15-19.")] = None,
+) -> None:
+    """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
+    units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
+    from evaluators.policies.registry import PolicySpecError
+    from pipelines.augment import parse_episode_spec
+    from pipelines.evaluate import OfflineEvalConfig, eval_offline
+
+    cfg = OfflineEvalConfig(
+        policy=policy, dataset=dataset, out=out, episodes=parse_episode_spec(episodes)
+    )
+    try:
+        with progress_bar() as bar:
+            total = len(cfg.episodes) if cfg.episodes else None
+            task = bar.add_task(f"offline {policy}", total=total, status="")
+            summary = eval_offline(cfg, on_episode=lambda ep: bar.update(task, advance=1))
+    except (ValueError, FileExistsError, PolicySpecError) as exc:
+        _fail(str(exc))
+    console.print(
+        f"wrote {out}: {policy} action MSE {summary['mse_mean']:.4g}, gripper accuracy "
+        f"{summary['gripper_accuracy']:.1%} over {len(summary['episodes'])} episodes"
+    )
+
+
+@eval_app.command("compare")
+def eval_compare_cmd(
+    run_a: Annotated[Path, typer.Argument(help="First eval run folder.")],
+    run_b: Annotated[Path, typer.Argument(help="Second eval run folder.")],
+) -> None:
+    """Paired comparison on shared seeds: success difference with Newcombe's 95% interval and
+    the exact McNemar p-value; for offline runs, per-dimension error differences."""
+    import json
+
+    from pipelines.evaluate import compare_runs
+
+    try:
+        result = compare_runs(run_a, run_b)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(json.dumps(result, indent=2))
+
+
+@app.command()
+def train(
+    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset to train on.")],
+    out: Annotated[Path, typer.Argument(help="Checkpoint folder to write.")],
+    policy: Annotated[
+        str, typer.Option(help="LeRobot policy type (act uses a tiny CPU config).")
+    ] = "act",
+    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 200,
+    batch_size: Annotated[int, typer.Option(min=1)] = 8,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Train a small LeRobot policy with LeRobot's own model, processors and optimizer preset,
+    and save it with save_pretrained (for lerobot:PATH). For real runs use lerobot-train."""
+    from pipelines.train import TrainConfig, train_policy
+
+    with progress_bar() as bar:
+        task = bar.add_task("train", total=steps, status="")
+        path = train_policy(
+            TrainConfig(
+                dataset=dataset,
+                out=out,
+                policy=policy,
+                steps=steps,
+                batch_size=batch_size,
+                seed=seed,
+            ),
+            on_step=lambda step, loss: bar.update(task, completed=step, status=f"loss {loss:.3f}"),
+        )
+    console.print(f"wrote {path}")
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(

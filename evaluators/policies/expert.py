@@ -66,6 +66,7 @@ class DoorExpert:
     """
 
     name = "expert"
+    needs_sim = True  # reads the handle and hinge from the simulator
 
     def __init__(self, door: Door | None = None, params: ExpertParams | None = None):
         self.params = params or ExpertParams()

@@ -1,0 +1,113 @@
+"""Live observations built exactly as in the dataset a policy was trained on: state names and
+order, cameras, image size, and augmented handle features computed with the same extractor
+code as ``augment``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from evaluators.sim_env import STATE_NAMES, DoorEnvConfig, camera_frames, proprio_state
+from extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
+from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
+
+IMAGE_PREFIX = "observation.images."
+HANDLE_NAMES = [n for names in HANDLE_FEATURE_NAMES.values() for n in names]
+
+
+class ObservationError(ValueError):
+    """A policy or dataset asks for observations this env cannot provide."""
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What a policy sees. ``state_names``: ``observation.state`` in order; ``cameras`` and
+    ``image_size``: rendered frames; ``handle_keys``: separate handle features to provide."""
+
+    state_names: tuple[str, ...] = tuple(STATE_NAMES)
+    cameras: tuple[str, ...] = ("agentview",)
+    image_size: int = 128
+    handle_keys: tuple[str, ...] = ()
+    fps: int = 20
+
+    @classmethod
+    def from_features(cls, features: dict[str, dict], fps: int = 20) -> ObservationSpec:
+        """The spec of a dataset's ``info.json`` features; errors name what the env lacks."""
+        state = features.get("observation.state", {})
+        names = tuple(state.get("names") or STATE_NAMES)
+        known = set(STATE_NAMES) | set(HANDLE_NAMES)
+        unknown = [n for n in names if n not in known]
+        cameras, sizes, missing = [], set(), []
+        for key, spec in features.items():
+            if key.startswith(IMAGE_PREFIX):
+                cameras.append(key[len(IMAGE_PREFIX) :])
+                sizes.add(int(spec["shape"][0]))
+            elif (
+                key.startswith("observation.")
+                and key != "observation.state"
+                and key not in HANDLE_FEATURE_NAMES
+            ):
+                if key != "observation.door_openness_all":
+                    missing.append(key)
+        if unknown or missing:
+            raise ObservationError(
+                "the Door env cannot provide "
+                + ", ".join([f"observation.state names {unknown}"] * bool(unknown) + missing)
+                + f"; it provides observation.state names from {STATE_NAMES + HANDLE_NAMES}, "
+                + "observation.images.<camera> and "
+                + ", ".join(HANDLE_FEATURE_NAMES)
+            )
+        if len(sizes) > 1:
+            raise ObservationError(f"cameras of different sizes {sorted(sizes)} are not supported")
+        handle_keys = tuple(k for k in features if k in HANDLE_FEATURE_NAMES)
+        return cls(names, tuple(cameras), sizes.pop() if sizes else 128, handle_keys, fps)
+
+    def env_config(self, **overrides) -> DoorEnvConfig:
+        return DoorEnvConfig(cameras=self.cameras, image_size=self.image_size, **overrides)
+
+    @property
+    def needs_handle(self) -> bool:
+        return bool(self.handle_keys) or any(n in HANDLE_NAMES for n in self.state_names)
+
+
+class ObservationBuilder:
+    """Builds ``spec``'s observation from a live env; the target door is fixed at reset."""
+
+    def __init__(self, spec: ObservationSpec):
+        self.spec = spec
+        self.door: Door | None = None
+        self.eef: Frame | None = None
+        self.last_proprio: np.ndarray | None = None
+
+    def reset(self, env) -> None:
+        model, data = env.sim.model._model, env.sim.data._data
+        doors = discover_doors(model)
+        self.eef = find_eef(model)
+        handles = np.stack([frame_pos(data, d.handle).copy() for d in doors])
+        target, _ = select_target_door(doors, handles, frame_pos(data, self.eef))
+        self.door = doors[target]
+
+    def door_index(self, doors: list[Door]) -> int:
+        """Index of the target door in ``doors`` (as ``discover_doors`` lists them)."""
+        return next(i for i, d in enumerate(doors) if d.joint_id == self.door.joint_id)
+
+    def __call__(self, env, obs: dict) -> dict:
+        proprio = proprio_state(env)  # refreshes kinematics for the features below
+        self.last_proprio = proprio
+        values = dict(zip(STATE_NAMES, proprio, strict=True))
+        out: dict = {}
+        if self.spec.needs_handle:
+            features = handle_features(env.sim.data._data, self.door, self.eef).astype(np.float32)
+            values.update(zip(HANDLE_NAMES, features, strict=True))
+            start = 0
+            for key, names in HANDLE_FEATURE_NAMES.items():
+                if key in self.spec.handle_keys:
+                    out[key] = features[start : start + len(names)]
+                start += len(names)
+        out["observation.state"] = np.array(
+            [values[n] for n in self.spec.state_names], dtype=np.float32
+        )
+        for cam, image in camera_frames(obs, self.spec.cameras).items():
+            out[f"{IMAGE_PREFIX}{cam}"] = image
+        return out

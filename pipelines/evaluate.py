@@ -1,0 +1,455 @@
+"""``demoforge eval``: score a policy in simulation and offline, and compare two runs.
+
+A run folder holds ``episodes.parquet`` (one row per episode), ``summary.json`` and, for
+simulation, ``videos/`` of the first K episodes and an optional ``eval.rrd``.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from evaluators.criteria import get_criterion
+from evaluators.observations import ObservationError, ObservationSpec
+from evaluators.offline import OfflineScores, phases_of, score_actions
+from evaluators.rollout import Rollout, run_episode
+from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig
+from evaluators.stats import (
+    mcnemar_exact,
+    paired_counts,
+    paired_difference_interval,
+    wilson_interval,
+)
+from pipelines.atomic import atomic_output_dir
+from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
+
+
+class EvalError(ValueError):
+    """Bad evaluation input: unknown env or criterion, missing runs, mismatched runs."""
+
+
+@dataclass
+class SimEvalConfig:
+    policy: str
+    out: Path
+    env: str = "door"
+    episodes: int = 50
+    seed: int = 1000
+    max_steps: int = 500
+    workers: int = 1
+    success: str = "env"
+    threshold: float = 0.9
+    videos: int = 0
+    rrd: bool = False
+    dataset: Path | None = None  # the dataset the policy was trained on (observation layout)
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    seed: int
+    success: bool
+    steps: int
+    max_door_openness: float
+    final_door_openness: float
+    episode_return: float
+    wall_time_s: float
+
+
+def observation_spec(policy, dataset: Path | None) -> ObservationSpec:
+    """Observations as in the training dataset: its info.json when given, else what the
+    policy declares (LeRobot input features), else the 16-d state without cameras."""
+    if dataset is not None:
+        view = open_dataset(dataset)
+        return ObservationSpec.from_features(view.features, view.fps)
+    if hasattr(policy, "observation_spec"):
+        return policy.observation_spec()
+    return ObservationSpec(cameras=())
+
+
+_WORKER: dict = {}
+
+
+def _worker_state(cfg: SimEvalConfig):
+    """(env, env config, policy, spec), built once per process."""
+    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0)
+    if key not in _WORKER:
+        import torch
+
+        from evaluators.policies.registry import make_policy
+        from evaluators.sim_env import make_door_env
+
+        torch.set_num_threads(1)  # same numerics whatever the worker count
+        policy = make_policy(cfg.policy)
+        spec = observation_spec(policy, cfg.dataset)
+        cameras = spec.cameras or (("agentview",) if cfg.videos > 0 else ())
+        env_cfg = DoorEnvConfig(cameras=cameras, image_size=spec.image_size, horizon=cfg.max_steps)
+        _WORKER.clear()
+        _WORKER[key] = (make_door_env(env_cfg), env_cfg, policy, spec)
+    return _WORKER[key]
+
+
+def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout | None]:
+    cfg, episode = args
+    import torch
+
+    env, env_cfg, policy, spec = _worker_state(cfg)
+    criterion = get_criterion(cfg.success)
+    seed = cfg.seed + episode
+    torch.manual_seed(seed)
+    rollout = run_episode(
+        env,
+        env_cfg,
+        policy,
+        seed,
+        cfg.max_steps,
+        settle_steps=1,
+        success=lambda e, openness: criterion(e, openness, cfg.threshold),
+        spec=spec,
+        keep_images=episode < cfg.videos,
+    )
+    result = EpisodeResult(
+        episode=episode,
+        seed=seed,
+        success=rollout.success,
+        steps=rollout.steps,
+        max_door_openness=float(rollout.openness.max()),
+        final_door_openness=float(rollout.openness[-1]),
+        episode_return=float(rollout.rewards.sum()),
+        wall_time_s=rollout.wall_time_s,
+    )
+    keep = episode < cfg.videos or cfg.rrd
+    return result, (rollout if keep else None)
+
+
+def iter_sim_episodes(cfg: SimEvalConfig) -> Iterator[tuple[EpisodeResult, Rollout | None]]:
+    jobs = [(cfg, i) for i in range(cfg.episodes)]
+    if cfg.workers <= 1:
+        for job in jobs:
+            yield _eval_one(job)
+        return
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+        yield from pool.map(_eval_one, jobs)
+
+
+def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
+    """(T, H, W, 3) uint8 frames as an H.264 mp4."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.height, stream.width = frames.shape[1] // 2 * 2, frames.shape[2] // 2 * 2
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            image = av.VideoFrame.from_ndarray(
+                frame[: stream.height, : stream.width], format="rgb24"
+            )
+            container.mux(stream.encode(image))
+        container.mux(stream.encode())
+
+
+def _log_rollouts(path: Path, rollouts: list[tuple[EpisodeResult, Rollout]]) -> None:
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{path.parent.name}")
+    rec.save(path)
+    for result, rollout in rollouts:
+        base = f"episodes/{result.episode:03d}"
+        rec.log(f"{base}/door_openness", rr.SeriesLines(names=["door_openness"]), static=True)
+        rec.log(
+            f"{base}/success",
+            rr.TextDocument(f"seed {result.seed}: success={result.success}"),
+            static=True,
+        )
+        for t, value in enumerate(rollout.openness):
+            rec.set_time("frame_index", sequence=t)
+            rec.log(f"{base}/door_openness", rr.Scalars(value))
+            for cam, frames in rollout.images.items():
+                rec.log(f"{base}/{cam}", rr.Image(frames[t]))
+    rec.flush()
+    rec.disconnect()
+
+
+def _validate_sim(cfg: SimEvalConfig):
+    from evaluators.policies.registry import make_policy
+
+    if cfg.env not in SUPPORTED_ENVS:
+        raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
+    get_criterion(cfg.success)
+    policy = make_policy(cfg.policy)  # fail here, before any output, on a bad policy
+    spec = observation_spec(policy, cfg.dataset)
+    if hasattr(policy, "config"):  # a LeRobot policy: its inputs must be in the spec
+        provided = {
+            "observation.state",
+            *spec.handle_keys,
+            *(f"observation.images.{c}" for c in spec.cameras),
+        }
+        missing = sorted(set(policy.config.input_features) - provided)
+        if missing:
+            raise ObservationError(
+                f"the env cannot provide the policy's input features: {', '.join(missing)}"
+            )
+    return spec
+
+
+def eval_sim(cfg: SimEvalConfig, on_episode: Callable[[EpisodeResult], None] | None = None) -> dict:
+    """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds and write the run folder."""
+    spec = _validate_sim(cfg)
+    results: list[EpisodeResult] = []
+    kept: list[tuple[EpisodeResult, Rollout]] = []
+    with atomic_output_dir(Path(cfg.out)) as tmp:
+        tmp.mkdir(parents=True)
+        for result, rollout in iter_sim_episodes(cfg):
+            results.append(result)
+            if rollout is not None:
+                kept.append((result, rollout))
+                if result.episode < cfg.videos:
+                    for cam, frames in rollout.images.items():
+                        write_video(
+                            frames,
+                            tmp / "videos" / f"episode_{result.episode:03d}_{cam}.mp4",
+                            spec.fps,
+                        )
+            if on_episode:
+                on_episode(result)
+        pq.write_table(pa.Table.from_pylist([asdict(r) for r in results]), tmp / "episodes.parquet")
+        if cfg.rrd:
+            _log_rollouts(tmp / "eval.rrd", kept)
+        summary = sim_summary(cfg, results, spec)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: ObservationSpec) -> dict:
+    successes = sum(r.success for r in results)
+    interval = wilson_interval(successes, len(results))
+    steps = np.array([r.steps for r in results])
+    return {
+        "kind": "sim",
+        "policy": cfg.policy,
+        "env": {
+            "name": cfg.env,
+            "task": "robosuite Door, Panda, OSC_POSE delta, 20 Hz",
+            "max_steps": cfg.max_steps,
+        },
+        "observation": {
+            "state_names": list(spec.state_names),
+            "cameras": list(spec.cameras),
+            "image_size": spec.image_size,
+        },
+        "criterion": cfg.success,
+        "threshold": cfg.threshold,
+        "episodes": len(results),
+        "seeds": [r.seed for r in results],
+        "successes": successes,
+        "success_rate": interval.estimate,
+        "success_rate_wilson95": [interval.low, interval.high],
+        "steps_mean": float(steps.mean()),
+        "steps_median": float(np.median(steps)),
+    }
+
+
+# --- offline ----------------------------------------------------------------------------
+
+
+@dataclass
+class OfflineEvalConfig:
+    policy: str
+    dataset: Path
+    out: Path
+    episodes: list[int] | None = None
+
+
+@dataclass
+class OfflineEpisode:
+    episode: int
+    predicted: np.ndarray  # (T, 7)
+    recorded: np.ndarray  # (T, 7)
+    phases: np.ndarray  # (T,) int, index into PHASES
+    chunk_errors: list[np.ndarray] = field(default_factory=list)  # each (H,) per-step MSE
+
+
+def _episode_openness(view: DatasetView, episode: int) -> np.ndarray:
+    if "observation.door_openness" in view.features:
+        return view.column(episode, "observation.door_openness").reshape(-1)
+    from extractors.episode_features import episode_features
+
+    extras = view.extras(episode)
+    return episode_features(episode, extras.model_path, extras.states).handle[:, 6]
+
+
+def _dataset_observations(view: DatasetView, episode: int, spec: ObservationSpec) -> list[dict]:
+    """Per-frame observations for ``spec`` from the dataset's columns (state reordered by name)."""
+    names = list(view.features["observation.state"].get("names") or [])
+    missing = [n for n in spec.state_names if n not in names]
+    if missing:
+        raise ObservationError(f"{view.root}: observation.state lacks the policy's names {missing}")
+    state = view.column(episode, "observation.state")[:, [names.index(n) for n in spec.state_names]]
+    columns = {"observation.state": state.astype(np.float32)}
+    for key in spec.handle_keys:
+        if key not in view.features:
+            raise ObservationError(f"{view.root}: the policy needs {key}, which the dataset lacks")
+        columns[key] = view.column(episode, key).reshape(len(state), -1).astype(np.float32)
+    ep = view.episode(episode)
+    for cam in spec.cameras:
+        key = f"observation.images.{cam}"
+        if key not in view.features:
+            raise ObservationError(f"{view.root}: the policy needs {key}, which the dataset lacks")
+        columns[key] = read_video_frames(*ep.videos[key])
+    return [{k: v[t] for k, v in columns.items()} for t in range(len(state))]
+
+
+def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> OfflineEpisode:
+    recorded = view.column(episode, "action")
+    openness = _episode_openness(view, episode)
+    phases = phases_of(openness, recorded[:, -1])
+    predicted = np.empty_like(recorded)
+    chunks: list[np.ndarray] = []
+    if getattr(policy, "needs_sim", False):
+        from extractors.scene import read_model_xml
+
+        extras = view.extras(episode)
+        env.reset_from_xml_string(read_model_xml(extras.model_path))
+        policy.reset(env)
+        for t in range(len(recorded)):
+            env.sim.set_state_from_flattened(extras.states[t])
+            env.sim.forward()
+            predicted[t] = policy.act({})
+    else:
+        spec = (
+            policy.observation_spec(view.fps)
+            if hasattr(policy, "observation_spec")
+            else ObservationSpec(cameras=())
+        )
+        observations = _dataset_observations(view, episode, spec)
+        policy.reset(None)
+        for t, obs in enumerate(observations):
+            predicted[t] = policy.act(obs)
+        if hasattr(policy, "predict_chunk"):
+            step = policy.chunk_stride
+            for t in range(0, len(recorded), step):
+                chunk = policy.predict_chunk(observations[t])
+                horizon = min(len(chunk), len(recorded) - t)
+                chunks.append(((chunk[:horizon] - recorded[t : t + horizon]) ** 2).mean(axis=1))
+    return OfflineEpisode(episode, predicted, recorded, phases, chunks)
+
+
+def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
+    """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
+    from evaluators.policies.registry import make_policy
+
+    view = open_dataset(cfg.dataset)
+    episodes = cfg.episodes or [e.index for e in view.episodes]
+    for ep in episodes:
+        view.episode(ep)  # raises for episodes that do not exist
+    policy = make_policy(cfg.policy)
+    env = None
+    if getattr(policy, "needs_sim", False):
+        from evaluators.sim_env import make_door_env
+
+        env = make_door_env(DoorEnvConfig(cameras=()))
+    names = list(view.features["action"].get("names") or ACTION_NAMES)
+    with atomic_output_dir(Path(cfg.out)) as tmp:
+        tmp.mkdir(parents=True)
+        scored: list[OfflineEpisode] = []
+        rows = []
+        for ep in episodes:
+            result = _offline_episode(policy, view, ep, env)
+            scored.append(result)
+            s = score_actions(result.predicted, result.recorded, result.phases, names)
+            rows.append({"episode": ep, "frames": len(result.recorded), **s.flat()})
+            if on_episode:
+                on_episode(ep)
+        pq.write_table(pa.Table.from_pylist(rows), tmp / "episodes.parquet")
+        total = score_actions(
+            np.concatenate([r.predicted for r in scored]),
+            np.concatenate([r.recorded for r in scored]),
+            np.concatenate([r.phases for r in scored]),
+            names,
+        )
+        summary = offline_summary(cfg, episodes, total, scored)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def offline_summary(
+    cfg: OfflineEvalConfig, episodes: list[int], total: OfflineScores, scored: list[OfflineEpisode]
+) -> dict:
+    summary = {
+        "kind": "offline",
+        "policy": cfg.policy,
+        "dataset": str(cfg.dataset),
+        "episodes": episodes,
+    }
+    summary.update(total.to_dict())
+    chunks = [c for r in scored for c in r.chunk_errors]
+    if chunks:
+        horizon = max(len(c) for c in chunks)
+        by_step = [float(np.mean([c[h] for c in chunks if len(c) > h])) for h in range(horizon)]
+        summary["chunk_mse_by_horizon"] = by_step
+    return summary
+
+
+# --- compare ----------------------------------------------------------------------------
+
+
+def _load_run(path: Path) -> tuple[dict, pa.Table]:
+    path = Path(path)
+    if not (path / "summary.json").exists() or not (path / "episodes.parquet").exists():
+        raise EvalError(f"{path}: not an eval run (summary.json and episodes.parquet expected)")
+    return json.loads((path / "summary.json").read_text()), pq.read_table(path / "episodes.parquet")
+
+
+def compare_runs(run_a: Path, run_b: Path) -> dict:
+    """Paired comparison of two runs on what they share: seeds (sim) or episodes (offline)."""
+    summary_a, table_a = _load_run(run_a)
+    summary_b, table_b = _load_run(run_b)
+    if summary_a["kind"] != summary_b["kind"]:
+        raise EvalError(f"cannot compare a {summary_a['kind']} run with a {summary_b['kind']} run")
+    out = {
+        "kind": summary_a["kind"],
+        "a": str(run_a),
+        "b": str(run_b),
+        "policy_a": summary_a["policy"],
+        "policy_b": summary_b["policy"],
+    }
+    if summary_a["kind"] == "sim":
+        a = {r["seed"]: r["success"] for r in table_a.to_pylist()}
+        b = {r["seed"]: r["success"] for r in table_b.to_pylist()}
+        shared = sorted(set(a) & set(b))
+        if not shared:
+            raise EvalError("the runs share no seeds")
+        counts = paired_counts([a[s] for s in shared], [b[s] for s in shared])
+        diff = paired_difference_interval(counts)
+        out.update(
+            shared_seeds=len(shared),
+            success_rate_a=(counts.both + counts.only_a) / counts.n,
+            success_rate_b=(counts.both + counts.only_b) / counts.n,
+            difference=diff.estimate,
+            difference_newcombe95=[diff.low, diff.high],
+            discordant={"only_a": counts.only_a, "only_b": counts.only_b},
+            mcnemar_exact_p=mcnemar_exact(counts.only_a, counts.only_b),
+        )
+        return out
+    rows_a = {r["episode"]: r for r in table_a.to_pylist()}
+    rows_b = {r["episode"]: r for r in table_b.to_pylist()}
+    shared = sorted(set(rows_a) & set(rows_b))
+    if not shared:
+        raise EvalError("the runs share no episodes")
+    keys = [
+        k for k in rows_a[shared[0]] if k.startswith(("mse/", "l1/")) and k in rows_b[shared[0]]
+    ]
+    out["shared_episodes"] = len(shared)
+    out["difference_a_minus_b"] = {
+        k: float(np.mean([rows_a[e][k] - rows_b[e][k] for e in shared])) for k in keys
+    }
+    return out
