@@ -210,24 +210,30 @@ def card(
 
 @app.command()
 def view(
-    path: Annotated[Path, typer.Argument(help="A dataset folder (v3.0 or v2.1).")],
-    episode: Annotated[int, typer.Option(help="Episode to show.")] = 0,
+    path: Annotated[
+        Path, typer.Argument(help="A dataset folder (v3.0 or v2.1) or an eval run folder.")
+    ],
+    episode: Annotated[int, typer.Option(help="Episode to show (datasets).")] = 0,
     rrd: Annotated[Path | None, typer.Option(help="Write a .rrd recording here.")] = None,
     spawn: Annotated[bool, typer.Option(help="Open a local Rerun viewer.")] = False,
     serve: Annotated[
         int | None, typer.Option(help="Serve the recording over gRPC on this port.")
     ] = None,
 ) -> None:
-    """Show an episode in Rerun: camera frames, named state/action series on the frame_index
-    and timestamp timelines, and for augmented datasets the handle, end effector, the
-    eef-to-handle arrow, the hinge axis (from extras/) and the door openness."""
+    """Show a dataset episode in Rerun: camera frames, named state/action series on the
+    frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
+    the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
+    run folder: per-episode success and door openness, and the run summary."""
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import view_dataset
+    from pipelines.view import view_dataset, view_eval_run
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     try:
-        rows = view_dataset(path, episode, rrd=rrd, spawn=spawn, serve_port=serve)
+        if (path / "episodes.parquet").exists() and (path / "summary.json").exists():
+            rows = view_eval_run(path, rrd=rrd, spawn=spawn, serve_port=serve)
+        else:
+            rows = view_dataset(path, episode, rrd=rrd, spawn=spawn, serve_port=serve)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     where = f"wrote {rrd}" if rrd else ("spawned viewer" if spawn else f"serving on port {serve}")

@@ -12,7 +12,7 @@ from rich.table import Table
 from evaluators.sim_env import DoorEnvConfig
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
-from pipelines.progress import console
+from pipelines.progress import wide_console
 from pipelines.query import query
 from pipelines.view import view_dataset
 
@@ -95,7 +95,101 @@ def run_demo(
             time.perf_counter() - start,
         )
     )
+
+    results += evaluate_stages(out, report.out, episodes, workers)
     print_summary(results)
+    return results
+
+
+def _sim_figure(summary: dict) -> str:
+    low, high = summary["success_rate_wilson95"]
+    return (
+        f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.0%} "
+        f"(Wilson 95% {low:.0%}-{high:.0%})"
+    )
+
+
+def evaluate_stages(out: Path, dataset: Path, episodes: int, workers: int) -> list[StageResult]:
+    """Expert and zero policy in simulation, the expert offline on held-out episodes, a tiny
+    LeRobot ACT trained on the rest and scored both ways, and a paired comparison."""
+    from pipelines.cli import eval_sim_with_progress
+    from pipelines.evaluate import (
+        OfflineEvalConfig,
+        SimEvalConfig,
+        compare_runs,
+        eval_offline,
+        eval_sim,
+    )
+    from pipelines.train import TrainConfig, train_policy
+
+    results = []
+    held_out = list(range(max(episodes - 4, 1), episodes))
+    runs = out / "eval"
+    for policy, n, steps in (("expert", 20, 200), ("zero", 10, 100)):
+        start = time.perf_counter()
+        cfg = SimEvalConfig(
+            policy=policy, out=runs / f"sim_{policy}", episodes=n, max_steps=steps, workers=workers
+        )
+        summary = eval_sim_with_progress(cfg, eval_sim)
+        results.append(
+            StageResult(
+                f"eval sim {policy}", cfg.out, _sim_figure(summary), time.perf_counter() - start
+            )
+        )
+    start = time.perf_counter()
+    compared = compare_runs(runs / "sim_expert", runs / "sim_zero")
+    low, high = compared["difference_newcombe95"]
+    results.append(
+        StageResult(
+            "eval compare",
+            runs,
+            f"expert - zero = {compared['difference']:+.0%} (95% {low:+.0%}..{high:+.0%}), "
+            f"McNemar p = {compared['mcnemar_exact_p']:.2g} on {compared['shared_seeds']} shared seeds",
+            time.perf_counter() - start,
+        )
+    )
+    start = time.perf_counter()
+    offline = eval_offline(
+        OfflineEvalConfig(
+            policy="expert", dataset=dataset, out=runs / "offline_expert", episodes=held_out
+        )
+    )
+    results.append(
+        StageResult(
+            "eval offline expert",
+            runs / "offline_expert",
+            f"action MSE {offline['mse_mean']:.1e}, gripper acc {offline['gripper_accuracy']:.0%} on episodes {held_out[0]}-{held_out[-1]}",
+            time.perf_counter() - start,
+        )
+    )
+    start = time.perf_counter()
+    ckpt = train_policy(TrainConfig(dataset=dataset, out=out / "act_tiny", steps=150, batch_size=8))
+    results.append(
+        StageResult(
+            "train act (tiny)",
+            ckpt,
+            "150 steps, LeRobot ACT, state + agentview",
+            time.perf_counter() - start,
+        )
+    )
+    start = time.perf_counter()
+    cfg = SimEvalConfig(
+        policy=f"lerobot:{ckpt}", out=runs / "sim_act", episodes=6, max_steps=120, workers=workers
+    )
+    summary = eval_sim_with_progress(cfg, eval_sim)
+    act_offline = eval_offline(
+        OfflineEvalConfig(
+            policy=f"lerobot:{ckpt}", dataset=dataset, out=runs / "offline_act", episodes=held_out
+        )
+    )
+    results.append(
+        StageResult(
+            "eval act",
+            runs / "sim_act",
+            _sim_figure(summary) + f"; offline action MSE {act_offline['mse_mean']:.3f}",
+            time.perf_counter() - start,
+        )
+    )
     return results
 
 
@@ -105,4 +199,4 @@ def print_summary(results: list[StageResult]) -> None:
         table.add_column(column)
     for r in results:
         table.add_row(r.stage, str(r.path), r.figure, f"{r.seconds:.0f} s")
-    console.print(table)
+    wide_console.print(table)

@@ -13,6 +13,7 @@ from rich.progress import (
 )
 
 console = Console(stderr=True)
+wide_console = Console(stderr=True, width=max(Console().width, 150))
 
 
 def progress_bar() -> Progress:

@@ -25,6 +25,7 @@ class TrainConfig:
     batch_size: int = 8
     seed: int = 0
     cameras: tuple[str, ...] | None = None  # None: every camera of the dataset
+    episodes: list[int] | None = None  # None: every episode
     lr: float = 1e-4
     policy_kwargs: dict = field(default_factory=dict)
 
@@ -74,6 +75,7 @@ def train_policy(cfg: TrainConfig, on_step: Callable[[int, float], None] | None 
     dataset = LeRobotDataset(
         f"local/{root.name}",
         root=root,
+        episodes=cfg.episodes,
         delta_timestamps=resolve_delta_timestamps(policy_cfg, meta),
         video_backend=VIDEO_BACKEND,
     )

@@ -141,3 +141,49 @@ def view_dataset(
         rec.disconnect()
         tmp.replace(rrd)
     return rows
+
+
+def view_eval_run(
+    run: Path, rrd: Path | None = None, spawn: bool = False, serve_port: int | None = None
+) -> dict[str, int]:
+    """An eval run in Rerun: per-episode success, door openness and steps on the ``episode``
+    timeline, and the run's summary. Per-frame rollouts are in the run's ``eval.rrd``
+    (``eval sim --rrd``); open both files in one viewer to see them together."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    run = Path(run)
+    summary = json.loads((run / "summary.json").read_text())
+    rows = pq.read_table(run / "episodes.parquet").to_pylist()
+    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{run.name}")
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin="episodes", name="per episode"),
+            rrb.TextDocumentView(origin="summary", name="summary"),
+        )
+    )
+    if rrd is not None:
+        tmp = Path(rrd).with_name(f".{Path(rrd).name}.tmp")
+        rec.save(tmp, default_blueprint=blueprint)
+    elif spawn:
+        rec.spawn(default_blueprint=blueprint)
+    elif serve_port is not None:
+        rec.serve_grpc(grpc_port=serve_port, default_blueprint=blueprint)
+    rec.log(
+        "summary",
+        rr.TextDocument(json.dumps(summary, indent=2), media_type="text/markdown"),
+        static=True,
+    )
+    series = ("success", "max_door_openness", "final_door_openness")
+    counts = dict.fromkeys(series, 0)
+    for row in rows:
+        rec.set_time("episode", sequence=int(row["episode"]))
+        for name in series:
+            rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
+            counts[name] += 1
+    rec.flush()
+    if rrd is not None:
+        rec.disconnect()
+        tmp.replace(rrd)
+    return {f"episodes/{k}": v for k, v in counts.items()}

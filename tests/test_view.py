@@ -20,9 +20,10 @@ def read_rrd(path) -> dict[str, list]:
     return out
 
 
-def _column(chunks, name: str) -> np.ndarray:
+def _column(chunks, name: str, timeline: str = "frame_index") -> np.ndarray:
+    """Values of component column ``name`` over ``chunks``, ordered by ``timeline``."""
     batches = [c.to_record_batch() for c in chunks]
-    order = np.concatenate([b.column("frame_index").to_numpy() for b in batches])
+    order = np.concatenate([b.column(timeline).to_numpy() for b in batches])
     values = np.concatenate(
         [np.asarray(b.column(name).to_pylist(), dtype=np.float64) for b in batches]
     )
@@ -82,3 +83,24 @@ def test_plain_dataset_has_no_world_view(door_dataset, tmp_path):
     chunks = read_rrd(rrd)
     assert not any(p.startswith("/world") for p in chunks)
     assert rows["state"] == open_dataset(door_dataset).episode(2).length
+
+
+def test_eval_run_recording_and_evals_view(tmp_path):
+    from pipelines.evaluate import SimEvalConfig, eval_sim
+    from pipelines.query import query
+    from pipelines.view import view_eval_run
+
+    run = tmp_path / "run"
+    eval_sim(SimEvalConfig(policy="expert", out=run, episodes=3, max_steps=150, rrd=True))
+    rrd = tmp_path / "run.rrd"
+    view_eval_run(run, rrd=rrd)
+    chunks = read_rrd(rrd)
+    success = _column(chunks["/episodes/success"], "Scalars:scalars", "episode")
+    assert success.reshape(-1).tolist() == [1.0, 1.0, 1.0]
+    # the rollouts themselves, as eval sim --rrd wrote them
+    rollouts = read_rrd(run / "eval.rrd")
+    assert {"/episodes/000/door_openness", "/episodes/002/door_openness"} <= set(rollouts)
+    evals = query(
+        [run], "SELECT policy, count(*) AS n, sum(success::INT) AS wins FROM evals GROUP BY 1"
+    ).to_pylist()
+    assert evals == [{"policy": "expert", "n": 3, "wins": 3}]

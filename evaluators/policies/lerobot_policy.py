@@ -47,6 +47,7 @@ class LeRobotPolicy:
         cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = "cpu"
         self.config = cfg
+        self.observation_spec()  # fail on inputs the env cannot provide, before loading weights
         self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
         self.policy.eval()
         self.preprocessor, self.postprocessor = make_pre_post_processors(

@@ -1,0 +1,133 @@
+"""Scoring policies in simulation and offline, with the real simulator and a real LeRobot
+policy trained with LeRobot's own code."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from evaluators.observations import ObservationError
+from evaluators.policies.lerobot_policy import CheckpointError
+from pipelines.evaluate import (
+    EvalError,
+    OfflineEvalConfig,
+    SimEvalConfig,
+    compare_runs,
+    eval_offline,
+    eval_sim,
+)
+from pipelines.train import TrainConfig, train_policy
+
+
+def test_expert_opens_the_door_in_most_seeds(tmp_path):
+    summary = eval_sim(
+        SimEvalConfig(policy="expert", out=tmp_path / "expert", episodes=20, max_steps=150)
+    )
+    assert summary["success_rate"] >= 0.9
+    low, high = summary["success_rate_wilson95"]
+    assert low <= summary["success_rate"] <= high
+    rows = pq.read_table(tmp_path / "expert" / "episodes.parquet").to_pylist()
+    assert [r["seed"] for r in rows] == list(range(1000, 1020))
+    assert all(
+        r["max_door_openness"] >= 0.75 for r in rows if r["success"]
+    )  # hinge > 0.3 of 0.4 rad
+
+
+def test_zero_policy_never_succeeds_and_compare_is_paired(tmp_path):
+    zero = eval_sim(SimEvalConfig(policy="zero", out=tmp_path / "zero", episodes=10, max_steps=40))
+    assert zero["success_rate"] == 0.0 and zero["successes"] == 0
+    eval_sim(SimEvalConfig(policy="expert", out=tmp_path / "expert", episodes=10, max_steps=150))
+    result = compare_runs(tmp_path / "expert", tmp_path / "zero")
+    assert result["shared_seeds"] == 10
+    assert result["discordant"]["only_b"] == 0
+    n = result["discordant"]["only_a"]
+    assert result["mcnemar_exact_p"] == pytest.approx(min(1.0, 2 * 0.5**n))
+    low, high = result["difference_newcombe95"]
+    assert low < result["difference"] <= high
+
+
+def test_replay_of_a_demo_episode_succeeds(door_dataset, tmp_path):
+    summary = eval_sim(
+        SimEvalConfig(
+            policy=f"replay:{door_dataset}:1", out=tmp_path / "replay", episodes=1, max_steps=150
+        )
+    )
+    assert summary["successes"] == 1
+
+
+def test_worker_count_does_not_change_results(tmp_path):
+    tables = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        eval_sim(SimEvalConfig(policy="random", out=out, episodes=4, max_steps=30, workers=workers))
+        tables.append(pq.read_table(out / "episodes.parquet").drop_columns(["wall_time_s"]))
+    assert tables[0].equals(tables[1])
+
+
+def test_offline_expert_matches_its_own_demonstrations(door_dataset, tmp_path):
+    summary = eval_offline(
+        OfflineEvalConfig(policy="expert", dataset=door_dataset, out=tmp_path / "off", episodes=[2])
+    )
+    assert summary["mse_mean"] < 1e-6
+    assert summary["gripper_accuracy"] == 1.0
+    assert set(summary["phase_frames"]) == {"approach", "grasp", "door moving"}
+    assert all(v > 0 for v in summary["phase_frames"].values())
+    zero = eval_offline(
+        OfflineEvalConfig(policy="zero", dataset=door_dataset, out=tmp_path / "zero", episodes=[2])
+    )
+    assert zero["mse_mean"] > 0.01
+    diff = compare_runs(tmp_path / "off", tmp_path / "zero")
+    assert diff["difference_a_minus_b"]["mse/delta_eef_y"] < 0
+
+
+@pytest.fixture(scope="module")
+def act_checkpoint(door_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("act") / "ckpt"
+    return train_policy(TrainConfig(dataset=door_dataset, out=out, steps=4, batch_size=4))
+
+
+def test_trained_lerobot_policy_scores_offline_and_in_sim(act_checkpoint, door_dataset, tmp_path):
+    assert (act_checkpoint / "model.safetensors").exists() and (
+        act_checkpoint / "policy_preprocessor.json"
+    ).exists()
+    spec = f"lerobot:{act_checkpoint}"
+    offline = eval_offline(
+        OfflineEvalConfig(policy=spec, dataset=door_dataset, out=tmp_path / "off", episodes=[0])
+    )
+    assert offline["mse_mean"] > 0 and len(offline["chunk_mse_by_horizon"]) == 10
+    sim = eval_sim(
+        SimEvalConfig(policy=spec, out=tmp_path / "sim", episodes=1, max_steps=12, videos=1)
+    )
+    assert sim["episodes"] == 1 and sim["observation"]["image_size"] == 48
+    assert (tmp_path / "sim" / "videos" / "episode_000_agentview.mp4").stat().st_size > 0
+
+
+def test_policy_needing_inputs_the_env_lacks(act_checkpoint, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(act_checkpoint, broken)
+    config = json.loads((broken / "config.json").read_text())
+    config["input_features"]["observation.environment_state"] = {"type": "ENV", "shape": [5]}
+    (broken / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ObservationError, match="observation.environment_state"):
+        eval_sim(
+            SimEvalConfig(policy=f"lerobot:{broken}", out=tmp_path / "run", episodes=1, max_steps=5)
+        )
+    assert not (tmp_path / "run").exists()
+
+
+def test_bad_inputs_are_clear_errors_and_write_nothing(tmp_path):
+    with pytest.raises(CheckpointError, match="no LeRobot checkpoint"):
+        eval_sim(
+            SimEvalConfig(policy=f"lerobot:{tmp_path / 'missing'}", out=tmp_path / "a", episodes=1)
+        )
+    with pytest.raises(EvalError, match="unknown env 'kitchen'"):
+        eval_sim(SimEvalConfig(policy="zero", env="kitchen", out=tmp_path / "b", episodes=1))
+    with pytest.raises(ValueError, match="unknown success criterion 'half'"):
+        eval_sim(SimEvalConfig(policy="zero", success="half", out=tmp_path / "c", episodes=1))
+    with pytest.raises(ValueError, match="unknown policy 'genius'"):
+        eval_sim(SimEvalConfig(policy="genius", out=tmp_path / "d", episodes=1))
+    assert list(tmp_path.iterdir()) == []
