@@ -410,31 +410,36 @@ def eval_compare_cmd(
 @app.command()
 def train(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset to train on.")],
-    out: Annotated[Path, typer.Argument(help="Checkpoint folder to write.")],
+    out: Annotated[
+        Path, typer.Argument(help="Folder to write; the checkpoint lands in OUT/pretrained_model.")
+    ],
     policy: Annotated[
-        str, typer.Option(help="LeRobot policy type (act uses a tiny CPU config).")
+        str, typer.Option(help="LeRobot policy type (act gets a tiny CPU config).")
     ] = "act",
     steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 200,
     batch_size: Annotated[int, typer.Option(min=1)] = 8,
     seed: Annotated[int, typer.Option()] = 0,
+    episodes: Annotated[str | None, typer.Option(help="Training episodes, e.g. 0-15.")] = None,
 ) -> None:
-    """Train a small LeRobot policy with LeRobot's own model, processors and optimizer preset,
-    and save it with save_pretrained (for lerobot:PATH). For real runs use lerobot-train."""
-    from pipelines.train import TrainConfig, train_policy
+    """Train a LeRobot policy with lerobot-train itself, offline on the CPU (no hub, no
+    wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model."""
+    from pipelines.augment import parse_episode_spec
+    from pipelines.train import TrainConfig, TrainError, train_policy
 
-    with progress_bar() as bar:
-        task = bar.add_task("train", total=steps, status="")
-        path = train_policy(
-            TrainConfig(
-                dataset=dataset,
-                out=out,
-                policy=policy,
-                steps=steps,
-                batch_size=batch_size,
-                seed=seed,
-            ),
-            on_step=lambda step, loss: bar.update(task, completed=step, status=f"loss {loss:.3f}"),
-        )
+    cfg = TrainConfig(
+        dataset=dataset,
+        out=out,
+        policy=policy,
+        steps=steps,
+        batch_size=batch_size,
+        seed=seed,
+        episodes=parse_episode_spec(episodes),
+    )
+    try:
+        with console.status(f"lerobot-train {policy}, {steps} steps"):
+            path = train_policy(cfg)
+    except (TrainError, FileExistsError) as exc:
+        _fail(str(exc))
     console.print(f"wrote {path}")
 
 

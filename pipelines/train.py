@@ -1,34 +1,16 @@
-"""``demoforge train``: a small LeRobot policy trained on a dataset with LeRobot's own code
-(``make_policy``, its pre/post-processors, the config's optimizer preset and
-``policy.forward``), saved with ``save_pretrained`` so ``lerobot:PATH`` loads it.
-
-This is for smoke-scale runs on the CPU (tests, the demo); full training belongs to
-``lerobot-train``, whose checkpoints ``eval`` reads the same way.
-"""
+"""``demoforge train``: LeRobot's own ``lerobot-train`` on a demoforge dataset, offline, with a
+tiny CPU-sized ACT by default; the checkpoint it writes is what ``lerobot:PATH`` loads."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import VIDEO_BACKEND
-
-
-@dataclass
-class TrainConfig:
-    dataset: Path
-    out: Path
-    policy: str = "act"
-    steps: int = 200
-    batch_size: int = 8
-    seed: int = 0
-    cameras: tuple[str, ...] | None = None  # None: every camera of the dataset
-    episodes: list[int] | None = None  # None: every episode
-    lr: float = 1e-4
-    policy_kwargs: dict = field(default_factory=dict)
-
 
 TINY_ACT = {
     "chunk_size": 10,
@@ -41,65 +23,76 @@ TINY_ACT = {
     "use_vae": False,
     "pretrained_backbone_weights": None,  # no network: never fetch ImageNet weights
 }
+CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 
 
-def train_policy(cfg: TrainConfig, on_step: Callable[[int, float], None] | None = None) -> Path:
-    """Train and save; returns the checkpoint folder (``cfg.out``)."""
-    import torch
-    from lerobot.configs.types import FeatureType
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
-    from lerobot.utils.feature_utils import dataset_to_policy_features
+class TrainError(RuntimeError):
+    """lerobot-train failed; the message carries the end of its output."""
 
-    torch.manual_seed(cfg.seed)
-    root = Path(cfg.dataset)
-    meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+
+@dataclass
+class TrainConfig:
+    dataset: Path
+    out: Path
+    policy: str = "act"
+    steps: int = 200
+    batch_size: int = 8
+    seed: int = 0
+    episodes: list[int] | None = None  # None: every episode
+    policy_kwargs: dict = field(default_factory=dict)
+
+
+def _value(value) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    return str(value)
+
+
+def train_command(cfg: TrainConfig, output_dir: Path) -> list[str]:
+    """The ``lerobot-train`` command line for ``cfg`` (offline, CPU, no hub, no wandb)."""
+    root = Path(cfg.dataset).resolve()
     kwargs = {**(TINY_ACT if cfg.policy == "act" else {}), **cfg.policy_kwargs}
-    policy_cfg = make_policy_config(
-        cfg.policy, device="cpu", push_to_hub=False, optimizer_lr=cfg.lr, **kwargs
-    )
-    features = dataset_to_policy_features(meta.features)
-    cameras = (
-        cfg.cameras if cfg.cameras is not None else tuple(k.split(".")[-1] for k in meta.video_keys)
-    )
-    policy_cfg.input_features = {
-        k: f
-        for k, f in features.items()
-        if k == "observation.state"
-        or (f.type is FeatureType.VISUAL and k.split(".")[-1] in cameras)
-    }
-    policy = make_policy(policy_cfg, ds_meta=meta)
-    preprocessor, postprocessor = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)
-    dataset = LeRobotDataset(
-        f"local/{root.name}",
-        root=root,
-        episodes=cfg.episodes,
-        delta_timestamps=resolve_delta_timestamps(policy_cfg, meta),
-        video_backend=VIDEO_BACKEND,
-    )
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True
-    )
-    optimizer = policy_cfg.get_optimizer_preset().build(policy.parameters())
-    policy.train()
-    step = 0
-    while step < cfg.steps:
-        for batch in loader:
-            loss, _ = policy.forward(preprocessor(batch))
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
-            optimizer.step()
-            step += 1
-            if on_step:
-                on_step(step, loss.item())
-            if step >= cfg.steps:
-                break
-    policy.eval()
+    args = [
+        str(Path(sys.executable).with_name("lerobot-train")),
+        f"--policy.type={cfg.policy}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id=local/{root.name}",
+        f"--dataset.root={root}",
+        f"--dataset.video_backend={VIDEO_BACKEND}",
+        "--wandb.enable=false",
+        f"--steps={cfg.steps}",
+        f"--batch_size={cfg.batch_size}",
+        f"--save_freq={cfg.steps}",
+        f"--log_freq={max(cfg.steps // 10, 1)}",
+        f"--seed={cfg.seed}",
+        "--num_workers=0",
+        f"--output_dir={output_dir}",
+    ]
+    if cfg.episodes is not None:
+        args.append(f"--dataset.episodes=[{','.join(map(str, cfg.episodes))}]")
+    args += [f"--policy.{k}={_value(v)}" for k, v in kwargs.items()]
+    return args
+
+
+def train_policy(cfg: TrainConfig) -> Path:
+    """Run lerobot-train; returns the checkpoint folder ``cfg.out`` (config.json,
+    model.safetensors, pre/post-processors), written aside and renamed into place."""
     with atomic_output_dir(Path(cfg.out)) as tmp:
-        policy.save_pretrained(tmp)
-        preprocessor.save_pretrained(tmp)
-        postprocessor.save_pretrained(tmp)
-    return Path(cfg.out)
+        tmp.mkdir(parents=True)
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+        done = subprocess.run(
+            train_command(cfg, tmp / "run"), env=env, capture_output=True, text=True
+        )
+        if done.returncode != 0:
+            tail = "\n".join((done.stdout + done.stderr).splitlines()[-25:])
+            raise TrainError(f"lerobot-train failed (exit {done.returncode}):\n{tail}")
+        (tmp / "run" / CHECKPOINT).rename(tmp / "pretrained_model")
+        (tmp / "run" / "train_log.txt").write_text(done.stdout + done.stderr)
+        (tmp / "run" / "train_log.txt").rename(tmp / "train_log.txt")
+        import shutil
+
+        shutil.rmtree(tmp / "run")
+    return Path(cfg.out) / "pretrained_model"

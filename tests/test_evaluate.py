@@ -87,7 +87,9 @@ def test_offline_expert_matches_its_own_demonstrations(door_dataset, tmp_path):
 @pytest.fixture(scope="module")
 def act_checkpoint(door_dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("act") / "ckpt"
-    return train_policy(TrainConfig(dataset=door_dataset, out=out, steps=4, batch_size=4))
+    return train_policy(
+        TrainConfig(dataset=door_dataset, out=out, steps=4, batch_size=4, episodes=[0, 1])
+    )
 
 
 def test_trained_lerobot_policy_scores_offline_and_in_sim(act_checkpoint, door_dataset, tmp_path):

@@ -135,3 +135,37 @@ def test_override_naming_nothing_lists_existing_names(cabinet):
         discover_doors(cabinet, handle="nope")
     with pytest.raises(DiscoveryError, match=r"no site, body or geom named 'nope'"):
         find_eef(cabinet, "nope")
+
+
+def test_asset_paths_are_rewritten_to_this_machine(tmp_path):
+    import gzip
+
+    from extractors.scene import SceneError, load_model, local_asset_roots, rewrite_asset_paths
+
+    local = local_asset_roots()["robosuite/models/assets/"]
+    foreign = '<mujoco><asset><mesh name="m" file="/home/someone/robosuite/robosuite/models/assets/robots/panda/meshes/link0.stl"/></asset><worldbody><geom type="mesh" mesh="m"/></worldbody></mujoco>'
+    rewritten, missing = rewrite_asset_paths(foreign)
+    assert missing == []
+    assert f'file="{local}/robots/panda/meshes/link0.stl"' in rewritten
+    path = tmp_path / "model.xml.gz"
+    with gzip.open(path, "wt") as f:
+        f.write(foreign.replace("link0.stl", "no_such_mesh.stl"))
+    with pytest.raises(SceneError, match=r"model.xml.gz: 1 asset file\(s\) not found.*no_such_mesh.stl"):
+        load_model(path)
+
+
+def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
+    from pipelines.dataset_io import open_dataset
+
+    extras = open_dataset(door_dataset).extras(0)
+    from extractors.scene import load_model
+
+    full, kinematic = load_model(extras.model_path, kinematic=False), load_model(extras.model_path)
+    assert (full.nq, full.nbody, full.nsite, full.njnt) == (kinematic.nq, kinematic.nbody, kinematic.nsite, kinematic.njnt)
+    assert kinematic.ngeom < full.ngeom
+    results = []
+    for model in (full, kinematic):
+        doors = discover_doors(model)
+        results.append(replay(model, extras.states, doors, 0, find_eef(model)))
+    np.testing.assert_array_equal(results[0].handle, results[1].handle)
+    np.testing.assert_array_equal(results[0].eef_pos, results[1].eef_pos)
