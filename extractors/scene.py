@@ -55,7 +55,7 @@ def rewrite_asset_paths(xml: str, roots: dict[str, Path] | None = None) -> tuple
 
 def kinematic_xml(xml: str, keep: str = "handle") -> str:
     """The XML reduced to what forward kinematics reads: bodies, joints, sites and the geoms
-    whose names contain ``keep``; textures and the other mesh geoms are dropped.
+    whose names contain ``keep``; textures, the other mesh geoms and the meshes no geom uses are dropped.
 
     Textures and meshes only change how a model looks and collides, yet decoding textures and
     building mesh hulls is almost all of the compile time of a robosuite/RoboCasa scene (about
@@ -73,6 +73,11 @@ def kinematic_xml(xml: str, keep: str = "handle") -> str:
             is_mesh = geom.get("type") == "mesh" or "mesh" in geom.attrib
             if is_mesh and keep not in (geom.get("name") or "").lower():
                 parent.remove(geom)
+    used = {geom.get("mesh") for geom in root.iter("geom")}
+    for asset in root.iter("asset"):
+        for mesh in asset.findall("mesh"):
+            if mesh.get("name") not in used:
+                asset.remove(mesh)
     compiler = root.find("compiler")
     if compiler is None:
         compiler = ET.SubElement(root, "compiler")

@@ -22,9 +22,11 @@ def test_every_subcommand_has_help():
     group = typer.main.get_command(app)
     names = list(group.commands)
     assert {"collect", "demo"} <= set(names)
-    for name in names:
-        result = runner.invoke(app, [name, "--help"])
-        assert result.exit_code == 0, name
+    assert {"augment", "view", "query", "card", "eval", "train"} <= set(names)
+    commands = [[name] for name in names] + [["eval", sub] for sub in ("sim", "offline", "compare")]
+    for command in commands:
+        result = runner.invoke(app, [*command, "--help"])
+        assert result.exit_code == 0, command
         assert "Usage" in result.stdout
 
 

@@ -150,8 +150,12 @@ def test_asset_paths_are_rewritten_to_this_machine(tmp_path):
     path = tmp_path / "model.xml.gz"
     with gzip.open(path, "wt") as f:
         f.write(foreign.replace("link0.stl", "no_such_mesh.stl"))
-    with pytest.raises(SceneError, match=r"model.xml.gz: 1 asset file\(s\) not found.*no_such_mesh.stl"):
-        load_model(path)
+    with pytest.raises(
+        SceneError, match=r"(?s)model.xml.gz: 1 asset file\(s\) not found.*no_such_mesh.stl"
+    ):
+        load_model(path, kinematic=False)
+    # replay needs no mesh that only a non-handle geom uses, so the kinematic load succeeds
+    assert load_model(path).nq == 0
 
 
 def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
@@ -161,7 +165,12 @@ def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
     from extractors.scene import load_model
 
     full, kinematic = load_model(extras.model_path, kinematic=False), load_model(extras.model_path)
-    assert (full.nq, full.nbody, full.nsite, full.njnt) == (kinematic.nq, kinematic.nbody, kinematic.nsite, kinematic.njnt)
+    assert (full.nq, full.nbody, full.nsite, full.njnt) == (
+        kinematic.nq,
+        kinematic.nbody,
+        kinematic.nsite,
+        kinematic.njnt,
+    )
     assert kinematic.ngeom < full.ngeom
     results = []
     for model in (full, kinematic):
