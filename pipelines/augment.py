@@ -103,14 +103,21 @@ def _recorded_eef(view: DatasetView, episode: int) -> np.ndarray | None:
     return view.column(episode, "observation.state")[:, idx]
 
 
-def _one_episode(args: tuple[Path, int, Overrides]) -> EpisodeFeatures:
-    root, episode, overrides = args
-    view = open_dataset(root)
+def _episode_features(view: DatasetView, episode: int, overrides: Overrides) -> EpisodeFeatures:
     extras = view.extras(episode)
     fixture = (extras.ep_meta.get("fixture_refs") or {}).get("fxtr")
     return episode_features(
         episode, extras.model_path, extras.states, overrides, fixture, _recorded_eef(view, episode)
     )
+
+
+_WORKER_VIEWS: dict[Path, DatasetView] = {}  # in pool workers only: files read once per pool
+
+
+def _worker_episode(args: tuple[Path, int, Overrides]) -> EpisodeFeatures:
+    root, episode, overrides = args
+    view = _WORKER_VIEWS.get(root) or _WORKER_VIEWS.setdefault(root, open_dataset(root))
+    return _episode_features(view, episode, overrides)
 
 
 def compute_features(
@@ -147,13 +154,13 @@ def compute_features(
     for ep in done.values():
         if on_episode:
             on_episode(ep)
-    jobs = [(view.root, ep, overrides) for ep in todo]
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            finish(_one_episode(job))
+    if workers <= 1 or len(todo) <= 1:
+        for ep in todo:
+            finish(_episode_features(view, ep, overrides))
     else:
+        jobs = [(view.root, ep, overrides) for ep in todo]
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            for result in pool.map(_one_episode, jobs):
+            for result in pool.map(_worker_episode, jobs):
                 finish(result)
     return [done[ep] for ep in episodes]
 
