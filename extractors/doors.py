@@ -1,6 +1,7 @@
 """Door and handle discovery in a MuJoCo model.
 
-A *door* is a hinge joint whose name contains ``door`` or ``hinge``; its *handle* is a site,
+A *door* is a hinge joint whose name contains ``door`` or ``hinge`` (and not ``latch``,
+``handle``, ``knob`` or ``lock``, which name handle mechanisms); its *handle* is a site,
 body or geom whose name contains ``handle`` and whose body descends from the door's body in
 the kinematic tree (the nearest door wins when doors are nested). Works unchanged for
 robosuite's Door (``Door_hinge`` / site ``Door_handle``), RoboCasa's HingeCabinet
@@ -17,6 +18,8 @@ import numpy as np
 
 EEF_CANDIDATES = ("gripper0_right_grip_site", "gripper0_right_eef", "gripper0_eef", "eef")
 _HANDLE_KIND_PREFERENCE = ("site", "body", "geom")
+# joints named like doors that belong to the handle mechanism (robosuite's "Door_latch_joint")
+_NOT_DOOR_WORDS = ("latch", "handle", "knob", "lock")
 _OBJ = {
     "site": mujoco.mjtObj.mjOBJ_SITE,
     "body": mujoco.mjtObj.mjOBJ_BODY,
@@ -132,7 +135,12 @@ def _door_joints(model: mujoco.MjModel, override: str | None) -> list[int]:
     found = []
     for j in range(model.njnt):
         name = (mujoco.mj_id2name(model, _OBJ["joint"], j) or "").lower()
-        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and ("door" in name or "hinge" in name):
+        is_hinge = model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE
+        if (
+            is_hinge
+            and ("door" in name or "hinge" in name)
+            and not any(w in name for w in _NOT_DOOR_WORDS)
+        ):
             found.append(j)
     return found
 

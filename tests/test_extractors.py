@@ -178,3 +178,13 @@ def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
         results.append(replay(model, extras.states, doors, 0, find_eef(model)))
     np.testing.assert_array_equal(results[0].handle, results[1].handle)
     np.testing.assert_array_equal(results[0].eef_pos, results[1].eef_pos)
+
+
+def test_latch_joint_is_not_a_door():
+    from evaluators.sim_env import DoorEnvConfig, make_door_env
+
+    env = make_door_env(DoorEnvConfig(cameras=(), use_latch=True))
+    model = env.sim.model._model
+    doors = discover_doors(model)
+    assert [d.joint_name for d in doors] == ["Door_hinge"]  # not "Door_latch_joint"
+    assert doors[0].handle.name == "Door_handle"

@@ -1,8 +1,9 @@
 """A scripted expert for doors: reads the handle and the hinge from the simulator, grasps
 the handle from above and swings the door open along the circle about the hinge axis.
 
-Phases: ``approach`` (above the handle), ``descend``, ``grasp`` (close for a few steps),
-``pull`` (move the grasped handle along the opening tangent), ``hold`` once open.
+Phases: ``approach`` (in front of the handle), ``insert``, ``grasp`` (close for a few steps),
+``turn`` (only for a latch lever between door and handle: rotate it about its joint),
+``pull`` (move the grasped handle along the opening circle), ``hold`` once open.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ class ExpertParams:
     grasp_steps: int = 8
     pull_step_rad: float = 0.08  # target lead angle along the opening circle
     open_target: float = 0.98  # openness at which the expert stops pulling
+    latch_turn: float = 0.7  # fraction of a latch lever's range to turn before pulling
+    turn_step_rad: float = 0.08  # target lead angle about the latch joint
     gain: float = 1.5
     rotation_gain: float = 1.0
 
@@ -82,6 +85,7 @@ class DoorExpert:
         self._finger_joint = mujoco.mj_name2id(
             self.model, mujoco.mjtObj.mjOBJ_JOINT, "gripper0_right_finger_joint1"
         )
+        self._latch = _latch_joint(self.model, self.door)
         self.phase, self._grasp_count = "approach", 0
 
     def _approach_axis(self) -> np.ndarray:
@@ -98,7 +102,9 @@ class DoorExpert:
 
     def _desired_rotation(self, current: np.ndarray) -> np.ndarray:
         approach = self._approach_axis()
-        options = [_frame(np.array([0.0, 0.0, s]), approach) for s in (1.0, -1.0)]
+        body = frame_body_id(self.model, self.door.handle)
+        across_bar = self.data.xmat[body].reshape(3, 3)[:, 2]  # turns with a latch handle
+        options = [_frame(s * across_bar, approach) for s in (1.0, -1.0)]
         finger_now = self.data.xaxis[self._finger_joint]
         current_frame = _frame(finger_now, current[:, 2])
         return min(options, key=lambda d: np.linalg.norm(_rotation_error(current_frame, d)))
@@ -135,9 +141,17 @@ class DoorExpert:
         if self.phase == "grasp":
             self._grasp_count += 1
             if self._grasp_count >= p.grasp_steps:
-                self.phase = "pull"
+                self.phase = "turn" if self._latch is not None else "pull"
             return self._command(grasp, GRIPPER_CLOSED)[0]
         eef = frame_pos(self.data, self.eef)
+        if self.phase == "turn":
+            j = self._latch
+            hi = self.model.jnt_range[j, 1]
+            if self.data.qpos[self.model.jnt_qposadr[j]] >= p.latch_turn * hi:
+                self.phase = "pull"
+            else:
+                lead = _rotate(eef, self.data.xanchor[j], self.data.xaxis[j], p.turn_step_rad)
+                return self._command(lead, GRIPPER_CLOSED)[0]
         if float(door_openness(self.data.qpos, self.door)) >= p.open_target:
             self.phase = "hold"
         if self.phase == "hold":
@@ -147,13 +161,27 @@ class DoorExpert:
     def _lead_point(self, eef: np.ndarray) -> np.ndarray:
         """The eef position rotated by ``pull_step_rad`` about the hinge axis (opening sense)."""
         anchor = self.data.xanchor[self.door.joint_id]
-        axis = opening_axis(self.data, self.door)
-        radius = eef - anchor
-        angle = self.params.pull_step_rad
-        # Rodrigues' rotation of the radius vector about the opening axis
-        rotated = (
-            radius * np.cos(angle)
-            + np.cross(axis, radius) * np.sin(angle)
-            + axis * np.dot(axis, radius) * (1 - np.cos(angle))
-        )
-        return anchor + rotated
+        return _rotate(eef, anchor, opening_axis(self.data, self.door), self.params.pull_step_rad)
+
+
+def _rotate(point: np.ndarray, anchor: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    """``point`` (3,) rotated by ``angle`` rad about the line through ``anchor`` along the unit
+    ``axis`` (Rodrigues' formula), world frame."""
+    radius = point - anchor
+    rotated = (
+        radius * np.cos(angle)
+        + np.cross(axis, radius) * np.sin(angle)
+        + axis * np.dot(axis, radius) * (1 - np.cos(angle))
+    )
+    return anchor + rotated
+
+
+def _latch_joint(model: mujoco.MjModel, door: Door) -> int | None:
+    """A hinge joint between the door body and its handle (a latch lever), if any."""
+    body = frame_body_id(model, door.handle)
+    while body > 0 and body != door.body_id:
+        for j in range(model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]):
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+                return j
+        body = int(model.body_parentid[body])
+    return None
