@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing as mp
 import shutil
 import tempfile
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +38,7 @@ from extractors.handle_features import (
 from pipelines.atomic import OutputExistsError, atomic_output_dir
 from pipelines.cards import write_card
 from pipelines.dataset_io import DatasetError, DatasetView, load_lerobot, open_dataset
+from pipelines.parallel import map_ordered
 
 log = logging.getLogger(__name__)
 FIDELITY_WARN_M = 1e-4
@@ -154,14 +153,13 @@ def compute_features(
     for ep in done.values():
         if on_episode:
             on_episode(ep)
-    if workers <= 1 or len(todo) <= 1:
+    if workers <= 1:  # in this process, with the view already open
         for ep in todo:
             finish(_episode_features(view, ep, overrides))
     else:
         jobs = [(view.root, ep, overrides) for ep in todo]
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            for result in pool.map(_worker_episode, jobs):
-                finish(result)
+        for result in map_ordered(_worker_episode, jobs, workers):
+            finish(result)
     return [done[ep] for ep in episodes]
 
 

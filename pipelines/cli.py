@@ -225,15 +225,15 @@ def view(
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
     run folder: per-episode success and door openness, and the run summary."""
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import view_dataset, view_eval_run
+    from pipelines.view import Sink, view_dataset, view_eval_run
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     try:
         if (path / "episodes.parquet").exists() and (path / "summary.json").exists():
-            rows = view_eval_run(path, rrd=rrd, spawn=spawn, serve_port=serve)
+            rows = view_eval_run(path, Sink(rrd, spawn, serve))
         else:
-            rows = view_dataset(path, episode, rrd=rrd, spawn=spawn, serve_port=serve)
+            rows = view_dataset(path, episode, Sink(rrd, spawn, serve))
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     where = f"wrote {rrd}" if rrd else ("spawned viewer" if spawn else f"serving on port {serve}")

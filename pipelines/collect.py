@@ -3,9 +3,7 @@ a LeRobot v3.0 dataset with RoboCasa-style ``extras/`` (saved states, model, epi
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +16,7 @@ from pipelines.atomic import atomic_output_dir
 from pipelines.cards import write_card
 from pipelines.dataset_io import write_dataset
 from pipelines.extras import write_dataset_meta, write_episode_extras
+from pipelines.parallel import map_ordered
 
 TASK = "open the door"
 ROBOT_TYPE = "panda"
@@ -106,12 +105,7 @@ def _collect_one(args: tuple[DoorEnvConfig, int, int, int]) -> Rollout:
 def iter_rollouts(cfg: CollectConfig) -> Iterator[Rollout]:
     """Expert rollouts for every episode seed, in seed order, over ``cfg.workers`` processes."""
     jobs = [(cfg.env, seed, cfg.max_steps, cfg.settle_steps) for seed in cfg.episode_seeds()]
-    if cfg.workers <= 1:
-        for job in jobs:
-            yield _collect_one(job)
-        return
-    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-        yield from pool.map(_collect_one, jobs)
+    yield from map_ordered(_collect_one, jobs, cfg.workers)
 
 
 def episode_meta(rollout: Rollout, index: int) -> dict:

@@ -12,9 +12,9 @@ from rich.table import Table
 from evaluators.sim_env import DoorEnvConfig
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
-from pipelines.progress import wide_console
-from pipelines.query import query
-from pipelines.view import view_dataset
+from pipelines.progress import console, wide_console
+from pipelines.query import format_table, query
+from pipelines.view import Sink, view_dataset
 
 
 @dataclass
@@ -70,7 +70,7 @@ def run_demo(
 
     start = time.perf_counter()
     rrd = out / "door_demo_handles_episode0.rrd"
-    rows = view_dataset(augmented.out, 0, rrd=rrd)
+    rows = view_dataset(augmented.out, 0, Sink(rrd=rrd))
     results.append(
         StageResult(
             "view",
@@ -87,6 +87,12 @@ def run_demo(
         'HAVING max("observation.door_openness") >= 0.9)',
     )
     opened = table.column("episodes")[0].as_py()
+    by_success = query(
+        [augmented.out],
+        "SELECT success, count(*) AS episodes, avg(length) AS mean_length FROM episodes GROUP BY 1",
+    )
+    console.print("query: SELECT success, count(*), avg(length) FROM episodes GROUP BY 1")
+    console.print(format_table(by_success, "table"), markup=False)
     results.append(
         StageResult(
             "query",

@@ -7,9 +7,7 @@ simulation, ``videos/`` of the first K episodes and an optional ``eval.rrd``.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from evaluators.stats import (
 )
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
+from pipelines.parallel import map_ordered
 
 
 class EvalError(ValueError):
@@ -132,12 +131,7 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
 
 def iter_sim_episodes(cfg: SimEvalConfig) -> Iterator[tuple[EpisodeResult, Rollout | None]]:
     jobs = [(cfg, i) for i in range(cfg.episodes)]
-    if cfg.workers <= 1:
-        for job in jobs:
-            yield _eval_one(job)
-        return
-    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-        yield from pool.map(_eval_one, jobs)
+    yield from map_ordered(_eval_one, jobs, cfg.workers)
 
 
 def write_video(frames: np.ndarray, path: Path, fps: int) -> None:

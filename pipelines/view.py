@@ -5,6 +5,9 @@ the door's hinge axis and its openness."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -114,39 +117,51 @@ def log_episode(view: DatasetView, episode: int, rec: rr.RecordingStream) -> dic
     return rows
 
 
-def view_dataset(
-    root: Path,
-    episode: int = 0,
-    rrd: Path | None = None,
-    spawn: bool = False,
-    serve_port: int | None = None,
-) -> dict[str, int]:
-    """Show one episode: write ``rrd``, spawn a viewer, or serve it on ``serve_port``."""
+@dataclass(frozen=True)
+class Sink:
+    """Where a recording goes: exactly one of a ``.rrd`` file, a spawned viewer, a gRPC port."""
+
+    rrd: Path | None = None
+    spawn: bool = False
+    serve_port: int | None = None
+
+
+@contextmanager
+def recording(recording_id: str, sink: Sink, layout: rrb.Blueprint) -> Iterator[rr.RecordingStream]:
+    """A recording stream sent to ``sink``; a ``.rrd`` is written aside and renamed into
+    place once logging finished without error."""
+    rec = rr.RecordingStream(application_id="demoforge", recording_id=recording_id)
+    tmp = None
+    if sink.rrd is not None:
+        Path(sink.rrd).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(sink.rrd).with_name(f".{Path(sink.rrd).name}.tmp")
+        rec.save(tmp, default_blueprint=layout)
+    elif sink.spawn:
+        rec.spawn(default_blueprint=layout)
+    elif sink.serve_port is not None:
+        rec.serve_grpc(grpc_port=sink.serve_port, default_blueprint=layout)
+    try:
+        yield rec
+        rec.flush()
+    finally:
+        if tmp is not None:
+            rec.disconnect()
+    if tmp is not None:
+        tmp.replace(sink.rrd)
+
+
+def view_dataset(root: Path, episode: int = 0, sink: Sink = Sink()) -> dict[str, int]:
+    """Show one dataset episode in ``sink``; returns rows logged per entity path."""
     view = open_dataset(root)
     has_handle = all(k in view.features for k in HANDLE_KEYS)
-    rec = rr.RecordingStream(
-        application_id="demoforge", recording_id=f"{Path(root).name}/episode_{episode}"
-    )
-    if rrd is not None:
-        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(rrd).with_name(f".{Path(rrd).name}.tmp")
-        rec.save(tmp, default_blueprint=blueprint(view, has_handle))
-    elif spawn:
-        rec.spawn(default_blueprint=blueprint(view, has_handle))
-    elif serve_port is not None:
-        rec.serve_grpc(grpc_port=serve_port, default_blueprint=blueprint(view, has_handle))
-    rows = log_episode(view, episode, rec)
-    rec.flush()
-    if rrd is not None:
-        rec.disconnect()
-        tmp.replace(rrd)
-    return rows
+    with recording(
+        f"{Path(root).name}/episode_{episode}", sink, blueprint(view, has_handle)
+    ) as rec:
+        return log_episode(view, episode, rec)
 
 
-def view_eval_run(
-    run: Path, rrd: Path | None = None, spawn: bool = False, serve_port: int | None = None
-) -> dict[str, int]:
-    """An eval run in Rerun: per-episode success, door openness and steps on the ``episode``
+def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
+    """An eval run in Rerun: per-episode success and door openness on the ``episode``
     timeline, and the run's summary. Per-frame rollouts are in the run's ``eval.rrd``
     (``eval sim --rrd``); open both files in one viewer to see them together."""
     import json
@@ -156,34 +171,20 @@ def view_eval_run(
     run = Path(run)
     summary = json.loads((run / "summary.json").read_text())
     rows = pq.read_table(run / "episodes.parquet").to_pylist()
-    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{run.name}")
-    blueprint = rrb.Blueprint(
+    layout = rrb.Blueprint(
         rrb.Horizontal(
             rrb.TimeSeriesView(origin="episodes", name="per episode"),
             rrb.TextDocumentView(origin="summary", name="summary"),
         )
     )
-    if rrd is not None:
-        tmp = Path(rrd).with_name(f".{Path(rrd).name}.tmp")
-        rec.save(tmp, default_blueprint=blueprint)
-    elif spawn:
-        rec.spawn(default_blueprint=blueprint)
-    elif serve_port is not None:
-        rec.serve_grpc(grpc_port=serve_port, default_blueprint=blueprint)
-    rec.log(
-        "summary",
-        rr.TextDocument(json.dumps(summary, indent=2), media_type="text/markdown"),
-        static=True,
-    )
     series = ("success", "max_door_openness", "final_door_openness")
     counts = dict.fromkeys(series, 0)
-    for row in rows:
-        rec.set_time("episode", sequence=int(row["episode"]))
-        for name in series:
-            rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
-            counts[name] += 1
-    rec.flush()
-    if rrd is not None:
-        rec.disconnect()
-        tmp.replace(rrd)
+    with recording(f"eval/{run.name}", sink, layout) as rec:
+        text = rr.TextDocument(json.dumps(summary, indent=2), media_type="text/markdown")
+        rec.log("summary", text, static=True)
+        for row in rows:
+            rec.set_time("episode", sequence=int(row["episode"]))
+            for name in series:
+                rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
+                counts[name] += 1
     return {f"episodes/{k}": v for k, v in counts.items()}

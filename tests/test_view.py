@@ -8,7 +8,7 @@ from rerun.experimental import RrdReader
 
 from pipelines.augment import AugmentConfig, augment
 from pipelines.dataset_io import open_dataset
-from pipelines.view import view_dataset
+from pipelines.view import Sink, view_dataset
 
 
 def read_rrd(path) -> dict[str, list]:
@@ -39,7 +39,7 @@ def augmented_small(door_dataset, tmp_path_factory):
 
 def test_dataset_recording_round_trips(augmented_small, tmp_path):
     rrd = tmp_path / "ep.rrd"
-    view_dataset(augmented_small, 0, rrd=rrd)
+    view_dataset(augmented_small, 0, Sink(rrd=rrd))
     chunks = read_rrd(rrd)
     view = open_dataset(augmented_small)
     length = view.episode(0).length
@@ -79,7 +79,7 @@ def test_dataset_recording_round_trips(augmented_small, tmp_path):
 
 def test_plain_dataset_has_no_world_view(door_dataset, tmp_path):
     rrd = tmp_path / "plain.rrd"
-    rows = view_dataset(door_dataset, 2, rrd=rrd)
+    rows = view_dataset(door_dataset, 2, Sink(rrd=rrd))
     chunks = read_rrd(rrd)
     assert not any(p.startswith("/world") for p in chunks)
     assert rows["state"] == open_dataset(door_dataset).episode(2).length
@@ -93,7 +93,7 @@ def test_eval_run_recording_and_evals_view(tmp_path):
     run = tmp_path / "run"
     eval_sim(SimEvalConfig(policy="expert", out=run, episodes=3, max_steps=150, rrd=True))
     rrd = tmp_path / "run.rrd"
-    view_eval_run(run, rrd=rrd)
+    view_eval_run(run, Sink(rrd=rrd))
     chunks = read_rrd(rrd)
     success = _column(chunks["/episodes/success"], "Scalars:scalars", "episode")
     assert success.reshape(-1).tolist() == [1.0, 1.0, 1.0]
