@@ -422,7 +422,8 @@ def train(
     episodes: Annotated[str | None, typer.Option(help="Training episodes, e.g. 0-15.")] = None,
 ) -> None:
     """Train a LeRobot policy with lerobot-train itself, offline on the CPU (no hub, no
-    wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model."""
+    wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model.
+    lerobot-train's log is written to OUT/train_log.txt as it runs."""
     from pipelines.augment import parse_episode_spec
     from pipelines.train import TrainConfig, TrainError, train_policy
 

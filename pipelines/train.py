@@ -4,6 +4,7 @@ tiny CPU-sized ACT by default; the checkpoint it writes is what ``lerobot:PATH``
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -83,16 +84,14 @@ def train_policy(cfg: TrainConfig) -> Path:
     with atomic_output_dir(Path(cfg.out)) as tmp:
         tmp.mkdir(parents=True)
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-        done = subprocess.run(
-            train_command(cfg, tmp / "run"), env=env, capture_output=True, text=True
-        )
-        if done.returncode != 0:
-            tail = "\n".join((done.stdout + done.stderr).splitlines()[-25:])
-            raise TrainError(f"lerobot-train failed (exit {done.returncode}):\n{tail}")
+        log = tmp / "train_log.txt"  # lerobot-train's own output, live
+        with open(log, "w") as out:
+            code = subprocess.run(
+                train_command(cfg, tmp / "run"), env=env, stdout=out, stderr=subprocess.STDOUT
+            ).returncode
+        if code != 0:
+            tail = "\n".join(log.read_text().splitlines()[-25:])
+            raise TrainError(f"lerobot-train failed (exit {code}):\n{tail}")
         (tmp / "run" / CHECKPOINT).rename(tmp / "pretrained_model")
-        (tmp / "run" / "train_log.txt").write_text(done.stdout + done.stderr)
-        (tmp / "run" / "train_log.txt").rename(tmp / "train_log.txt")
-        import shutil
-
         shutil.rmtree(tmp / "run")
     return Path(cfg.out) / "pretrained_model"
