@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evaluators.sim_env import STATE_NAMES, DoorEnvConfig, camera_frames, proprio_state
+from evaluators.sim_env import STATE_NAMES, camera_frames, proprio_state
 from extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
 from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
 
@@ -62,9 +62,6 @@ class ObservationSpec:
             raise ObservationError(f"cameras of different sizes {sorted(sizes)} are not supported")
         handle_keys = tuple(k for k in features if k in HANDLE_FEATURE_NAMES)
         return cls(names, tuple(cameras), sizes.pop() if sizes else 128, handle_keys, fps)
-
-    def env_config(self, **overrides) -> DoorEnvConfig:
-        return DoorEnvConfig(cameras=self.cameras, image_size=self.image_size, **overrides)
 
     @property
     def needs_handle(self) -> bool:

@@ -133,3 +133,31 @@ def test_bad_inputs_are_clear_errors_and_write_nothing(tmp_path):
     with pytest.raises(ValueError, match="unknown policy 'genius'"):
         eval_sim(SimEvalConfig(policy="genius", out=tmp_path / "d", episodes=1))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_live_observation_matches_augment_features(door_dataset, tmp_path):
+    """A policy trained on an augmented dataset sees, live, the values augment computes."""
+    import numpy as np
+
+    from evaluators.observations import ObservationBuilder, ObservationSpec
+    from evaluators.policies.expert import DoorExpert
+    from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
+    from pipelines.augment import AugmentConfig, augment
+    from pipelines.dataset_io import open_dataset
+
+    augmented = tmp_path / "aug"
+    augment(AugmentConfig(source=door_dataset, out=augmented, episodes=[0], concat_state=True))
+    view = open_dataset(augmented)
+    spec = ObservationSpec.from_features(view.features)
+    assert len(spec.state_names) == 27 and "observation.handle_pos" in spec.handle_keys
+    env = make_door_env(DoorEnvConfig(cameras=spec.cameras, image_size=spec.image_size))
+    obs = reset_door_env(env, view.extras(0).ep_meta["seed"])
+    build, expert = ObservationBuilder(spec), DoorExpert()
+    build.reset(env)
+    expert.reset(env)
+    recorded = view.column(0, "observation.state")
+    for t in range(25):
+        live = build(env, obs)
+        np.testing.assert_allclose(live["observation.state"], recorded[t], atol=1e-5)
+        np.testing.assert_allclose(live["observation.handle_pos"], live["observation.state"][16:19])
+        obs, *_ = env.step(expert.act(live))
