@@ -2,7 +2,7 @@
 the evaluator's per-step overhead against a bare robosuite ``env.step`` loop with the same
 settings, measured in the same run.
 
-    python benchmarks/eval_sim.py [--episodes 8] [--steps 100]
+    python benchmarks/eval_sim.py [--episodes 24] [--steps 100]
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def eval_seconds(episodes: int, steps: int, workers: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--episodes", type=int, default=24)
     parser.add_argument("--steps", type=int, default=100)
     args = parser.parse_args()
     bare = bare_loop_seconds_per_step(args.episodes, args.steps)
