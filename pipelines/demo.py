@@ -16,6 +16,8 @@ from pipelines.progress import console, wide_console
 from pipelines.query import format_table, query
 from pipelines.view import Sink, view_dataset
 
+ACT_STEPS = 600  # lerobot-train steps of the demo's tiny ACT (about 3 minutes on 2 cores)
+
 
 @dataclass
 class StageResult:
@@ -169,18 +171,24 @@ def evaluate_stages(out: Path, dataset: Path, episodes: int, workers: int) -> li
         )
     )
     start = time.perf_counter()
-    ckpt = train_policy(TrainConfig(dataset=dataset, out=out / "act_tiny", steps=150, batch_size=8))
+    train_episodes = [e for e in range(episodes) if e not in held_out]
+    with console.status(f"lerobot-train: tiny ACT, {ACT_STEPS} steps"):
+        ckpt = train_policy(
+            TrainConfig(
+                dataset=dataset, out=out / "act_tiny", steps=ACT_STEPS, episodes=train_episodes
+            )
+        )
     results.append(
         StageResult(
-            "train act (tiny)",
+            "train act (lerobot-train)",
             ckpt,
-            "150 steps, LeRobot ACT, state + agentview",
+            f"tiny ACT, {ACT_STEPS} steps on episodes 0-{train_episodes[-1]}, state + agentview",
             time.perf_counter() - start,
         )
     )
     start = time.perf_counter()
     cfg = SimEvalConfig(
-        policy=f"lerobot:{ckpt}", out=runs / "sim_act", episodes=6, max_steps=120, workers=workers
+        policy=f"lerobot:{ckpt}", out=runs / "sim_act", episodes=10, max_steps=200, workers=workers
     )
     summary = eval_sim_with_progress(cfg, eval_sim)
     act_offline = eval_offline(
