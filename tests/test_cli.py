@@ -50,3 +50,24 @@ def test_card_check_passes_then_fails_on_an_edited_card(door_dataset, tmp_path):
     assert "episodes | 4" in result.output
     assert runner.invoke(app, ["card", str(copy)]).exit_code == 0
     assert runner.invoke(app, ["card", "--check", str(copy)]).exit_code == 0
+
+
+def test_card_front_matter_and_figures_match_the_data(door_dataset):
+    import json
+
+    import yaml
+
+    card = (door_dataset / "README.md").read_text()
+    _, front, body = card.split("---\n", 2)
+    meta = yaml.safe_load(front)
+    assert meta["license"] == "apache-2.0"
+    assert meta["task_categories"] == ["robotics"]
+    assert meta["tags"] == ["LeRobot", "demoforge"]
+    assert meta["configs"][0]["data_files"] == "data/*/*.parquet"
+    info = json.loads((door_dataset / "meta" / "info.json").read_text())
+    assert f"| episodes | {info['total_episodes']} |" in body
+    assert f"| frames | {info['total_frames']} |" in body
+    assert f"| fps | {info['fps']} |" in body
+    provenance = json.loads((door_dataset / "meta" / "demoforge.json").read_text())["provenance"]
+    assert [step["step"] for step in provenance] == ["collect"]
+    assert {"lerobot", "robosuite", "mujoco"} <= set(provenance[0]["versions"])
