@@ -2,7 +2,7 @@
 (a) a bare ``mj_kinematics`` loop over the same states and (b) a robosuite env-based replay
 (``set_state_from_flattened`` + ``forward`` + reading the observables), in the same run.
 
-    python benchmarks/augment.py [--episodes 6] [--hold-frames 240]
+    python benchmarks/augment.py [--episodes 6] [--hold-frames 240] [--cameras agentview]
 """
 
 from __future__ import annotations
@@ -62,7 +62,9 @@ def main() -> None:
         default=240,
         help="frames recorded after the door opens (RoboCasa episodes run ~300 frames)",
     )
+    parser.add_argument("--cameras", default="agentview", help="comma-separated; '' for none")
     args = parser.parse_args()
+    cameras = tuple(c for c in args.cameras.split(",") if c)
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "src"
         collect(
@@ -71,7 +73,7 @@ def main() -> None:
                 episodes=args.episodes,
                 settle_steps=args.hold_frames,
                 max_steps=400,
-                env=DoorEnvConfig(cameras=("agentview",), image_size=64),
+                env=DoorEnvConfig(cameras=cameras, image_size=64),
             )
         )
         view = open_dataset(src)
