@@ -186,3 +186,50 @@ def test_resume_reuses_finished_episodes(door_dataset, tmp_path):
     assert load_lerobot(out).num_episodes == 3
     assert not (tmp_path / ".out.partial").exists()
     assert augment(AugmentConfig(source=door_dataset, out=out, resume=True)).skipped
+
+
+def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
+    """A RoboCasa-style dataset of a two-door HingeCabinet: door_openness_all per door and the
+    target door from ep_meta's fixture reference."""
+    import mujoco
+
+    from pipelines.dataset_io import write_dataset
+    from pipelines.extras import write_episode_extras
+    from tests.test_extractors import HINGE_CABINET
+
+    model = mujoco.MjModel.from_xml_string(HINGE_CABINET)
+    src = tmp_path / "cabinet"
+    frames, states = 12, []
+    for t in range(frames + 1):  # left door swings open while the eef waits near the right one
+        qpos = np.zeros(model.nq)
+        qpos[model.jnt_qposadr[0]] = -1.5708 * t / frames
+        qpos[model.jnt_qposadr[2]], qpos[model.jnt_qposadr[3]] = 0.4, -0.2
+        states.append(np.concatenate([[t * 0.05], qpos, np.zeros(model.nv)]))
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+    }
+    episode = [
+        {"observation.state": np.zeros(2, np.float32), "action": np.zeros(2, np.float32)}
+    ] * frames
+    write_dataset(
+        src,
+        fps=20,
+        features=features,
+        robot_type="test",
+        episodes=[(episode, "open the left door")],
+    )
+    write_episode_extras(
+        src / "extras", 0, np.stack(states), HINGE_CABINET, {"fixture_refs": {"fxtr": "cab_1"}}
+    )
+    report = augment(AugmentConfig(source=src, out=tmp_path / "out"))
+    assert report.episodes[0].target_door == "cab_1_rightdoorhinge"  # nearest of cab_1's doors
+    assert "fixture_refs.fxtr = 'cab_1'" in report.episodes[0].target_rule
+    view = open_dataset(tmp_path / "out")
+    names = view.features["observation.door_openness_all"]["names"]
+    assert names == ["door_openness_cab_1_leftdoorhinge", "door_openness_cab_1_rightdoorhinge"]
+    openness_all = view.column(0, "observation.door_openness_all")
+    np.testing.assert_allclose(openness_all[:, 0], np.arange(frames) / frames, atol=1e-5)
+    np.testing.assert_allclose(openness_all[:, 1], 0.0, atol=1e-6)
+    assert set(view.column(0, "observation.hinge_direction").reshape(-1)) == {1.0}
+    assert "observation.door_openness_all" in load_lerobot(tmp_path / "out").meta.stats
