@@ -8,7 +8,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 (lerobot's default video codec): errors only
 # our progress bars are rich's; silence the tqdm bars of lerobot and HF datasets underneath
-os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
 os.environ.setdefault("TQDM_DISABLE", "1")
 
 import logging  # noqa: E402
