@@ -71,7 +71,7 @@ class DatasetView:
         self.version: str = self.info.get("codebase_version", "")
         if not (self.version.startswith("v3") or self.version.startswith("v2")):
             raise DatasetError(f"{info_path}: unsupported codebase_version {self.version!r}")
-        self._tables: dict[Path, pa.Table] = {}
+        self._tables: dict[Path, tuple[pa.Table, dict[int, tuple[int, int]]]] = {}
 
     # --- metadata ---------------------------------------------------------------------
     @property
@@ -173,19 +173,29 @@ class DatasetView:
         return sorted(out, key=lambda e: e.index)
 
     # --- frames -----------------------------------------------------------------------
-    def _table(self, path: Path, episode_index: int) -> pa.Table:
+    def _episode_rows(self, path: Path, episode_index: int) -> pa.Table:
+        """The rows of one episode in a data file. Each file is read and sorted once, and
+        indexed by episode, so reading every episode costs one pass, not one per episode."""
         if path not in self._tables:
-            self._tables[path] = _read_parquet(path, f"episode {episode_index}")
-        return self._tables[path]
+            table = _read_parquet(path, f"episode {episode_index}")
+            table = table.sort_by([("episode_index", "ascending"), ("frame_index", "ascending")])
+            episodes = table["episode_index"].to_numpy()
+            starts = (
+                np.flatnonzero(np.r_[True, episodes[1:] != episodes[:-1]]) if len(episodes) else []
+            )
+            stops = np.r_[starts[1:], len(episodes)] if len(episodes) else []
+            bounds = {
+                int(episodes[a]): (int(a), int(b)) for a, b in zip(starts, stops, strict=True)
+            }
+            self._tables[path] = (table, bounds)
+        table, bounds = self._tables[path]
+        start, stop = bounds.get(episode_index, (0, 0))
+        return table.slice(start, stop - start)
 
     def frames(self, episode_index: int, columns: Iterable[str] | None = None) -> pa.Table:
         """The episode's frame rows, ordered by ``frame_index``; errors name file and episode."""
         ep = self.episode(episode_index)
-        table = self._table(ep.data_path, episode_index)
-        mask = pa.compute.equal(
-            table["episode_index"], pa.scalar(episode_index, table["episode_index"].type)
-        )
-        rows = table.filter(mask).sort_by("frame_index")
+        rows = self._episode_rows(ep.data_path, episode_index)
         if rows.num_rows != ep.length:
             raise DatasetError(
                 f"{ep.data_path}: episode {episode_index}: {rows.num_rows} frame rows, "

@@ -27,6 +27,19 @@ class StageResult:
     seconds: float
 
 
+class Stages:
+    """The demo's results; each stage is timed from the end of the one before."""
+
+    def __init__(self) -> None:
+        self.results: list[StageResult] = []
+        self._start = time.perf_counter()
+
+    def done(self, stage: str, path: Path, figure: str) -> None:
+        now = time.perf_counter()
+        self.results.append(StageResult(stage, Path(path), figure, now - self._start))
+        self._start = now
+
+
 def run_demo(
     out: Path, episodes: int = 20, workers: int = 2, overwrite: bool = True
 ) -> list[StageResult]:
@@ -36,23 +49,17 @@ def run_demo(
     if out.exists() and overwrite:
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    results: list[StageResult] = []
-
-    start = time.perf_counter()
+    stages = Stages()
     cfg = CollectConfig(
         out=out / "door_demo", episodes=episodes, seed=0, workers=workers, env=DoorEnvConfig()
     )
     report = collect_with_progress(cfg, collect)
-    results.append(
-        StageResult(
-            "collect",
-            report.out,
-            f"expert success {report.success_rate:.0%} ({report.successes}/{report.episodes}), {report.frames} frames",
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "collect",
+        report.out,
+        f"expert success {report.success_rate:.0%} ({report.successes}/{report.episodes}), {report.frames} frames",
     )
 
-    start = time.perf_counter()
     augmented = augment_with_progress(
         AugmentConfig(
             source=report.out, out=out / "door_demo_handles", concat_state=True, workers=workers
@@ -60,29 +67,17 @@ def run_demo(
         augment,
     )
     error = augmented.max_eef_error
-    results.append(
-        StageResult(
-            "augment",
-            augmented.out,
-            f"+11 handle dims (state 16 -> 27), max eef replay error {error:.1e} m"
-            + (f", {len(augmented.warnings)} warnings" if augmented.warnings else ""),
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "augment",
+        augmented.out,
+        f"+11 handle dims (state 16 -> 27), max eef replay error {error:.1e} m"
+        + (f", {len(augmented.warnings)} warnings" if augmented.warnings else ""),
     )
 
-    start = time.perf_counter()
     rrd = out / "door_demo_handles_episode0.rrd"
     rows = view_dataset(augmented.out, 0, Sink(rrd=rrd))
-    results.append(
-        StageResult(
-            "view",
-            rrd,
-            f"{len(rows)} Rerun entities, {max(rows.values())} frames",
-            time.perf_counter() - start,
-        )
-    )
+    stages.done("view", rrd, f"{len(rows)} Rerun entities, {max(rows.values())} frames")
 
-    start = time.perf_counter()
     table = query(
         [augmented.out],
         "SELECT count(*) AS episodes FROM (SELECT episode_index FROM frames GROUP BY ALL "
@@ -95,18 +90,13 @@ def run_demo(
     )
     console.print("query: SELECT success, count(*), avg(length) FROM episodes GROUP BY 1")
     console.print(format_table(by_success, "table"), markup=False)
-    results.append(
-        StageResult(
-            "query",
-            augmented.out,
-            f"{opened}/{report.episodes} episodes reach 90% openness (DuckDB)",
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "query", augmented.out, f"{opened}/{report.episodes} episodes reach 90% openness (DuckDB)"
     )
 
-    results += evaluate_stages(out, report.out, episodes, workers)
-    print_summary(results)
-    return results
+    evaluate_stages(stages, out, report.out, episodes, workers)
+    print_summary(stages.results)
+    return stages.results
 
 
 def _sim_figure(summary: dict) -> str:
@@ -117,7 +107,7 @@ def _sim_figure(summary: dict) -> str:
     )
 
 
-def evaluate_stages(out: Path, dataset: Path, episodes: int, workers: int) -> list[StageResult]:
+def evaluate_stages(stages: Stages, out: Path, dataset: Path, episodes: int, workers: int) -> None:
     """Expert and zero policy in simulation, the expert offline on held-out episodes, a tiny
     LeRobot ACT trained on the rest and scored both ways, and a paired comparison."""
     from pipelines.cli import eval_sim_with_progress
@@ -130,47 +120,32 @@ def evaluate_stages(out: Path, dataset: Path, episodes: int, workers: int) -> li
     )
     from pipelines.train import TrainConfig, train_policy
 
-    results = []
     held_out = list(range(max(episodes - 4, 1), episodes))
     runs = out / "eval"
     for policy, n, steps in (("expert", 20, 200), ("zero", 10, 100)):
-        start = time.perf_counter()
         cfg = SimEvalConfig(
             policy=policy, out=runs / f"sim_{policy}", episodes=n, max_steps=steps, workers=workers
         )
         summary = eval_sim_with_progress(cfg, eval_sim)
-        results.append(
-            StageResult(
-                f"eval sim {policy}", cfg.out, _sim_figure(summary), time.perf_counter() - start
-            )
-        )
-    start = time.perf_counter()
+        stages.done(f"eval sim {policy}", cfg.out, _sim_figure(summary))
     compared = compare_runs(runs / "sim_expert", runs / "sim_zero")
     low, high = compared["difference_newcombe95"]
-    results.append(
-        StageResult(
-            "eval compare",
-            runs,
-            f"expert - zero = {compared['difference']:+.0%} (95% {low:+.0%}..{high:+.0%}), "
-            f"McNemar p = {compared['mcnemar_exact_p']:.2g} on {compared['shared_seeds']} shared seeds",
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "eval compare",
+        runs,
+        f"expert - zero = {compared['difference']:+.0%} (95% {low:+.0%}..{high:+.0%}), "
+        f"McNemar p = {compared['mcnemar_exact_p']:.2g} on {compared['shared_seeds']} shared seeds",
     )
-    start = time.perf_counter()
     offline = eval_offline(
         OfflineEvalConfig(
             policy="expert", dataset=dataset, out=runs / "offline_expert", episodes=held_out
         )
     )
-    results.append(
-        StageResult(
-            "eval offline expert",
-            runs / "offline_expert",
-            f"action MSE {offline['mse_mean']:.1e}, gripper acc {offline['gripper_accuracy']:.0%} on episodes {held_out[0]}-{held_out[-1]}",
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "eval offline expert",
+        runs / "offline_expert",
+        f"action MSE {offline['mse_mean']:.1e}, gripper acc {offline['gripper_accuracy']:.0%} on episodes {held_out[0]}-{held_out[-1]}",
     )
-    start = time.perf_counter()
     train_episodes = [e for e in range(episodes) if e not in held_out]
     with console.status(f"lerobot-train: tiny ACT, {ACT_STEPS} steps"):
         ckpt = train_policy(
@@ -178,15 +153,11 @@ def evaluate_stages(out: Path, dataset: Path, episodes: int, workers: int) -> li
                 dataset=dataset, out=out / "act_tiny", steps=ACT_STEPS, episodes=train_episodes
             )
         )
-    results.append(
-        StageResult(
-            "train act (lerobot-train)",
-            ckpt,
-            f"tiny ACT, {ACT_STEPS} steps on episodes 0-{train_episodes[-1]}, state + agentview",
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "train act (lerobot-train)",
+        ckpt,
+        f"tiny ACT, {ACT_STEPS} steps on episodes 0-{train_episodes[-1]}, state + agentview",
     )
-    start = time.perf_counter()
     cfg = SimEvalConfig(
         policy=f"lerobot:{ckpt}", out=runs / "sim_act", episodes=10, max_steps=200, workers=workers
     )
@@ -196,15 +167,11 @@ def evaluate_stages(out: Path, dataset: Path, episodes: int, workers: int) -> li
             policy=f"lerobot:{ckpt}", dataset=dataset, out=runs / "offline_act", episodes=held_out
         )
     )
-    results.append(
-        StageResult(
-            "eval act",
-            runs / "sim_act",
-            _sim_figure(summary) + f"; offline action MSE {act_offline['mse_mean']:.3f}",
-            time.perf_counter() - start,
-        )
+    stages.done(
+        "eval act",
+        runs / "sim_act",
+        _sim_figure(summary) + f"; offline action MSE {act_offline['mse_mean']:.3f}",
     )
-    return results
 
 
 def print_summary(results: list[StageResult]) -> None:

@@ -77,8 +77,9 @@ def observation_spec(policy, dataset: Path | None) -> ObservationSpec:
 _WORKER: dict = {}
 
 
-def _worker_state(cfg: SimEvalConfig):
-    """(env, env config, policy, spec), built once per process."""
+def _worker_state(cfg: SimEvalConfig, policy=None):
+    """(env, env config, policy, spec), built once per process (``policy``: one already
+    built in this process, so that it is not loaded twice)."""
     key = (cfg.policy, str(cfg.dataset), cfg.videos > 0)
     if key not in _WORKER:
         import torch
@@ -87,7 +88,7 @@ def _worker_state(cfg: SimEvalConfig):
         from evaluators.sim_env import make_door_env
 
         torch.set_num_threads(1)  # same numerics whatever the worker count
-        policy = make_policy(cfg.policy)
+        policy = policy or make_policy(cfg.policy)
         spec = observation_spec(policy, cfg.dataset)
         cameras = spec.cameras or (("agentview",) if cfg.videos > 0 else ())
         env_cfg = DoorEnvConfig(cameras=cameras, image_size=spec.image_size, horizon=cfg.max_steps)
@@ -192,12 +193,15 @@ def _validate_sim(cfg: SimEvalConfig):
             raise ObservationError(
                 f"the env cannot provide the policy's input features: {', '.join(missing)}"
             )
-    return spec
+    return policy, spec
 
 
 def eval_sim(cfg: SimEvalConfig, on_episode: Callable[[EpisodeResult], None] | None = None) -> dict:
     """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds and write the run folder."""
-    spec = _validate_sim(cfg)
+    policy, spec = _validate_sim(cfg)
+    if cfg.workers <= 1:  # episodes run in this process: use the policy just loaded
+        _WORKER.clear()
+        _worker_state(cfg, policy)
     results: list[EpisodeResult] = []
     kept: list[tuple[EpisodeResult, Rollout]] = []
     with atomic_output_dir(Path(cfg.out)) as tmp:

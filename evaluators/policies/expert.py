@@ -100,23 +100,23 @@ class DoorExpert:
         handle = frame_pos(self.data, self.door.handle)
         return handle - self.params.grasp_inset * frame_xaxis(self.data, self.door.handle)
 
-    def _desired_rotation(self, current: np.ndarray) -> np.ndarray:
+    def _rotation_error(self) -> np.ndarray:
+        """Axis-angle (3,), world frame, from the gripper's frame to the nearer of the two
+        grasp frames (fingers across the bar either way round, pointing into the door)."""
+        current = _frame(
+            self.data.xaxis[self._finger_joint], frame_rotation(self.data, self.eef)[:, 2]
+        )
         approach = self._approach_axis()
         body = frame_body_id(self.model, self.door.handle)
         across_bar = self.data.xmat[body].reshape(3, 3)[:, 2]  # turns with a latch handle
-        options = [_frame(s * across_bar, approach) for s in (1.0, -1.0)]
-        finger_now = self.data.xaxis[self._finger_joint]
-        current_frame = _frame(finger_now, current[:, 2])
-        return min(options, key=lambda d: np.linalg.norm(_rotation_error(current_frame, d)))
+        errors = [_rotation_error(current, _frame(s * across_bar, approach)) for s in (1.0, -1.0)]
+        return min(errors, key=np.linalg.norm)
 
     def _command(self, target: np.ndarray, gripper: float) -> tuple[np.ndarray, float, float]:
-        """Action toward ``target`` (3,) and the desired orientation; also returns the position
+        """Action toward ``target`` (3,) and the grasp orientation; also returns the position
         and rotation errors (m, rad)."""
         eef = frame_pos(self.data, self.eef)
-        current = frame_rotation(self.data, self.eef)
-        finger_now = self.data.xaxis[self._finger_joint]
-        current_frame = _frame(finger_now, current[:, 2])
-        rot_err = _rotation_error(current_frame, self._desired_rotation(current))
+        rot_err = self._rotation_error()
         action = np.zeros(7)
         action[:3] = np.clip(self.params.gain * (target - eef) / POS_SCALE, -1.0, 1.0)
         action[3:6] = np.clip(self.params.rotation_gain * rot_err / ROT_SCALE, -1.0, 1.0)
