@@ -1,0 +1,141 @@
+"""UniPi's inverse-dynamics model (UniPi, appendix A.2), in plain torch.
+
+Two RGB frames (o_t, o_{t+k}) stacked on the channel axis, a 3x3 convolution, three residual
+blocks of 3x3 convolutions, mean-pooling over every pixel, and an MLP with one hidden layer of
+128 units. With a frame gap ``k`` the model predicts the ``k`` actions a_t .. a_{t+k-1} taken
+between its two frames (``k * action_dim`` outputs; exactly ``action_dim`` for ``k = 1``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+CONFIG_VERSION = 1
+
+
+@dataclass
+class Normalisation:
+    """Per-dimension mean and std of the training set: actions (A,), states (S,) or empty."""
+
+    action_mean: list[float]
+    action_std: list[float]
+    state_mean: list[float] = field(default_factory=list)
+    state_std: list[float] = field(default_factory=list)
+
+    @classmethod
+    def from_arrays(cls, actions: np.ndarray, states: np.ndarray | None = None) -> Normalisation:
+        """actions: (N, A), states: (N, S) or None, float; std floored at 1e-6."""
+
+        def stats(x: np.ndarray) -> tuple[list[float], list[float]]:
+            x = np.asarray(x, dtype=np.float64)
+            return x.mean(axis=0).tolist(), np.maximum(x.std(axis=0), 1e-6).tolist()
+
+        a_mean, a_std = stats(actions)
+        s_mean, s_std = stats(states) if states is not None else ([], [])
+        return cls(a_mean, a_std, s_mean, s_std)
+
+
+@dataclass
+class IDMConfig:
+    """Everything needed to rebuild a model and feed it the right inputs.
+
+    image_size: frames are resized to (image_size, image_size) RGB before the model.
+    frame_gap: k, the model sees (o_t, o_{t+k}). state_names: empty = frames only.
+    """
+
+    action_names: list[str]
+    camera: str
+    image_size: int = 32
+    frame_gap: int = 1
+    channels: int = 32
+    hidden: int = 128
+    residual_blocks: int = 3
+    state_names: list[str] = field(default_factory=list)
+    normalisation: Normalisation | None = None
+    ensemble: int = 1
+    version: int = CONFIG_VERSION
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, raw: dict) -> IDMConfig:
+        raw = dict(raw)
+        norm = raw.pop("normalisation", None)
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise ValueError(f"unknown IDM config fields {unknown}")
+        cfg = cls(**raw, normalisation=Normalisation(**norm) if norm else None)
+        if cfg.version != CONFIG_VERSION:
+            raise ValueError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
+        return cfg
+
+
+class ResidualBlock(nn.Module):
+    """x + conv3x3(relu(conv3x3(x))), then ReLU; channels and resolution unchanged."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.act = nn.ReLU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(x + self.conv2(self.act(self.conv1(x))))
+
+
+class InverseDynamicsModel(nn.Module):
+    """UniPi IDM. Input frames (B, 6, H, W) float in [0, 1] (o_t RGB then o_{t+k} RGB),
+    optional states (B, 2*S) normalised; output (B, k*A) normalised actions."""
+
+    def __init__(self, cfg: IDMConfig):
+        super().__init__()
+        self.stem = nn.Conv2d(6, cfg.channels, 3, padding=1)
+        self.blocks = nn.Sequential(
+            *[ResidualBlock(cfg.channels) for _ in range(cfg.residual_blocks)]
+        )
+        self.head = nn.Sequential(
+            nn.Linear(cfg.channels + 2 * cfg.state_dim, cfg.hidden),
+            nn.ReLU(),
+            nn.Linear(cfg.hidden, cfg.frame_gap * cfg.action_dim),
+        )
+
+    def forward(self, frames: torch.Tensor, states: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.blocks(torch.relu(self.stem(frames - 0.5)))
+        pooled = x.mean(dim=(2, 3))
+        if states is not None:
+            pooled = torch.cat([pooled, states], dim=1)
+        return self.head(pooled)
+
+
+def build_model(cfg: IDMConfig, seed: int | None = None) -> InverseDynamicsModel:
+    """A freshly initialised model; ``seed`` makes the initialisation reproducible."""
+    if seed is None:
+        return InverseDynamicsModel(cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return InverseDynamicsModel(cfg)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when present, else the CPU; ``cpu``/``cuda`` as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"unknown device {name!r}; use auto, cpu or cuda")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    return torch.device(name)

@@ -1,0 +1,225 @@
+"""Training the IDM on episodes that have actions: MSE on normalised actions, Adam, gradient
+norm clipped at 1, linear warm-up, validation on held-out episodes, best checkpoint kept."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from labelers.idm.infer import frames_to_tensor, label_video, resize_frames
+from labelers.idm.metrics import action_metrics
+from labelers.idm.model import IDMConfig, InverseDynamicsModel, Normalisation, build_model
+
+
+@dataclass
+class Episode:
+    """One episode for training or validation.
+
+    frames: (T, H, W, 3) uint8 RGB; actions: (T, A) float32 in action units, row t the
+    action taken at frame t; states: (T, S) float32 or None.
+    """
+
+    index: int
+    frames: np.ndarray
+    actions: np.ndarray
+    states: np.ndarray | None = None
+
+
+@dataclass
+class TrainSettings:
+    steps: int = 2000
+    batch: int = 32
+    lr: float = 1e-4
+    warmup_steps: int = 200
+    grad_clip: float = 1.0
+    val_every: int = 250
+    seed: int = 0
+    ensemble: int = 1
+    device: str = "cpu"
+
+
+@dataclass
+class TrainResult:
+    """The best state of each ensemble member, the metrics and the log."""
+
+    state_dicts: list[dict[str, torch.Tensor]]
+    metrics: dict
+    log: list[dict] = field(default_factory=list)
+
+
+class _Windows:
+    """Every training window (o_t, o_{t+k}) of every episode, as tensors on one device."""
+
+    def __init__(self, episodes: list[Episode], cfg: IDMConfig, device: torch.device):
+        k, norm = cfg.frame_gap, cfg.normalisation
+        frames, first, targets, states = [], [], [], []
+        offset = 0
+        for ep in episodes:
+            n = len(ep.frames)
+            frames.append(frames_to_tensor(resize_frames(ep.frames, cfg.image_size), device))
+            first.append(np.arange(n - k) + offset)
+            acts = (ep.actions - np.asarray(norm.action_mean)) / np.asarray(norm.action_std)
+            targets.append(np.stack([acts[t : t + k].reshape(-1) for t in range(n - k)]))
+            if cfg.state_dim:
+                st = (ep.states - np.asarray(norm.state_mean)) / np.asarray(norm.state_std)
+                states.append(torch.as_tensor(st, dtype=torch.float32, device=device))
+            offset += n
+        self.frames = torch.cat(frames)
+        self.first = torch.as_tensor(np.concatenate(first), device=device)
+        self.targets = torch.as_tensor(np.concatenate(targets), dtype=torch.float32, device=device)
+        self.states = torch.cat(states) if states else None
+        self.k = k
+
+    def __len__(self) -> int:
+        return len(self.first)
+
+    def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        a, b = self.first[rows], self.first[rows] + self.k
+        pair = torch.cat([self.frames[a], self.frames[b]], dim=1)
+        states = None if self.states is None else torch.cat([self.states[a], self.states[b]], 1)
+        return pair, states, self.targets[rows]
+
+
+def validate(
+    model: InverseDynamicsModel, cfg: IDMConfig, episodes: list[Episode], device: torch.device
+) -> dict:
+    """Metrics (see ``action_metrics``) of the model's labels of every transition of
+    ``episodes`` (each episode's last frame, which has no next frame, is left out)."""
+    predicted, true = [], []
+    for ep in episodes:
+        mean, _ = label_video([model], cfg, ep.frames, ep.states, device)
+        predicted.append(mean[:-1])
+        true.append(ep.actions[:-1])
+    model.train()
+    return action_metrics(np.concatenate(predicted), np.concatenate(true), cfg.action_names)
+
+
+def _check_episodes(episodes: list[Episode], cfg: IDMConfig, what: str) -> None:
+    if not episodes:
+        raise ValueError(f"no {what} episodes")
+    for ep in episodes:
+        if len(ep.frames) != len(ep.actions):
+            raise ValueError(
+                f"{what} episode {ep.index}: {len(ep.frames)} frames but {len(ep.actions)} actions"
+            )
+        if len(ep.frames) < cfg.frame_gap + 1:
+            raise ValueError(
+                f"{what} episode {ep.index}: {len(ep.frames)} frames; frame gap "
+                f"{cfg.frame_gap} needs at least {cfg.frame_gap + 1}"
+            )
+        if ep.actions.shape[1] != cfg.action_dim:
+            raise ValueError(
+                f"{what} episode {ep.index}: actions have {ep.actions.shape[1]} dims, "
+                f"config names {cfg.action_dim}"
+            )
+        if cfg.state_dim and (ep.states is None or ep.states.shape[1] != cfg.state_dim):
+            raise ValueError(f"{what} episode {ep.index}: needs {cfg.state_dim}-d states")
+
+
+def fit_normalisation(cfg: IDMConfig, train: list[Episode]) -> IDMConfig:
+    """``cfg`` with the training set's action (and state) mean and std."""
+    actions = np.concatenate([ep.actions for ep in train])
+    states = np.concatenate([ep.states for ep in train]) if cfg.state_dim else None
+    return dataclasses.replace(cfg, normalisation=Normalisation.from_arrays(actions, states))
+
+
+def train_member(
+    cfg: IDMConfig,
+    windows: _Windows,
+    val: list[Episode],
+    settings: TrainSettings,
+    seed: int,
+    on_step: Callable[[dict], None] | None = None,
+) -> tuple[dict[str, torch.Tensor], dict, list[dict]]:
+    """Train one model; returns its best state (lowest validation MSE), that state's
+    validation metrics and the log rows."""
+    device = torch.device(settings.device)
+    model = build_model(cfg, seed).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    warmup = max(1, settings.warmup_steps)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warmup))
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    best_state, best, log = None, None, []
+    start = time.perf_counter()
+    for step in range(1, settings.steps + 1):
+        rows = torch.randint(len(windows), (settings.batch,), generator=gen).to(device)
+        frames, states, target = windows.batch(rows)
+        loss = torch.nn.functional.mse_loss(model(frames, states), target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
+        opt.step()
+        sched.step()
+        row = {"seed": seed, "step": step, "loss": float(loss.detach()), "lr": sched.get_last_lr()[0]}
+        if step % settings.val_every == 0 or step == settings.steps:
+            metrics = validate(model, cfg, val, device)
+            row.update(
+                val_mse=metrics["mse_mean"],
+                val_r2=metrics["r2"],
+                time_s=time.perf_counter() - start,
+            )
+            if best is None or metrics["mse_mean"] < best["mse_mean"]:
+                best, best_state = {**metrics, "step": step}, copy.deepcopy(model.state_dict())
+            log.append(row)
+        if on_step:
+            on_step(row)
+    return {k: v.cpu() for k, v in best_state.items()}, best, log
+
+
+def train_idm(
+    cfg: IDMConfig,
+    train: list[Episode],
+    val: list[Episode],
+    settings: TrainSettings,
+    on_step: Callable[[dict], None] | None = None,
+) -> tuple[IDMConfig, TrainResult]:
+    """Fit the normalisation on ``train``, train ``settings.ensemble`` members (seeds
+    ``seed``, ``seed + 1``, ...) and score the ensemble on ``val``.
+
+    Returned metrics: ``members`` (each member's best validation metrics), ``ensemble`` (the
+    members' mean prediction on ``val``) and ``constant_mean`` (predicting the training mean
+    for every frame: the baseline any useful model beats).
+    """
+    _check_episodes(train, cfg, "training")
+    _check_episodes(val, cfg, "validation")
+    cfg = fit_normalisation(cfg, train)
+    cfg = dataclasses.replace(cfg, ensemble=settings.ensemble)
+    device = torch.device(settings.device)
+    windows = _Windows(train, cfg, device)
+    states, members, log = [], [], []
+    for i in range(settings.ensemble):
+        state, best, rows = train_member(cfg, windows, val, settings, settings.seed + i, on_step)
+        states.append(state)
+        members.append(best)
+        log += rows
+    models = [load_state(cfg, s, device) for s in states]
+    predicted, true = [], []
+    for ep in val:
+        predicted.append(label_video(models, cfg, ep.frames, ep.states, device)[0][:-1])
+        true.append(ep.actions[:-1])
+    true_all = np.concatenate(true)
+    constant = np.broadcast_to(np.asarray(cfg.normalisation.action_mean), true_all.shape)
+    metrics = {
+        "ensemble": action_metrics(np.concatenate(predicted), true_all, cfg.action_names),
+        "members": members,
+        "constant_mean": action_metrics(constant, true_all, cfg.action_names),
+        "train_episodes": [ep.index for ep in train],
+        "val_episodes": [ep.index for ep in val],
+        "train_windows": len(windows),
+        "device": str(device),
+    }
+    return cfg, TrainResult(states, metrics, log)
+
+
+def load_state(
+    cfg: IDMConfig, state: dict[str, torch.Tensor], device: torch.device | str = "cpu"
+) -> InverseDynamicsModel:
+    model = InverseDynamicsModel(cfg)
+    model.load_state_dict(state, strict=True)
+    return model.to(device).eval()

@@ -1,0 +1,127 @@
+"""``demoforge idm train``: train UniPi's inverse-dynamics model on the episodes of a dataset
+that have actions, validate on held-out episodes and write a model folder (see
+``labelers.idm.io``) atomically."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from labelers.idm import Episode, IDMConfig, TrainSettings, save_idm, train_idm
+from labelers.idm.infer import resize_frames
+from labelers.idm.model import resolve_device
+from pipelines.atomic import atomic_output_dir
+from pipelines.dataset_io import DatasetError, DatasetView, open_dataset, read_video_frames
+
+CAMERA_PREFIX = "observation.images."
+
+
+@dataclass
+class IDMTrainConfig:
+    dataset: Path
+    out: Path
+    camera: str | None = None
+    frame_gap: int = 1
+    val_episodes: list[int] | None = None
+    image_size: int = 32
+    channels: int = 32
+    with_state: bool = False
+    settings: TrainSettings = field(default_factory=TrainSettings)
+
+
+def feature_names(view: DatasetView, key: str) -> list[str]:
+    spec = view.features[key]
+    names = spec.get("names")
+    if isinstance(names, dict):  # lerobot also allows {"axes": [...]}
+        names = next(iter(names.values()), None)
+    if isinstance(names, list) and len(names) == spec["shape"][0]:
+        return [str(n) for n in names]
+    return [f"{key}_{i}" for i in range(spec["shape"][0])]
+
+
+def pick_camera(view: DatasetView, camera: str | None) -> str:
+    """The camera name (without ``observation.images.``); the only one when not given."""
+    cameras = [k.removeprefix(CAMERA_PREFIX) for k in view.video_keys]
+    if camera is None:
+        if len(cameras) != 1:
+            raise DatasetError(f"{view.root}: choose --camera among {cameras}")
+        return cameras[0]
+    if camera not in cameras:
+        raise DatasetError(f"{view.root}: no camera {camera!r}; the dataset has {cameras}")
+    return camera
+
+
+def episode_frames(view: DatasetView, episode: int, camera: str, size: int) -> np.ndarray:
+    """(T, size, size, 3) uint8 frames of one episode's camera video; the frame count must
+    match the episode length."""
+    ep = view.episode(episode)
+    path, start, stop = ep.videos[CAMERA_PREFIX + camera]
+    frames = read_video_frames(path, start, stop)
+    if len(frames) != ep.length:
+        raise DatasetError(
+            f"{path}: episode {episode}: {len(frames)} video frames, metadata says {ep.length}"
+        )
+    return resize_frames(frames, size)
+
+
+def load_episode(
+    view: DatasetView, episode: int, camera: str, size: int, with_state: bool
+) -> Episode:
+    """An episode with frames, actions and (when asked) ``observation.state``."""
+    frames = episode_frames(view, episode, camera, size)
+    actions = view.column(episode, "action").astype(np.float32)
+    states = view.column(episode, "observation.state").astype(np.float32) if with_state else None
+    return Episode(episode, frames, actions, states)
+
+
+def split_episodes(view: DatasetView, val: list[int] | None) -> tuple[list[int], list[int]]:
+    """Training and validation episode indices; default validation: the last 20% (>= 1)."""
+    episodes = [e.index for e in view.episodes]
+    if len(episodes) < 2:
+        raise DatasetError(f"{view.root}: need at least 2 episodes (training and validation)")
+    if val is None:
+        val = episodes[-max(1, len(episodes) // 5) :]
+    missing = sorted(set(val) - set(episodes))
+    if missing:
+        raise DatasetError(f"{view.root}: validation episodes {missing} do not exist")
+    train = [e for e in episodes if e not in set(val)]
+    if not train:
+        raise DatasetError(f"{view.root}: every episode is a validation episode")
+    return train, sorted(val)
+
+
+def train_on_dataset(
+    cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None
+) -> dict:
+    """Train on ``cfg.dataset`` and write the model folder ``cfg.out``; returns the metrics."""
+    view = open_dataset(cfg.dataset)
+    if "action" not in view.features:
+        raise DatasetError(f"{cfg.dataset}: the dataset has no action column to train on")
+    if cfg.with_state and "observation.state" not in view.features:
+        raise DatasetError(f"{cfg.dataset}: --with-state needs observation.state")
+    camera = pick_camera(view, cfg.camera)
+    train_ids, val_ids = split_episodes(view, cfg.val_episodes)
+    device = resolve_device(cfg.settings.device)
+    settings = TrainSettings(**{**asdict(cfg.settings), "device": str(device)})
+    load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731
+    train, val = [load(e) for e in train_ids], [load(e) for e in val_ids]
+    model_cfg = IDMConfig(
+        action_names=feature_names(view, "action"),
+        camera=camera,
+        image_size=cfg.image_size,
+        frame_gap=cfg.frame_gap,
+        channels=cfg.channels,
+        state_names=feature_names(view, "observation.state") if cfg.with_state else [],
+    )
+    model_cfg, result = train_idm(model_cfg, train, val, settings, on_step)
+    metrics = {
+        **result.metrics,
+        "dataset": str(cfg.dataset),
+        "settings": asdict(settings),
+    }
+    with atomic_output_dir(Path(cfg.out)) as tmp:
+        save_idm(tmp, model_cfg, result.state_dicts, metrics, result.log)
+    return metrics

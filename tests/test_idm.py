@@ -1,0 +1,178 @@
+"""The UniPi inverse-dynamics model: architecture, save/load without pickle, window
+combination, training on arrays (real torch on the CPU)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from labelers.idm import (
+    Episode,
+    IDMConfig,
+    IDMLoadError,
+    InverseDynamicsModel,
+    TrainSettings,
+    VideoTooShortError,
+    action_metrics,
+    build_model,
+    combine_windows,
+    label_video,
+    load_idm,
+    save_idm,
+    train_idm,
+)
+from labelers.idm.model import Normalisation
+
+NAMES = ["dx", "dy", "gripper"]
+
+
+def _cfg(**kw) -> IDMConfig:
+    norm = Normalisation([0.0] * 3, [1.0] * 3)
+    return IDMConfig(action_names=NAMES, camera="agentview", image_size=16, normalisation=norm, **kw)
+
+
+def test_architecture_matches_unipi():
+    cfg = _cfg(channels=32)
+    model = InverseDynamicsModel(cfg)
+    assert isinstance(model.stem, nn.Conv2d)
+    assert (model.stem.in_channels, model.stem.out_channels) == (6, 32)
+    assert model.stem.kernel_size == (3, 3) and model.stem.padding == (1, 1)
+    assert len(model.blocks) == 3
+    for block in model.blocks:
+        convs = [m for m in block.modules() if isinstance(m, nn.Conv2d)]
+        assert [(c.in_channels, c.out_channels, c.kernel_size) for c in convs] == [
+            (32, 32, (3, 3)),
+            (32, 32, (3, 3)),
+        ]
+    linears = [m for m in model.head if isinstance(m, nn.Linear)]
+    assert [(lin.in_features, lin.out_features) for lin in linears] == [(32, 128), (128, 3)]
+    # mean-pooling over pixels: a constant image gives the same output at any resolution
+    frames = torch.full((2, 6, 8, 8), 0.3)
+    out_small = model(frames)
+    out_big = model(torch.full((2, 6, 24, 24), 0.3))
+    assert out_small.shape == (2, 3)
+    # borders (zero padding) differ, so compare only that both are finite and shaped alike
+    assert torch.isfinite(out_big).all() and out_big.shape == out_small.shape
+
+
+@pytest.mark.parametrize("action_dim,gap", [(2, 1), (7, 1), (7, 3)])
+def test_output_shape_follows_action_dim(action_dim, gap):
+    cfg = IDMConfig(action_names=[f"a{i}" for i in range(action_dim)], camera="c", frame_gap=gap)
+    out = build_model(cfg, seed=0)(torch.rand(4, 6, 16, 16))
+    assert out.shape == (4, gap * action_dim)
+
+
+def test_state_input_widens_the_mlp():
+    cfg = _cfg(state_names=["s0", "s1"])
+    cfg.normalisation = Normalisation([0.0] * 3, [1.0] * 3, [0.0, 0.0], [1.0, 1.0])
+    model = build_model(cfg, seed=0)
+    assert model.head[0].in_features == 32 + 4
+    assert model(torch.rand(5, 6, 16, 16), torch.rand(5, 4)).shape == (5, 3)
+
+
+def test_save_load_is_bit_identical_and_pickle_free(tmp_path):
+    cfg = dataclass_copy(_cfg(), ensemble=2)
+    states = [build_model(cfg, seed=s).state_dict() for s in (1, 2)]
+    save_idm(tmp_path / "m", cfg, states, {"ensemble": {"r2_mean": 0.5}}, [{"step": 1}])
+    raw = (tmp_path / "m" / "model.safetensors").read_bytes()
+    assert not raw.startswith(b"\x80")  # not a pickle stream
+    loaded = load_idm(tmp_path / "m")
+    assert loaded.cfg == cfg
+    assert len(loaded.models) == 2
+    for model, state in zip(loaded.models, states, strict=True):
+        for name, tensor in model.state_dict().items():
+            assert torch.equal(tensor, state[name]), name
+    frames = torch.rand(3, 6, 16, 16)
+    ref = build_model(cfg, seed=1).eval()
+    assert torch.equal(loaded.models[0](frames), ref(frames))
+    assert loaded.metrics["ensemble"]["r2_mean"] == 0.5
+
+
+def dataclass_copy(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
+
+
+def test_corrupt_safetensors_is_a_clear_error(tmp_path):
+    cfg = _cfg()
+    save_idm(tmp_path / "m", cfg, [build_model(cfg, seed=0).state_dict()], {}, [])
+    path = tmp_path / "m" / "model.safetensors"
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(IDMLoadError, match="model.safetensors: cannot read safetensors"):
+        load_idm(tmp_path / "m")
+
+
+def test_config_for_another_action_dimension_is_a_clear_error(tmp_path):
+    cfg = _cfg()
+    save_idm(tmp_path / "m", cfg, [build_model(cfg, seed=0).state_dict()], {}, [])
+    raw = json.loads((tmp_path / "m" / "config.json").read_text())
+    raw["action_names"] = ["a", "b", "c", "d", "e", "f", "g"]
+    raw["normalisation"]["action_mean"] = [0.0] * 7
+    raw["normalisation"]["action_std"] = [1.0] * 7
+    (tmp_path / "m" / "config.json").write_text(json.dumps(raw))
+    with pytest.raises(IDMLoadError, match=r"head\.2\.weight.*7 actions"):
+        load_idm(tmp_path / "m")
+
+
+def test_combine_windows_averages_every_covering_prediction():
+    # 5 frames, gap 2: windows t = 0, 1, 2 cover transitions (t, t+1)
+    preds = np.array([[[1.0], [2.0]], [[3.0], [4.0]], [[5.0], [6.0]]])
+    combined = combine_windows(preds, num_frames=5)
+    np.testing.assert_allclose(combined[:, 0], [1.0, (2 + 3) / 2, (4 + 5) / 2, 6.0])
+    np.testing.assert_array_equal(combine_windows(preds[:, :1], num_frames=4), preds[:, 0])
+
+
+def test_video_shorter_than_frame_gap_is_an_error():
+    cfg = _cfg(frame_gap=3)
+    model = build_model(cfg, seed=0)
+    frames = np.zeros((3, 16, 16, 3), dtype=np.uint8)
+    with pytest.raises(VideoTooShortError, match="3 frames; frame gap 3 needs at least 4"):
+        label_video([model], cfg, frames)
+
+
+def test_action_metrics_r2_mse_and_gripper():
+    true = np.array([[0.0, 1.0, -1.0], [1.0, 2.0, 1.0], [2.0, 3.0, 1.0]])
+    pred = true.copy()
+    pred[:, 1] = 2.0  # the mean: R² 0
+    pred[0, 2] = 0.5  # gripper sign wrong on one row
+    m = action_metrics(pred, true, NAMES)
+    assert m["r2"]["dx"] == pytest.approx(1.0)
+    assert m["r2"]["dy"] == pytest.approx(0.0)
+    assert m["mse"]["dy"] == pytest.approx(2 / 3)
+    assert m["gripper_accuracy"] == pytest.approx(2 / 3)
+
+
+def _moving_square_episode(index: int, rng: np.random.Generator, steps: int = 40) -> Episode:
+    """A bright square moving by the (dx, dy) action each frame; gripper = sign of dx."""
+    size = 16
+    pos = np.array([8.0, 8.0])
+    frames, actions = [], []
+    for _ in range(steps):
+        frame = np.zeros((size, size, 3), dtype=np.uint8)
+        x, y = np.clip(pos.round().astype(int), 2, size - 3)
+        frame[y - 2 : y + 2, x - 2 : x + 2] = 255
+        frames.append(frame)
+        action = rng.integers(-1, 2, size=2).astype(np.float32)
+        new = np.clip(pos + action, 2, size - 3)
+        action = (new - pos).astype(np.float32)
+        pos = new
+        actions.append([action[0], action[1], 1.0 if action[0] > 0 else -1.0])
+    return Episode(index, np.stack(frames), np.asarray(actions, dtype=np.float32))
+
+
+def test_training_beats_the_constant_mean_predictor():
+    rng = np.random.default_rng(0)
+    train = [_moving_square_episode(i, rng) for i in range(6)]
+    val = [_moving_square_episode(10 + i, rng) for i in range(2)]
+    cfg = IDMConfig(action_names=NAMES, camera="synthetic", image_size=16, channels=16)
+    settings = TrainSettings(steps=300, batch=32, lr=3e-3, warmup_steps=20, val_every=100)
+    cfg, result = train_idm(cfg, train, val, settings)
+    ens, const = result.metrics["ensemble"], result.metrics["constant_mean"]
+    assert ens["mse_mean"] < 0.5 * const["mse_mean"]
+    assert ens["r2"]["dx"] > 0.5 and ens["r2"]["dy"] > 0.5
+    assert [row["step"] for row in result.log] == [100, 200, 300]
