@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import shutil
 import uuid
 from collections.abc import Iterator
@@ -21,6 +22,7 @@ def atomic_output_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
     if out.exists() and not overwrite:
         raise OutputExistsError(f"{out} already exists; choose another output or pass --overwrite")
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(out)
     tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         yield tmp
@@ -34,6 +36,20 @@ def atomic_output_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def remove_leftovers(out: Path) -> None:
+    """Remove the temporary siblings (``.OUT.tmp-*``, ``.OUT.work-*``, ``.OUT.old-*``) that a
+    killed run of ``out`` left behind."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        return
+    for kind in ("tmp", "work", "old"):
+        for leftover in out.parent.glob(f".{glob.escape(out.name)}.{kind}-*"):
+            if leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
+            else:
+                leftover.unlink(missing_ok=True)
 
 
 def write_text_atomic(path: Path, text: str) -> None:

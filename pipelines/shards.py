@@ -1,0 +1,338 @@
+"""Shards: how every pipeline runs, resumes and scales out.
+
+A pipeline is ``plan -> shards``, ``run_shard(job, shard, shard_dir) -> summary`` and
+``merge(done shards, tmp_out)``. ``run_sharded`` runs the shards on an executor (local
+spawned processes or Ray), each worker writing its own small output under
+``OUT.partial/shards/<shard_id>/`` with a done marker that holds the config fingerprint,
+and then merges them into a temporary sibling of ``OUT`` that is renamed into place.
+
+```
+OUT.partial/run.json                   {"fingerprint": {...}}: the work this folder holds
+OUT.partial/shards/shard-00003/        one finished shard: its files + done.json
+OUT.partial/shards/.shard-00003.tmp-*  a shard being written (removed on the next run)
+OUT/.demoforge-run.json                the fingerprint of a finished output
+```
+
+``resume=True`` skips shards whose marker matches the current fingerprint and refuses a
+partial or finished output of other work, naming the parameters that differ. A failed shard
+fails the run with its items named; every finished shard stays for the next ``--resume``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipelines.atomic import OutputExistsError, remove_leftovers
+
+RUN_FILE = "run.json"
+DONE_FILE = "done.json"
+FINISHED_FILE = ".demoforge-run.json"
+
+
+class ShardError(ValueError):
+    """A shard failed. The message names the shard and its items (episodes, seeds, clips)."""
+
+
+class ResumeError(ValueError):
+    """``--resume`` found work of another configuration or input."""
+
+
+@dataclass(frozen=True)
+class Shard:
+    """One unit of work: ``items`` are episode indices, seeds or clip numbers, ascending."""
+
+    index: int
+    items: tuple[int, ...]
+
+    @property
+    def id(self) -> str:
+        return f"shard-{self.index:05d}"
+
+    def describe(self, noun: str = "items") -> str:
+        if not self.items:
+            return f"{self.id} (no {noun})"
+        lo, hi = self.items[0], self.items[-1]
+        span = f"{lo}" if lo == hi else f"{lo}-{hi}"
+        return f"{self.id} ({noun} {span})"
+
+
+def plan_shards(items: Sequence[int], size: int) -> list[Shard]:
+    """Consecutive groups of ``size`` items; depends only on ``items`` and ``size``."""
+    if size < 1:
+        raise ValueError(f"shard size must be >= 1, got {size}")
+    items = list(items)
+    return [
+        Shard(i, tuple(items[start : start + size]))
+        for i, start in enumerate(range(0, len(items), size))
+    ]
+
+
+def default_shard_size(n_items: int, target_shards: int = 64, max_size: int = 200) -> int:
+    """Items per shard: about ``target_shards`` shards, at most ``max_size`` items each, so
+    that small inputs still spread over workers and big ones keep shards memory-bounded."""
+    return max(1, min(max_size, -(-n_items // target_shards)))
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Where shards run. ``local``: this process (``workers == 1``) or ``workers`` spawned
+    processes; ``ray``: a Ray cluster at ``ray_address``, or a local one with ``workers`` CPUs."""
+
+    kind: str = "local"
+    workers: int = 1
+    ray_address: str | None = None
+    gpus_per_shard: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTORS:
+            raise ValueError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+
+def fingerprint_digest(fingerprint: dict) -> str:
+    """A stable hash of a JSON-able fingerprint."""
+    text = json.dumps(fingerprint, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def fingerprint_differences(old: dict, new: dict) -> list[str]:
+    """``"name: old -> new"`` for every top-level key whose value differs."""
+    keys = sorted(set(old) | set(new))
+    canon = lambda v: json.dumps(v, sort_keys=True, default=str)  # noqa: E731
+    return [
+        f"{k}: {canon(old.get(k))} -> {canon(new.get(k))}"
+        for k in keys
+        if canon(old.get(k)) != canon(new.get(k))
+    ]
+
+
+def _json_roundtrip(fingerprint: dict) -> dict:
+    return json.loads(json.dumps(fingerprint, sort_keys=True, default=str))
+
+
+def _check_resumable(where: Path, recorded: dict, current: dict, what: str) -> None:
+    diff = fingerprint_differences(recorded, current)
+    if diff:
+        raise ResumeError(
+            f"{where}: cannot resume: {what} was made with other parameters or input "
+            f"({'; '.join(diff)}); remove it or run without --resume"
+        )
+
+
+def _prepare_partial(partial: Path, fingerprint: dict, resume: bool) -> None:
+    run_file = partial / RUN_FILE
+    if partial.exists() and resume and run_file.exists():
+        _check_resumable(
+            partial,
+            json.loads(run_file.read_text())["fingerprint"],
+            fingerprint,
+            "the unfinished run",
+        )
+    elif partial.exists():
+        shutil.rmtree(partial)
+    (partial / "shards").mkdir(parents=True, exist_ok=True)
+    for leftover in (partial / "shards").glob(".*.tmp-*"):
+        shutil.rmtree(leftover, ignore_errors=True)
+    if not run_file.exists():
+        _write_json(run_file, {"fingerprint": fingerprint})
+
+
+def _write_json(path: Path, value: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
+    tmp.replace(path)
+
+
+def read_done(shard_dir: Path, digest: str) -> dict | None:
+    """The summary of a finished shard of the same fingerprint, else None."""
+    marker = shard_dir / DONE_FILE
+    if not marker.exists():
+        return None
+    try:
+        done = json.loads(marker.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return done["summary"] if done.get("fingerprint") == digest else None
+
+
+def execute_shard(
+    run_shard: Callable[[Any, Shard, Path], dict],
+    job: Any,
+    shard: Shard,
+    shards_dir: Path,
+    digest: str,
+) -> dict:
+    """Worker side: run one shard into a temporary folder, mark it done, rename it into place."""
+    final = shards_dir / shard.id
+    tmp = shards_dir / f".{shard.id}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        summary = run_shard(job, shard, tmp)
+        _write_json(tmp / DONE_FILE, {"fingerprint": digest, "shard": shard.id, "summary": summary})
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return summary
+
+
+def run_sharded(
+    out: Path,
+    fingerprint: dict,
+    shards: list[Shard],
+    run_shard: Callable[[Any, Shard, Path], dict],
+    job: Any,
+    merge: Callable[[list[tuple[Shard, Path, dict]], Path], None],
+    *,
+    executor: ExecutorConfig,
+    resume: bool,
+    on_shard: Callable[[Shard, dict, bool], None] | None = None,
+    noun: str = "items",
+) -> list[dict]:
+    """Run ``shards`` (see the module docstring) and merge them into ``out``; returns the
+    shard summaries in plan order. ``run_shard`` must be a module-level function."""
+    out = Path(out)
+    fingerprint = _json_roundtrip(fingerprint)
+    partial = out.with_name(out.name + ".partial")
+    remove_leftovers(out)
+    if out.exists():
+        finished = out / FINISHED_FILE
+        if resume and finished.exists():
+            _check_resumable(out, json.loads(finished.read_text()), fingerprint, "the output")
+            return []
+        raise OutputExistsError(f"{out} already exists; choose another output")
+    digest = fingerprint_digest(fingerprint)
+    _prepare_partial(partial, fingerprint, resume)
+    shards_dir = partial / "shards"
+    summaries: dict[int, dict] = {}
+    todo = []
+    for shard in shards:
+        done = read_done(shards_dir / shard.id, digest) if resume else None
+        if done is None:
+            todo.append(shard)
+            continue
+        summaries[shard.index] = done
+        if on_shard:
+            on_shard(shard, done, True)
+    errors: list[str] = []
+    jobs = [(run_shard, job, shard, shards_dir, digest) for shard in todo]
+    for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
+        shard = todo[position]
+        if isinstance(result, BaseException):
+            errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
+            continue
+        summaries[shard.index] = result
+        if on_shard:
+            on_shard(shard, result, False)
+    if errors:
+        kept = len(summaries)
+        raise ShardError(
+            f"{len(errors)} shard(s) failed: "
+            + " | ".join(errors)
+            + f". {kept} finished shard(s) are kept in {partial}; fix the input and rerun with --resume"
+        )
+    done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
+    _merge_into_place(out, merge, done_shards, fingerprint)
+    shutil.rmtree(partial, ignore_errors=True)
+    return [summaries[s.index] for s in shards]
+
+
+def _merge_into_place(out: Path, merge, done_shards, fingerprint: dict) -> None:
+    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        merge(done_shards, tmp)
+        _write_json(tmp / FINISHED_FILE, fingerprint)
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _execute_job(args: tuple) -> dict:
+    return execute_shard(*args)
+
+
+# --- executors --------------------------------------------------------------------------
+
+
+class LocalExecutor:
+    """This process for one worker, else spawned processes (MuJoCo's EGL contexts and torch
+    do not survive a fork). Results stream back as jobs finish."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+
+    def imap_unordered(self, fn: Callable, jobs: list) -> Iterator[tuple[int, Any]]:
+        if self.workers <= 1 or len(jobs) <= 1:
+            for i, job in enumerate(jobs):
+                try:
+                    yield i, fn(job)
+                except Exception as exc:  # reported per shard by the caller
+                    yield i, exc
+            return
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        context = mp.get_context("spawn")
+        with ProcessPoolExecutor(min(self.workers, len(jobs)), mp_context=context) as pool:
+            futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+            for future in as_completed(futures):
+                exc = future.exception()
+                yield futures[future], (exc if exc is not None else future.result())
+
+
+class RayExecutor:
+    """Shards as Ray tasks (one CPU each, ``gpus`` GPUs each when asked). Connects to
+    ``address``, or starts a local Ray with ``workers`` CPUs and shuts it down after."""
+
+    def __init__(self, address: str | None, workers: int, gpus: float = 0.0) -> None:
+        self.address, self.workers, self.gpus = address, workers, gpus
+
+    def imap_unordered(self, fn: Callable, jobs: list) -> Iterator[tuple[int, Any]]:
+        import os
+
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            env = {k: os.environ[k] for k in _RAY_ENV if k in os.environ}
+            ray.init(
+                address=self.address,
+                num_cpus=None if self.address else self.workers,
+                include_dashboard=False,
+                log_to_driver=False,
+                runtime_env={"env_vars": env},
+            )
+        try:
+            task = ray.remote(fn).options(num_cpus=1, num_gpus=self.gpus, max_retries=0)
+            pending = {task.remote(job): i for i, job in enumerate(jobs)}
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                i = pending.pop(ready[0])
+                try:
+                    yield i, ray.get(ready[0])
+                except ray.exceptions.RayTaskError as exc:
+                    yield i, exc.as_instanceof_cause()
+        finally:
+            if started:
+                ray.shutdown()
+
+
+_RAY_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "HF_HUB_OFFLINE", "TQDM_DISABLE", "PYTHONPATH")
+EXECUTORS = ("local", "ray")
+
+
+def make_executor(cfg: ExecutorConfig) -> LocalExecutor | RayExecutor:
+    if cfg.kind == "ray":
+        return RayExecutor(cfg.ray_address, cfg.workers, cfg.gpus_per_shard)
+    return LocalExecutor(cfg.workers)

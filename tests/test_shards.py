@@ -1,0 +1,107 @@
+"""The shard executor: plans, done markers, resume, failures, local processes and Ray."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipelines.shards import (
+    ExecutorConfig,
+    ResumeError,
+    Shard,
+    ShardError,
+    default_shard_size,
+    plan_shards,
+    run_sharded,
+)
+
+
+def square_shard(job: dict, shard: Shard, shard_dir: Path) -> dict:
+    """Writes the squares of the shard's items; fails on ``job['fail']`` and on the item
+    written in the file ``job['bad']`` (a corrupt input that can be fixed)."""
+    bad = Path(job["bad"]).read_text() if job.get("bad") and Path(job["bad"]).exists() else ""
+    for item in shard.items:
+        if item == job.get("fail") or str(item) == bad:
+            raise ValueError(f"episode {item}: bad input")
+    (shard_dir / "squares.json").write_text(json.dumps([i * i for i in shard.items]))
+    log = job.get("log")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{shard.id}\n")
+    return {"n": len(shard.items)}
+
+
+def merge_squares(done: list[tuple[Shard, Path, dict]], out: Path) -> None:
+    out.mkdir(parents=True)
+    values = [v for _, d, _ in done for v in json.loads((d / "squares.json").read_text())]
+    (out / "squares.json").write_text(json.dumps(values))
+
+
+def run(out: Path, job: dict, executor=ExecutorConfig(), resume=False, items=range(10)):
+    return run_sharded(
+        out,
+        {"job": {k: v for k, v in job.items() if k != "log"}, "input": "x"},
+        plan_shards(list(items), 3),
+        square_shard,
+        job,
+        merge_squares,
+        executor=executor,
+        resume=resume,
+    )
+
+
+def test_plan_is_deterministic_and_covers_items():
+    shards = plan_shards(range(10), 3)
+    assert [s.items for s in shards] == [(0, 1, 2), (3, 4, 5), (6, 7, 8), (9,)]
+    assert shards[1].id == "shard-00001"
+    assert default_shard_size(20) == 1 and default_shard_size(1600) == 25
+    assert default_shard_size(100_000) == 200
+
+
+@pytest.mark.parametrize(
+    "executor", [ExecutorConfig(workers=1), ExecutorConfig(workers=2)], ids=["1", "2"]
+)
+def test_output_is_the_same_for_any_worker_count(tmp_path, executor):
+    summaries = run(tmp_path / "out", {}, executor)
+    assert [s["n"] for s in summaries] == [3, 3, 3, 1]
+    assert json.loads((tmp_path / "out" / "squares.json").read_text()) == [i * i for i in range(10)]
+    assert not (tmp_path / "out.partial").exists()
+
+
+def test_failed_shard_is_named_and_finished_shards_are_resumed(tmp_path):
+    out, log, bad = tmp_path / "out", tmp_path / "log.txt", tmp_path / "bad.txt"
+    bad.write_text("7")
+    job = {"bad": str(bad), "log": str(log)}
+    with pytest.raises(ShardError, match=r"shard-00002 \(items 6-8\).*episode 7"):
+        run(out, job)
+    assert not out.exists()
+    shards = sorted(p.name for p in (tmp_path / "out.partial" / "shards").iterdir())
+    assert shards == ["shard-00000", "shard-00001", "shard-00003"]
+    bad.unlink()  # the input is fixed; the config is the same
+    log.write_text("")
+    run(out, job, resume=True)
+    assert log.read_text().split() == ["shard-00002"]
+    assert json.loads((out / "squares.json").read_text()) == [i * i for i in range(10)]
+
+
+def test_resume_of_other_work_is_refused_naming_the_parameter(tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(ShardError):
+        run(out, {"fail": 4})
+    with pytest.raises(ResumeError, match=r"job: .*fail.*4.*-> .*fail.*5"):
+        run(out, {"fail": 5}, resume=True)
+    run(out, {}, resume=False)  # a fresh run starts over
+    assert out.exists()
+    with pytest.raises(ResumeError, match="the output was made with other parameters"):
+        run(out, {"other": 1}, resume=True)
+    assert run(out, {}, resume=True) == []  # complete already
+
+
+def test_ray_executor_gives_the_same_output(tmp_path):
+    run(tmp_path / "ray", {}, ExecutorConfig(kind="ray", workers=2))
+    run(tmp_path / "local", {}, ExecutorConfig(workers=1))
+    assert (tmp_path / "ray" / "squares.json").read_text() == (
+        tmp_path / "local" / "squares.json"
+    ).read_text()
