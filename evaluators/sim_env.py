@@ -51,6 +51,7 @@ class DoorEnvConfig:
     placement_x: tuple[float, float] = (0.05, 0.11)
     placement_y: tuple[float, float] = (-0.04, 0.04)
     placement_yaw: tuple[float, float] = (-np.pi / 2.0 - 0.25, -np.pi / 2.0 + 0.05)
+    visual_shift: str = "none"  # evaluators.visual_shift.VISUAL_SHIFTS, applied at each reset
     env_name: str = field(default="Door", init=False)
 
     def to_dict(self) -> dict:
@@ -101,6 +102,7 @@ def make_door_env(cfg: DoorEnvConfig):
         ensure_valid_placement=True,
         reference_pos=env.table_offset,
     )
+    env.demoforge_visual_shift = cfg.visual_shift
     return env
 
 
@@ -108,7 +110,15 @@ def reset_door_env(env, seed: int) -> dict:
     """Reset with the door placement and robot noise drawn from ``seed`` (robosuite draws
     from numpy's global generator, so seeding it makes the episode reproducible)."""
     np.random.seed(seed)
-    return env.reset()
+    obs = env.reset()
+    shift = getattr(env, "demoforge_visual_shift", "none")
+    if shift != "none":
+        from evaluators.visual_shift import apply_visual_shift
+
+        apply_visual_shift(env, shift, seed)
+        env.sim.forward()  # camera poses are derived quantities
+        obs = env._get_observations(force_update=True)
+    return obs
 
 
 def proprio_state(env) -> np.ndarray:

@@ -446,6 +446,212 @@ def train(
     console.print(f"wrote {path}")
 
 
+idm_app = typer.Typer(help="Inverse-dynamics models (UniPi): train on episodes with actions.")
+app.add_typer(idm_app, name="idm")
+
+
+def _parse_device(device: str) -> str:
+    if device not in ("auto", "cpu", "cuda"):
+        _fail(f"unknown device {device!r}; use auto, cpu or cuda")
+    return device
+
+
+@idm_app.command("train")
+def idm_train_cmd(
+    dataset: Annotated[Path, typer.Argument(help="LeRobot dataset with actions and video.")],
+    out: Annotated[Path, typer.Argument(help="Model folder to write (must not exist).")],
+    camera: Annotated[
+        str | None, typer.Option(help="Camera to learn from (default: the only one).")
+    ] = None,
+    frame_gap: Annotated[int, typer.Option(min=1, help="k: the model sees (o_t, o_t+k).")] = 1,
+    val_episodes: Annotated[
+        str | None,
+        typer.Option(help="Held-out validation episodes, e.g. 16-19 (default: last 20%)."),
+    ] = None,
+    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps per ensemble member.")] = 2000,
+    batch: Annotated[int, typer.Option(min=1, help="Transitions per batch.")] = 32,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (UniPi: 1e-4).")] = 1e-4,
+    warmup: Annotated[int, typer.Option(min=0, help="Linear warm-up steps.")] = 200,
+    val_every: Annotated[int, typer.Option(min=1, help="Validate every N steps.")] = 250,
+    image_size: Annotated[int, typer.Option(min=8, help="Frames are resized to this square.")] = 32,
+    channels: Annotated[int, typer.Option(min=1, help="Convolution channels.")] = 32,
+    with_state: Annotated[
+        bool, typer.Option(help="Also feed observation.state of both frames.")
+    ] = False,
+    device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
+    ensemble: Annotated[
+        int, typer.Option(min=1, help="K members with seeds S..S+K-1 (uncertainty).")
+    ] = 1,
+    seed: Annotated[int, typer.Option(help="Seed of the first member.")] = 0,
+) -> None:
+    """Train UniPi's inverse-dynamics model on a dataset's episodes that have actions; the best
+    validation checkpoint of each member is kept. Writes model.safetensors, config.json,
+    metrics.json and train_log.jsonl."""
+    from labelers.idm import TrainSettings
+    from pipelines.augment import parse_episode_spec
+    from pipelines.idm import IDMTrainConfig, train_on_dataset
+
+    settings = TrainSettings(
+        steps=steps,
+        batch=batch,
+        lr=lr,
+        warmup_steps=warmup,
+        val_every=val_every,
+        seed=seed,
+        ensemble=ensemble,
+        device=_parse_device(device),
+    )
+    cfg = IDMTrainConfig(
+        dataset=dataset,
+        out=out,
+        camera=camera,
+        frame_gap=frame_gap,
+        val_episodes=parse_episode_spec(val_episodes),
+        image_size=image_size,
+        channels=channels,
+        with_state=with_state,
+        settings=settings,
+    )
+    try:
+        with progress_bar() as bar:
+            task = bar.add_task("idm train", total=steps * ensemble, status="")
+
+            def tick(row: dict) -> None:
+                status = f"member {row['seed'] - seed + 1}/{ensemble} loss {row['loss']:.3f}"
+                if "val_mse" in row:
+                    status += f" val mse {row['val_mse']:.2e}"
+                bar.update(task, advance=1, status=status)
+
+            metrics = train_on_dataset(cfg, on_step=tick)
+    except (ValueError, FileExistsError) as exc:
+        _fail(str(exc))
+    ens, const = metrics["ensemble"], metrics["constant_mean"]
+    r2 = ", ".join(f"{k} {v:.2f}" for k, v in ens["r2"].items() if v is not None)
+    console.print(
+        f"wrote {out}: validation R² {r2}; MSE {ens['mse_mean']:.3g} (constant mean "
+        f"{const['mse_mean']:.3g}); gripper accuracy {ens['gripper_accuracy']:.1%}"
+    )
+
+
+class _LabelGroup(typer.core.TyperGroup):
+    """``label SOURCE OUT ...`` runs the hidden ``run`` command; ``label score ...`` scores."""
+
+    def parse_args(self, ctx, args):
+        if args and args[0] not in self.commands and args[0] not in ("--help", "-h"):
+            args = ["run", *args]
+        return super().parse_args(ctx, args)
+
+
+label_app = typer.Typer(
+    cls=_LabelGroup,
+    no_args_is_help=True,
+    help="Label action-free videos with an IDM (label SOURCE OUT --idm MODEL), and score labels "
+    "(label score LABELED --ground-truth PATH [--sim]).",
+)
+app.add_typer(label_app, name="label")
+
+
+@label_app.command("run", hidden=True)
+def label_cmd(
+    source: Annotated[
+        Path, typer.Argument(help="Action-free LeRobot dataset, or a folder of .mp4 files.")
+    ],
+    out: Annotated[Path, typer.Argument(help="Labeled dataset to write (v3.0; must not exist).")],
+    idm: Annotated[Path, typer.Option(help="Model folder written by idm train.")],
+    camera: Annotated[
+        str | None, typer.Option(help="Source camera (must be the model's; default: it).")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Shards run in parallel.")] = 1,
+    executor: Annotated[str, typer.Option(help="local or ray.")] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster address.")] = None,
+    resume: Annotated[bool, typer.Option(help="Reuse finished shards of the same run.")] = False,
+    device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
+    shard_size: Annotated[int, typer.Option(min=1, help="Episodes per shard.")] = 4,
+) -> None:
+    """Predict the action of every frame transition of every video and write a LeRobot v3.0
+    dataset (videos copied) with action (the training dataset's names and order), action.std
+    (ensemble spread, K > 1), provenance and the model's validation metrics on the card."""
+    from labelers.idm import IDMLoadError
+    from pipelines.label import LabelConfig, label
+    from pipelines.shards import ExecutorConfig, ResumeError, ShardError
+
+    try:
+        gpus = 0.0 if device == "cpu" else float(executor == "ray" and _cuda_available())
+        cfg = LabelConfig(
+            source=source,
+            out=out,
+            idm=idm,
+            camera=camera,
+            device=_parse_device(device),
+            executor=ExecutorConfig(executor, workers, ray_address, gpus),
+            resume=resume,
+            shard_size=shard_size,
+        )
+        with progress_bar() as bar:
+            task = bar.add_task("label", total=None, status="")
+            summaries = label(
+                cfg,
+                on_shard=lambda shard, s, resumed: bar.update(
+                    task, advance=1, status=f"{shard.id}{' (resumed)' if resumed else ''}"
+                ),
+            )
+    except (ValueError, FileExistsError, IDMLoadError, ShardError, ResumeError) as exc:
+        _fail(str(exc))
+    frames = sum(s["frames"] for s in summaries)
+    console.print(f"wrote {out}: {frames} frames labeled in {len(summaries)} shards")
+
+
+def _cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@label_app.command("score")
+def label_score_cmd(
+    labeled: Annotated[Path, typer.Argument(help="Dataset written by label.")],
+    ground_truth: Annotated[
+        Path, typer.Option(help="ground_truth/actions.parquet, or the action-free dataset.")
+    ],
+    out: Annotated[
+        Path | None, typer.Option(help="Score folder (default: LABELED_score next to LABELED).")
+    ] = None,
+    sim: Annotated[
+        bool, typer.Option(help="Also execute labeled, true and zero actions in simulation.")
+    ] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Processes for --sim.")] = 1,
+) -> None:
+    """Per-dimension R², MSE and gripper accuracy against the true actions; with --sim, success
+    and end-effector error of the labels executed open-loop from each episode's saved initial
+    state, beside the true actions (upper bound) and zero actions (lower bound). Writes
+    score.parquet (per episode) and summary.json, queryable with demoforge query."""
+    from pipelines.label import ScoreConfig, score_labels
+
+    out = out or labeled.with_name(f"{labeled.name}_score")
+    try:
+        with console.status("scoring labels" + (" (simulating)" if sim else "")):
+            summary = score_labels(ScoreConfig(labeled, ground_truth, out, sim, workers))
+    except (ValueError, FileExistsError) as exc:
+        _fail(str(exc))
+    r2 = ", ".join(f"{k} {v:.2f}" for k, v in summary["r2"].items() if v is not None)
+    console.print(
+        f"wrote {out}: R² {r2}; MSE {summary['mse_mean']:.3g}; "
+        f"gripper accuracy {summary['gripper_accuracy']:.1%}"
+    )
+    if sim:
+        s = summary["sim"]
+        console.print(
+            "re-execution success: labels {}/{}, true actions {}/{}, zero actions {}/{}".format(
+                s["labeled"]["successes"],
+                s["episodes"],
+                s["true"]["successes"],
+                s["episodes"],
+                s["zero"]["successes"],
+                s["episodes"],
+            )
+        )
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(

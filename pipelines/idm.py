@@ -93,9 +93,7 @@ def split_episodes(view: DatasetView, val: list[int] | None) -> tuple[list[int],
     return train, sorted(val)
 
 
-def train_on_dataset(
-    cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None
-) -> dict:
+def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None) -> dict:
     """Train on ``cfg.dataset`` and write the model folder ``cfg.out``; returns the metrics."""
     view = open_dataset(cfg.dataset)
     if "action" not in view.features:

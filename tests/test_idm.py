@@ -32,7 +32,9 @@ NAMES = ["dx", "dy", "gripper"]
 
 def _cfg(**kw) -> IDMConfig:
     norm = Normalisation([0.0] * 3, [1.0] * 3)
-    return IDMConfig(action_names=NAMES, camera="agentview", image_size=16, normalisation=norm, **kw)
+    return IDMConfig(
+        action_names=NAMES, camera="agentview", image_size=16, normalisation=norm, **kw
+    )
 
 
 def test_architecture_matches_unipi():

@@ -156,7 +156,12 @@ def train_member(
         torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
         opt.step()
         sched.step()
-        row = {"seed": seed, "step": step, "loss": float(loss.detach()), "lr": sched.get_last_lr()[0]}
+        row = {
+            "seed": seed,
+            "step": step,
+            "loss": float(loss.detach()),
+            "lr": sched.get_last_lr()[0],
+        }
         if step % settings.val_every == 0 or step == settings.steps:
             metrics = validate(model, cfg, val, device)
             row.update(

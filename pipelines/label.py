@@ -1,0 +1,677 @@
+"""The Label pipeline: action-free copies of datasets (``make_action_free``), labeling videos
+with an inverse-dynamics model on the shard executor (``label``), and scoring labels against
+the true actions and by re-executing them in the simulator (``score_labels``).
+
+An action-free dataset is a copy without the ``action`` column (videos copied, not re-encoded)
+with the true actions kept aside, for scoring only, in ``ground_truth/actions.parquet``:
+one row per frame, columns ``episode_index``, ``frame_index``, ``action`` (list of float32),
+action names in the schema metadata key ``action_names`` (JSON).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from data_cards.card import FeatureDoc, ProvenanceStep, command_line, fingerprint, read_card_meta
+from pipelines.atomic import atomic_output_dir
+from pipelines.cards import write_card
+from pipelines.dataset_io import DatasetError, DatasetView, load_lerobot, open_dataset
+from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
+
+GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
+ACTION_STD = "action.std"
+
+
+class LabelError(ValueError):
+    """Label input that cannot be used: wrong camera, missing files, mismatched actions."""
+
+
+# --- action-free copies -----------------------------------------------------------------
+
+
+def write_ground_truth(path: Path, view: DatasetView, names: list[str]) -> int:
+    """Write every episode's true actions to ``path`` (see the module docstring); returns rows."""
+    tables = []
+    for ep in view.episodes:
+        rows = view.frames(ep.index, ["episode_index", "frame_index", "action"])
+        tables.append(rows)
+    table = pa.concat_tables(tables)
+    table = table.replace_schema_metadata({"action_names": json.dumps(names)})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+    return table.num_rows
+
+
+def read_ground_truth(path: Path) -> tuple[dict[int, np.ndarray], list[str]]:
+    """``{episode: (T, A) float64 true actions in frame order}`` and the action names.
+
+    ``path`` is an ``actions.parquet`` file or a dataset folder holding ``ground_truth/``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / GROUND_TRUTH
+    if not path.exists():
+        raise LabelError(f"{path}: ground-truth actions file is missing")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise LabelError(f"{path}: cannot read ground-truth parquet: {exc}") from exc
+    meta = table.schema.metadata or {}
+    if b"action_names" not in meta or "action" not in table.column_names:
+        raise LabelError(f"{path}: not a ground-truth actions file (no action / action_names)")
+    names = json.loads(meta[b"action_names"])
+    table = table.sort_by([("episode_index", "ascending"), ("frame_index", "ascending")])
+    episodes = table["episode_index"].to_numpy()
+    actions = np.asarray(table["action"].to_pylist(), dtype=np.float64)
+    return {int(e): actions[episodes == e] for e in np.unique(episodes)}, names
+
+
+def _drop_episode_stats(root: Path, key: str) -> None:
+    """Remove the per-episode ``stats/KEY/...`` columns lerobot copied for a removed feature."""
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        drop = [c for c in table.column_names if c.startswith(f"stats/{key}/")]
+        if drop:
+            pq.write_table(table.drop_columns(drop), path)
+
+
+def make_action_free(dataset: Path, out: Path) -> Path:
+    """Write ``out``: a copy of ``dataset`` without its ``action`` column, through lerobot's
+    ``dataset_tools.remove_feature`` (videos copied, not re-encoded), with ``extras/`` copied and
+    the true actions in ``out/ground_truth/actions.parquet``."""
+    from lerobot.datasets.dataset_tools import remove_feature
+
+    from pipelines.idm import feature_names
+
+    dataset, out = Path(dataset), Path(out)
+    view = open_dataset(dataset)
+    if "action" not in view.features:
+        raise DatasetError(f"{dataset}: the dataset has no action column to remove")
+    if not view.version.startswith("v3"):
+        raise DatasetError(f"{dataset}: make_action_free reads v3.0 datasets")
+    names = feature_names(view, "action")
+    with atomic_output_dir(out) as tmp:
+        remove_feature(load_lerobot(dataset), "action", output_dir=tmp, repo_id=f"local/{out.name}")
+        _drop_episode_stats(tmp, "action")
+        write_ground_truth(tmp / GROUND_TRUTH, view, names)
+        if view.extras_dir.is_dir():
+            shutil.copytree(view.extras_dir, tmp / "extras")
+        meta = read_card_meta(dataset)
+        if meta is not None:
+            meta.feature_docs.pop("action", None)
+            meta.title = f"{meta.title} (action-free)"
+            meta.limitations.append(
+                "Action-free copy: `action` removed; the true actions are kept in "
+                "`ground_truth/actions.parquet` for scoring labels only."
+            )
+            meta.provenance.append(
+                ProvenanceStep(
+                    step="action-free",
+                    command=command_line(),
+                    parameters={"removed": ["action"], "ground_truth": str(GROUND_TRUTH)},
+                    input_fingerprint=fingerprint(dataset),
+                )
+            )
+        write_card(tmp, meta)
+    return out
+
+
+# --- labeling -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelJob:
+    """What every shard needs; picklable. ``videos``: the mp4 files of a folder source,
+    sorted (item i is ``videos[i]``); empty for a dataset source."""
+
+    source: str
+    idm: str
+    camera: str
+    device: str = "cpu"
+    videos: tuple[str, ...] = ()
+    batch: int = 256
+
+
+@dataclass
+class LabelConfig:
+    source: Path
+    out: Path
+    idm: Path
+    camera: str | None = None
+    device: str = "cpu"
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    resume: bool = False
+    shard_size: int = 4
+
+
+_MODELS: dict[tuple[str, str], object] = {}
+
+
+def _model(job: LabelJob):
+    from labelers.idm import load_idm
+
+    key = (job.idm, job.device)
+    if key not in _MODELS:
+        _MODELS[key] = load_idm(Path(job.idm), job.device)
+    return _MODELS[key]
+
+
+def read_mp4(path: Path) -> tuple[np.ndarray, float]:
+    """All frames (T, H, W, 3) uint8 RGB of a video file and its frame rate (Hz)."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            fps = float(stream.average_rate or 0) or 20.0
+            frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+    except (av.error.FFmpegError, IndexError) as exc:
+        raise LabelError(f"{path}: cannot decode video: {exc}") from exc
+    if not frames:
+        raise LabelError(f"{path}: video has no frames")
+    return np.stack(frames), fps
+
+
+def _item_frames(job: LabelJob, item: int) -> np.ndarray:
+    if job.videos:
+        return read_mp4(Path(job.source) / job.videos[item])[0]
+    from pipelines.idm import episode_frames
+
+    view = open_dataset(job.source)
+    return episode_frames(view, item, job.camera, _model(job).cfg.image_size)
+
+
+def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
+    """Label every episode (or video) of ``shard``: ``item_XXXXXX.npz`` with ``action`` and
+    ``std`` (T, A) float32 in action units."""
+    from labelers.idm import VideoTooShortError, label_video
+
+    loaded = _model(job)
+    frames_total = 0
+    for item in shard.items:
+        frames = _item_frames(job, item)
+        what = job.videos[item] if job.videos else f"episode {item}"
+        try:
+            mean, std = label_video(loaded.models, loaded.cfg, frames, None, job.device, job.batch)
+        except VideoTooShortError as exc:
+            raise LabelError(f"{job.source}: {what}: {exc}") from exc
+        np.savez(shard_dir / f"item_{item:06d}.npz", action=mean, std=std)
+        frames_total += len(frames)
+    return {"items": list(shard.items), "frames": frames_total}
+
+
+def _predictions(done: list[tuple[Shard, Path, dict]]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    out = {}
+    for shard, folder, _ in done:
+        for item in shard.items:
+            with np.load(folder / f"item_{item:06d}.npz") as npz:
+                out[item] = (npz["action"], npz["std"])
+    return out
+
+
+def _label_features(names: list[str], ensemble: int) -> dict[str, dict]:
+    spec = {"dtype": "float32", "shape": (len(names),), "names": list(names)}
+    features = {"action": spec}
+    if ensemble > 1:
+        features[ACTION_STD] = {**spec, "names": [f"{n}_std" for n in names]}
+    return features
+
+
+def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: int) -> None:
+    meta = read_card_meta(cfg.source) if (Path(cfg.source) / "meta").is_dir() else None
+    from data_cards.card import CardMeta
+
+    meta = meta or CardMeta(title=f"{Path(cfg.source).name} (IDM-labeled)", description="")
+    val = loaded.metrics.get("ensemble", {})
+    meta.title = meta.title.replace(" (action-free)", "") + " (IDM-labeled)"
+    meta.feature_docs["action"] = FeatureDoc(
+        "as the training dataset's action",
+        f"predicted by the inverse-dynamics model {cfg.idm} from frames (t, t+"
+        f"{loaded.cfg.frame_gap}) of camera {loaded.cfg.camera}; the last frame repeats the "
+        "previous transition's prediction",
+    )
+    if loaded.cfg.ensemble > 1:
+        meta.feature_docs[ACTION_STD] = FeatureDoc(
+            "as action", f"spread (std) of the {loaded.cfg.ensemble} ensemble members' predictions"
+        )
+    meta.limitations.append(
+        "`action` is a model's label, not a recorded command; see the IDM's validation "
+        "metrics in the provenance."
+    )
+    figures = {
+        "idm validation r2": {
+            k: round(v, 4) for k, v in (val.get("r2") or {}).items() if v is not None
+        },
+        "idm validation mse": round(val.get("mse_mean", float("nan")), 6),
+        "idm validation gripper accuracy": round(val.get("gripper_accuracy", float("nan")), 4),
+        "labeled frames": frames,
+    }
+    meta.provenance.append(
+        ProvenanceStep(
+            step="label",
+            command=command_line(),
+            parameters={
+                "idm": str(cfg.idm),
+                "camera": loaded.cfg.camera,
+                "frame_gap": loaded.cfg.frame_gap,
+                "image_size": loaded.cfg.image_size,
+                "ensemble": loaded.cfg.ensemble,
+                "combine": "mean of every window covering a transition, then over members",
+            },
+            input_fingerprint=source_fp,
+            figures=figures,
+        )
+    )
+    write_card(root, meta)
+
+
+def _merge_dataset(cfg: LabelConfig, loaded, done, tmp: Path) -> None:
+    """The source dataset plus ``action`` (and ``action.std``), with stats, extras and card."""
+    from lerobot.datasets.dataset_tools import add_features
+
+    from pipelines.augment import _rows_in_file_order, _write_stats
+
+    preds = _predictions(done)
+    episodes = sorted(preds)
+    lengths = [len(preds[e][0]) for e in episodes]
+    order = _rows_in_file_order(Path(cfg.source), episodes, lengths)
+    specs = _label_features(loaded.cfg.action_names, loaded.cfg.ensemble)
+    arrays = {"action": np.concatenate([preds[e][0] for e in episodes])[order]}
+    if ACTION_STD in specs:
+        arrays[ACTION_STD] = np.concatenate([preds[e][1] for e in episodes])[order]
+    add_features(
+        load_lerobot(cfg.source),
+        {k: (arrays[k], specs[k]) for k in specs},
+        output_dir=tmp,
+        repo_id=f"local/{Path(cfg.out).name}",
+    )
+    episode_index = np.concatenate(
+        [
+            pq.read_table(p, columns=["episode_index"])["episode_index"].to_numpy()
+            for p in sorted((tmp / "data").glob("*/*.parquet"))
+        ]
+    )
+    _write_stats(tmp, arrays, episode_index, specs)
+    extras = Path(cfg.source) / "extras"
+    if extras.is_dir():
+        shutil.copytree(extras, tmp / "extras")
+    _label_card(tmp, cfg, loaded, fingerprint(Path(cfg.source)), int(sum(lengths)))
+
+
+def _merge_videos(cfg: LabelConfig, job: LabelJob, loaded, done, tmp: Path) -> None:
+    """A new dataset from a folder of mp4 files: one episode per file (re-encoded by lerobot's
+    writer: a plain video file has no LeRobot layout to copy into)."""
+    from pipelines.dataset_io import write_dataset
+
+    preds = _predictions(done)
+    specs = _label_features(loaded.cfg.action_names, loaded.cfg.ensemble)
+    first, fps = read_mp4(Path(cfg.source) / job.videos[0])
+    key = f"observation.images.{loaded.cfg.camera}"
+    features = {
+        **specs,
+        key: {"dtype": "video", "shape": first.shape[1:], "names": ["height", "width", "channels"]},
+    }
+
+    def episodes():
+        for item, name in enumerate(job.videos):
+            frames = read_mp4(Path(cfg.source) / name)[0]
+            action, std = preds[item]
+            rows = []
+            for t in range(len(frames)):
+                row = {key: frames[t], "action": action[t]}
+                if ACTION_STD in specs:
+                    row[ACTION_STD] = std[t]
+                rows.append(row)
+            yield rows, f"video {name}"
+
+    write_dataset(tmp, fps=round(fps), features=features, robot_type="unknown", episodes=episodes())
+    _label_card(
+        tmp,
+        cfg,
+        loaded,
+        f"{Path(cfg.source).name} ({len(job.videos)} mp4 files)",
+        sum(len(p[0]) for p in preds.values()),
+    )
+
+
+def _model_digest(folder: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        path = Path(folder) / name
+        digest.update(path.read_bytes() if path.exists() else b"")
+    return digest.hexdigest()[:16]
+
+
+def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
+    """The job, the items to label and the source fingerprint; errors for unusable input."""
+    source = Path(cfg.source)
+    model_camera = loaded.cfg.camera
+    camera = cfg.camera or model_camera
+    if camera != model_camera:
+        raise LabelError(
+            f"{cfg.idm}: the model was trained on camera {model_camera!r}, not {camera!r}"
+        )
+    if (source / "meta" / "info.json").exists():
+        view = open_dataset(source)
+        if "action" in view.features:
+            raise LabelError(
+                f"{source}: the dataset has an action column already; label an action-free "
+                "copy (collect --action-free, or pipelines.label.make_action_free)"
+            )
+        cameras = [k.removeprefix("observation.images.") for k in view.video_keys]
+        if camera not in cameras:
+            raise LabelError(
+                f"{source}: no camera {camera!r} (the model {cfg.idm} was trained on it); "
+                f"the dataset has {cameras}"
+            )
+        job = LabelJob(str(source), str(cfg.idm), camera, cfg.device)
+        return job, [e.index for e in view.episodes], fingerprint(source)
+    videos = tuple(sorted(p.name for p in source.glob("*.mp4"))) if source.is_dir() else ()
+    if not videos:
+        raise LabelError(f"{source}: neither a LeRobot dataset nor a folder of .mp4 files")
+    sizes = {name: (source / name).stat().st_size for name in videos}
+    job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, videos)
+    return job, list(range(len(videos))), json.dumps(sizes, sort_keys=True)
+
+
+def label(
+    cfg: LabelConfig, on_shard: Callable[[Shard, dict, bool], None] | None = None
+) -> list[dict]:
+    """Label every episode (or mp4 file) of ``cfg.source`` into the dataset ``cfg.out``,
+    sharded by episode on ``cfg.executor``; returns the shard summaries."""
+    from labelers.idm import load_idm
+    from labelers.idm.model import resolve_device
+
+    device = str(resolve_device(cfg.device))
+    cfg = LabelConfig(**{**cfg.__dict__, "device": device})
+    loaded = load_idm(Path(cfg.idm))  # validates the folder before any shard runs
+    job, items, source_fp = _plan_source(cfg, loaded)
+    shards = plan_shards(items, cfg.shard_size)
+    fp = {"source": source_fp, "idm": _model_digest(cfg.idm), "camera": job.camera, "kind": "label"}
+
+    def merge(done, tmp: Path) -> None:
+        if job.videos:
+            _merge_videos(cfg, job, loaded, done, tmp)
+        else:
+            _merge_dataset(cfg, loaded, done, tmp)
+
+    return run_sharded(
+        Path(cfg.out),
+        fp,
+        shards,
+        label_shard,
+        job,
+        merge,
+        executor=cfg.executor,
+        resume=cfg.resume,
+        on_shard=on_shard,
+        noun="episodes",
+    )
+
+
+# --- scoring ------------------------------------------------------------------------------
+
+
+class ActionSequencePolicy:
+    """Open-loop execution of given actions (T, A) from a saved model XML and first state
+    ``[time, qpos, qvel]``; zeros after the last action."""
+
+    name = "actions"
+
+    def __init__(self, actions: np.ndarray, model_xml: str, initial_state: np.ndarray):
+        self.actions, self.model_xml, self.initial_state = actions, model_xml, initial_state
+        self._t = 0
+
+    def reset(self, env) -> dict:
+        env.reset_from_xml_string(self.model_xml)
+        env.sim.set_state_from_flattened(self.initial_state)
+        env.sim.forward()
+        # the controllers cached the pose of the reset before set_state; without this the
+        # first delta is applied to that stale pose and the whole replay is offset by ~5 mm
+        for robot in env.robots:
+            for controller in robot.composite_controller.part_controllers.values():
+                controller.update(force=True)
+                controller.reset_goal()
+        self._t = 0
+        return env._get_observations(force_update=True)
+
+    def act(self, observation: dict) -> np.ndarray:
+        t, self._t = self._t, self._t + 1
+        return self.actions[t] if t < len(self.actions) else np.zeros(self.actions.shape[1])
+
+
+_SIM_ENVS: dict = {}
+
+
+def reexecute(args: tuple) -> dict:
+    """Worker: execute ``actions`` (T, A) open-loop from an episode's saved state; returns
+    success (the task criterion at the last frame), eef positions (T, 3) m, final openness."""
+    from evaluators.rollout import run_episode
+    from evaluators.sim_env import make_door_env
+
+    env_cfg, model_xml, initial_state, actions = args
+    if env_cfg not in _SIM_ENVS:
+        _SIM_ENVS[env_cfg] = make_door_env(env_cfg)
+    policy = ActionSequencePolicy(actions, model_xml, initial_state)
+    steps = len(actions)
+    rollout = run_episode(
+        _SIM_ENVS[env_cfg], env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False
+    )
+    return {
+        "success": rollout.success,
+        "eef": rollout.proprio[:, :3].astype(np.float64),
+        "final_openness": float(rollout.openness[-1]),
+    }
+
+
+@dataclass
+class ScoreConfig:
+    labeled: Path
+    ground_truth: Path
+    out: Path
+    sim: bool = False
+    workers: int = 1
+    bootstrap: int = 1000
+    seed: int = 0
+
+
+def bootstrap_interval(
+    per_episode: list[tuple[np.ndarray, np.ndarray]], fn: Callable, draws: int, seed: int
+) -> tuple[float, float] | None:
+    """95% percentile interval of ``fn(pred, true)`` over episodes resampled with
+    replacement; ``per_episode``: (pred (T, A), true (T, A)) pairs. None for one episode."""
+    if len(per_episode) < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(draws):
+        pick = rng.integers(len(per_episode), size=len(per_episode))
+        pred = np.concatenate([per_episode[i][0] for i in pick])
+        true = np.concatenate([per_episode[i][1] for i in pick])
+        value = fn(pred, true)
+        if value is not None:
+            values.append(value)
+    if not values:
+        return None
+    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
+
+
+def _paired_actions(view: DatasetView, gt: dict[int, np.ndarray], names: list[str], where: str):
+    """``{episode: (pred, true)}``, both (T-1, A): every frame but the last, which has no
+    next frame to label from."""
+    from pipelines.idm import feature_names
+
+    if "action" not in view.features:
+        raise LabelError(f"{view.root}: no action column: not a labeled dataset")
+    labeled_names = feature_names(view, "action")
+    if labeled_names != names:
+        raise LabelError(
+            f"{view.root}: action names {labeled_names} differ from the ground truth's {names} ({where})"
+        )
+    pairs = {}
+    for ep in view.episodes:
+        if ep.index not in gt:
+            raise LabelError(f"{where}: no ground-truth actions for episode {ep.index}")
+        pred, true = view.column(ep.index, "action"), gt[ep.index]
+        if pred.shape != true.shape:
+            raise LabelError(
+                f"{where}: episode {ep.index}: labeled actions {pred.shape} but ground truth {true.shape}"
+            )
+        pairs[ep.index] = (pred[:-1], true[:-1])
+    return pairs
+
+
+def _sim_env_config(view: DatasetView):
+    from evaluators.sim_env import DoorEnvConfig
+
+    kwargs = view.dataset_meta.get("env_kwargs", {})
+    return DoorEnvConfig(
+        cameras=(),
+        use_latch=bool(kwargs.get("use_latch", False)),
+        control_freq=int(kwargs.get("control_freq", view.fps)),
+    )
+
+
+def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[int, dict]:
+    """Per episode with saved states: labeled, true and zero actions executed open-loop from
+    the initial state; success and mean / final eef distance (m) to the original episode."""
+    from extractors.scene import read_model_xml
+    from pipelines.parallel import map_ordered
+
+    if not view.extras_dir.is_dir():
+        raise LabelError(f"{view.extras_dir}: --sim needs extras/ with the saved initial states")
+    env_cfg = _sim_env_config(view)
+    jobs, keys = [], []
+    for e in pairs:
+        extras = view.extras(e)
+        xml = read_model_xml(extras.model_path)
+        true = gt[e]
+        for kind, actions in (
+            ("labeled", view.column(e, "action")),
+            ("true", true),
+            ("zero", np.zeros_like(true)),
+        ):
+            jobs.append((env_cfg, xml, extras.states[0], np.asarray(actions, dtype=np.float64)))
+            keys.append((e, kind))
+    results = dict(zip(keys, map_ordered(reexecute, jobs, workers), strict=True))
+    has_eef = (
+        "observation.state" in view.features
+        and (view.features["observation.state"].get("names") or [""])[0] == "eef_pos_x"
+    )
+    out = {}
+    for e in pairs:
+        original = (
+            view.column(e, "observation.state")[:, :3] if has_eef else results[(e, "true")]["eef"]
+        )
+        row = {}
+        for kind in ("labeled", "true", "zero"):
+            r = results[(e, kind)]
+            dist = np.linalg.norm(r["eef"] - original, axis=1)
+            row[f"sim_success/{kind}"] = bool(r["success"])
+            row[f"sim_eef_error_mean_m/{kind}"] = float(dist.mean())
+            row[f"sim_eef_error_final_m/{kind}"] = float(dist[-1])
+            row[f"sim_final_openness/{kind}"] = r["final_openness"]
+        out[e] = row
+    return out
+
+
+def _sim_summary(sim: dict[int, dict]) -> dict:
+    from evaluators.stats import wilson_interval
+
+    n = len(sim)
+    summary = {"episodes": n}
+    for kind in ("labeled", "true", "zero"):
+        wins = sum(row[f"sim_success/{kind}"] for row in sim.values())
+        interval = wilson_interval(wins, n)
+        summary[kind] = {
+            "successes": wins,
+            "success_rate": interval.estimate,
+            "success_rate_wilson95": [interval.low, interval.high],
+            "eef_error_mean_m": float(
+                np.mean([r[f"sim_eef_error_mean_m/{kind}"] for r in sim.values()])
+            ),
+            "eef_error_final_m": float(
+                np.mean([r[f"sim_eef_error_final_m/{kind}"] for r in sim.values()])
+            ),
+        }
+    true_rate = summary["true"]["success_rate"]
+    summary["labeled_over_true"] = (
+        summary["labeled"]["success_rate"] / true_rate if true_rate else None
+    )
+    return summary
+
+
+def score_labels(cfg: ScoreConfig) -> dict:
+    """Score ``cfg.labeled`` against ``cfg.ground_truth`` (and in simulation with ``sim``);
+    writes ``score.parquet`` (one row per episode; also as ``episodes.parquet`` so that
+    ``demoforge query`` reads the folder as an eval run) and ``summary.json``."""
+    from labelers.idm import action_metrics
+
+    view = open_dataset(cfg.labeled)
+    gt, names = read_ground_truth(cfg.ground_truth)
+    pairs = _paired_actions(view, gt, names, str(cfg.ground_truth))
+    rows = []
+    for e, (pred, true) in pairs.items():
+        m = action_metrics(pred, true, names)
+        row = {
+            "episode": e,
+            "frames": m["frames"],
+            "r2_mean": m["r2_mean"],
+            "mse_mean": m["mse_mean"],
+        }
+        row.update({f"r2/{k}": v for k, v in m["r2"].items()})
+        row.update({f"mse/{k}": v for k, v in m["mse"].items()})
+        row["gripper_accuracy"] = m["gripper_accuracy"]
+        rows.append(row)
+    pooled = action_metrics(
+        np.concatenate([p for p, _ in pairs.values()]),
+        np.concatenate([t for _, t in pairs.values()]),
+        names,
+    )
+    episodes = list(pairs.values())
+    intervals = {
+        f"r2/{n}": bootstrap_interval(
+            episodes,
+            lambda p, t, i=i: action_metrics(p, t, names)["r2"][names[i]],
+            cfg.bootstrap,
+            cfg.seed,
+        )
+        for i, n in enumerate(names)
+    }
+    intervals["mse_mean"] = bootstrap_interval(
+        episodes, lambda p, t: float(((p - t) ** 2).mean()), cfg.bootstrap, cfg.seed
+    )
+    summary = {
+        "policy": "idm labels",
+        "labeled": str(cfg.labeled),
+        "ground_truth": str(cfg.ground_truth),
+        "episodes": len(rows),
+        "scored_frames": "every frame but each episode's last (no next frame to label from)",
+        **{
+            k: pooled[k]
+            for k in ("r2", "mse", "r2_mean", "r2_min", "mse_mean", "gripper_accuracy", "frames")
+        },
+        "bootstrap95_over_episodes": intervals,
+    }
+    if cfg.sim:
+        sim = _sim_scores(view, pairs, gt, cfg.workers)
+        for row in rows:
+            row.update(sim[row["episode"]])
+        summary["sim"] = _sim_summary(sim)
+    table = pa.Table.from_pylist(rows)
+    with atomic_output_dir(Path(cfg.out)) as tmp:
+        tmp.mkdir(parents=True)
+        pq.write_table(table, tmp / "score.parquet")
+        pq.write_table(table, tmp / "episodes.parquet")
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    return summary

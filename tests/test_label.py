@@ -1,0 +1,215 @@
+"""The Label pipeline on a real collected Door dataset: action-free copies, IDM training on a
+dataset, labeling on the shard executor, scoring against true actions and in simulation."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from labelers.idm import IDMLoadError, TrainSettings, load_idm
+from pipelines.cli import app
+from pipelines.dataset_io import load_lerobot, open_dataset
+from pipelines.idm import IDMTrainConfig, train_on_dataset
+from pipelines.label import (
+    GROUND_TRUTH,
+    LabelConfig,
+    LabelError,
+    ScoreConfig,
+    label,
+    make_action_free,
+    read_ground_truth,
+    score_labels,
+)
+from pipelines.shards import ShardError
+
+runner = CliRunner()
+# a floor well under what this tiny model reaches on its own training episodes, far above
+# what an untrained or constant predictor gets (R² <= 0)
+IN_DISTRIBUTION_R2_FLOOR = 0.3
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    # the test machines are shared: a single thread is much faster than oversubscribed ones
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def idm_model(door_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("idm") / "model"
+    settings = TrainSettings(
+        steps=400, batch=32, lr=1e-3, warmup_steps=20, val_every=200, ensemble=2, device="cpu"
+    )
+    cfg = IDMTrainConfig(
+        dataset=door_dataset,
+        out=out,
+        val_episodes=[2],
+        image_size=24,
+        channels=16,
+        settings=settings,
+    )
+    return out, train_on_dataset(cfg)
+
+
+@pytest.fixture(scope="module")
+def action_free(door_dataset, tmp_path_factory):
+    return make_action_free(door_dataset, tmp_path_factory.mktemp("af") / "door_af")
+
+
+@pytest.fixture(scope="module")
+def labeled(action_free, idm_model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("labeled") / "door_labeled"
+    label(LabelConfig(source=action_free, out=out, idm=idm_model[0], shard_size=2))
+    return out
+
+
+def test_training_beats_constant_mean_and_writes_a_model_folder(idm_model):
+    folder, metrics = idm_model
+    assert {p.name for p in folder.iterdir()} >= {
+        "model.safetensors",
+        "config.json",
+        "metrics.json",
+        "train_log.jsonl",
+    }
+    assert metrics["val_episodes"] == [2] and metrics["train_episodes"] == [0, 1]
+    assert metrics["ensemble"]["mse_mean"] < metrics["constant_mean"]["mse_mean"]
+    assert len(metrics["members"]) == 2
+    log = [json.loads(line) for line in (folder / "train_log.jsonl").read_text().splitlines()]
+    assert [(r["seed"], r["step"]) for r in log] == [(0, 200), (0, 400), (1, 200), (1, 400)]
+    cfg = load_idm(folder).cfg
+    assert cfg.camera == "agentview" and cfg.ensemble == 2
+
+
+def test_action_free_copy_has_no_action_and_keeps_the_truth(door_dataset, action_free):
+    info = json.loads((action_free / "meta" / "info.json").read_text())
+    assert "action" not in info["features"]
+    for path in (action_free / "data").rglob("*.parquet"):
+        assert "action" not in pq.read_schema(path).names
+    dataset = load_lerobot(action_free)
+    assert "action" not in dataset[0] and "observation.images.agentview" in dataset[0]
+    source = open_dataset(door_dataset)
+    truth, names = read_ground_truth(action_free / GROUND_TRUTH)
+    assert names == source.features["action"]["names"]
+    for ep in source.episodes:
+        np.testing.assert_array_equal(truth[ep.index], source.column(ep.index, "action"))
+    for video in (door_dataset / "videos").rglob("*.mp4"):  # copied, not re-encoded
+        assert (action_free / video.relative_to(door_dataset)).read_bytes() == video.read_bytes()
+    assert (action_free / "extras" / "episode_000000" / "states.npz").exists()
+
+
+def test_labeled_dataset_loads_with_training_action_names(door_dataset, labeled, idm_model):
+    dataset = load_lerobot(labeled)
+    names = open_dataset(door_dataset).features["action"]["names"]
+    assert dataset.meta.features["action"]["names"] == names
+    assert dataset.meta.features["action.std"]["shape"] == (len(names),)
+    assert tuple(dataset[0]["action"].shape) == (len(names),)
+    assert dataset.meta.stats["action"]["mean"].shape == (len(names),)
+    view = open_dataset(labeled)
+    std = view.column(1, "action.std")
+    assert (std >= 0).all() and std.max() > 0  # two members disagree somewhere
+    card = (labeled / "README.md").read_text()
+    assert "idm validation r2" in card and str(idm_model[0]) in card
+
+
+def test_labels_of_known_episodes_reach_the_r2_floor(labeled, action_free, tmp_path):
+    summary = score_labels(ScoreConfig(labeled, action_free, tmp_path / "score"))
+    rows = pq.read_table(tmp_path / "score" / "score.parquet").to_pylist()
+    assert [r["episode"] for r in rows] == [0, 1, 2]
+    train_rows = [r for r in rows if r["episode"] in (0, 1)]
+    assert min(r["r2_mean"] for r in train_rows) >= IN_DISTRIBUTION_R2_FLOOR
+    assert summary["gripper_accuracy"] > 0.8
+    assert set(summary["r2"]) == set(read_ground_truth(action_free)[1])
+    assert (tmp_path / "score" / "episodes.parquet").exists()
+
+
+def test_sim_reexecution_true_actions_reproduce_the_episode(labeled, action_free, tmp_path):
+    summary = score_labels(ScoreConfig(labeled, action_free, tmp_path / "score", sim=True))
+    sim = summary["sim"]
+    original = [
+        json.loads((action_free / "extras" / f"episode_{e:06d}" / "ep_meta.json").read_text())
+        for e in range(3)
+    ]
+    assert sim["true"]["successes"] == sum(m["success"] for m in original) == 3
+    assert sim["true"]["eef_error_mean_m"] < 1e-3  # the upper bound really reproduces
+    assert sim["zero"]["successes"] == 0  # and the lower bound really fails
+    rows = pq.read_table(tmp_path / "score" / "score.parquet").to_pylist()
+    assert all(r["sim_eef_error_final_m/zero"] > 0.05 for r in rows)
+
+
+def test_label_refuses_a_model_for_another_camera(action_free, idm_model, tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(idm_model[0], model)
+    raw = json.loads((model / "config.json").read_text())
+    raw["camera"] = "robot0_eye_in_hand"
+    (model / "config.json").write_text(json.dumps(raw))
+    out = tmp_path / "out"
+    with pytest.raises(LabelError, match="no camera 'robot0_eye_in_hand'"):
+        label(LabelConfig(source=action_free, out=out, idm=model))
+    assert not out.exists()
+
+
+def test_label_refuses_a_corrupt_model(action_free, idm_model, tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(idm_model[0], model)
+    (model / "model.safetensors").write_bytes(b"\x00" * 64)
+    out = tmp_path / "out"
+    with pytest.raises(IDMLoadError, match="cannot read safetensors"):
+        label(LabelConfig(source=action_free, out=out, idm=model))
+    assert not out.exists()
+
+
+def _write_mp4(path, frames: np.ndarray, fps: int = 20) -> None:
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=fps)
+        stream.width, stream.height = frames.shape[2], frames.shape[1]
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def test_mp4_folder_is_labeled_and_a_short_video_is_an_error(door_dataset, idm_model, tmp_path):
+    from pipelines.idm import episode_frames
+
+    frames = episode_frames(open_dataset(door_dataset), 2, "agentview", 48)
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    _write_mp4(videos / "clip_a.mp4", frames[:30])
+    out = tmp_path / "labeled"
+    label(LabelConfig(source=videos, out=out, idm=idm_model[0]))
+    dataset = load_lerobot(out)
+    assert dataset.meta.total_episodes == 1 and dataset.meta.total_frames == 30
+    assert dataset.meta.features["action"]["names"] == load_idm(idm_model[0]).cfg.action_names
+    _write_mp4(videos / "clip_b.mp4", frames[:1])
+    with pytest.raises(ShardError, match="clip_b.mp4.*1 frames; frame gap 1 needs at least 2"):
+        label(LabelConfig(source=videos, out=tmp_path / "labeled2", idm=idm_model[0]))
+    assert not (tmp_path / "labeled2").exists()
+
+
+def test_cli_label_and_score(action_free, idm_model, tmp_path):
+    out = tmp_path / "cli_labeled"
+    result = runner.invoke(
+        app, ["label", str(action_free), str(out), "--idm", str(idm_model[0]), "--device", "cpu"]
+    )
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["label", "score", str(out), "--ground-truth", str(action_free)])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "cli_labeled_score" / "summary.json").read_text())
+    assert summary["episodes"] == 3 and summary["policy"] == "idm labels"
+    again = runner.invoke(
+        app, ["label", str(action_free), str(out), "--idm", str(idm_model[0]), "--resume"]
+    )
+    assert again.exit_code == 0, again.output
