@@ -81,16 +81,29 @@ def collect(
         bool, typer.Option(help="Use the Door's latch (the handle must be turned).")
     ] = False,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 1,
+    action_free: Annotated[
+        bool,
+        typer.Option(help="Drop the action column; true actions go to ground_truth/ for scoring."),
+    ] = False,
+    visual_shift: Annotated[
+        str, typer.Option(help="Rendering shift: none, light, camera or texture.")
+    ] = "none",
 ) -> None:
     """Record scripted-expert demonstrations of a door task as a LeRobot v3.0 dataset with
     RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card."""
     from evaluators.sim_env import SUPPORTED_ENVS, DoorEnvConfig
+    from evaluators.visual_shift import VISUAL_SHIFTS
     from pipelines.atomic import OutputExistsError
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
 
     if env not in SUPPORTED_ENVS:
         _fail(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
+    if visual_shift not in VISUAL_SHIFTS:
+        _fail(f"unknown visual shift {visual_shift!r}; choose {', '.join(VISUAL_SHIFTS)}")
+    if action_free and out.exists():
+        _fail(f"{out} already exists; choose another output")
+    final_out, out = out, (out.with_name(f".{out.name}.with-actions") if action_free else out)
     cfg = CollectConfig(
         out=out,
         episodes=episodes,
@@ -98,13 +111,26 @@ def collect(
         max_steps=max_steps,
         workers=workers,
         env=DoorEnvConfig(
-            cameras=parse_cameras(cameras), image_size=image_size, use_latch=use_latch
+            cameras=parse_cameras(cameras),
+            image_size=image_size,
+            use_latch=use_latch,
+            visual_shift=visual_shift,
         ),
     )
     try:
         report = collect_with_progress(cfg, run_collect)
-    except OutputExistsError as exc:
+        if action_free:
+            from pipelines.label import make_action_free
+
+            make_action_free(out, final_out)
+            report.out = final_out
+    except (OutputExistsError, ValueError) as exc:
         _fail(str(exc))
+    finally:
+        if action_free:
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
     console.print(
         f"wrote {report.out}: {report.episodes} episodes, {report.frames} frames, "
         f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})"
@@ -221,6 +247,10 @@ def view(
     serve: Annotated[
         int | None, typer.Option(help="Serve the recording over gRPC on this port.")
     ] = None,
+    ground_truth: Annotated[
+        Path | None,
+        typer.Option(help="Labeled dataset: overlay these true actions on the predicted ones."),
+    ] = None,
 ) -> None:
     """Show a dataset episode in Rerun: camera frames, named state/action series on the
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
@@ -232,7 +262,11 @@ def view(
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     try:
-        if (path / "episodes.parquet").exists() and (path / "summary.json").exists():
+        if ground_truth is not None:
+            from pipelines.view import view_labeled
+
+            rows = view_labeled(path, episode, ground_truth, Sink(rrd, spawn, serve))
+        elif (path / "episodes.parquet").exists() and (path / "summary.json").exists():
             rows = view_eval_run(path, Sink(rrd, spawn, serve))
         else:
             rows = view_dataset(path, episode, Sink(rrd, spawn, serve))
@@ -483,6 +517,9 @@ def idm_train_cmd(
         int, typer.Option(min=1, help="K members with seeds S..S+K-1 (uncertainty).")
     ] = 1,
     seed: Annotated[int, typer.Option(help="Seed of the first member.")] = 0,
+    threads: Annotated[
+        int, typer.Option(min=0, help="torch CPU threads (0: torch's default).")
+    ] = 0,
 ) -> None:
     """Train UniPi's inverse-dynamics model on a dataset's episodes that have actions; the best
     validation checkpoint of each member is kept. Writes model.safetensors, config.json,
@@ -491,6 +528,10 @@ def idm_train_cmd(
     from pipelines.augment import parse_episode_spec
     from pipelines.idm import IDMTrainConfig, train_on_dataset
 
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
     settings = TrainSettings(
         steps=steps,
         batch=batch,
@@ -567,6 +608,9 @@ def label_cmd(
     resume: Annotated[bool, typer.Option(help="Reuse finished shards of the same run.")] = False,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
     shard_size: Annotated[int, typer.Option(min=1, help="Episodes per shard.")] = 4,
+    threads: Annotated[
+        int, typer.Option(min=0, help="torch CPU threads per worker (0: torch's default).")
+    ] = 0,
 ) -> None:
     """Predict the action of every frame transition of every video and write a LeRobot v3.0
     dataset (videos copied) with action (the training dataset's names and order), action.std
@@ -586,6 +630,7 @@ def label_cmd(
             executor=ExecutorConfig(executor, workers, ray_address, gpus),
             resume=resume,
             shard_size=shard_size,
+            threads=threads,
         )
         with progress_bar() as bar:
             task = bar.add_task("label", total=None, status="")

@@ -138,6 +138,7 @@ class LabelJob:
     device: str = "cpu"
     videos: tuple[str, ...] = ()
     batch: int = 256
+    threads: int = 0  # torch CPU threads in the worker; 0 keeps torch's default
 
 
 @dataclass
@@ -150,6 +151,7 @@ class LabelConfig:
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     resume: bool = False
     shard_size: int = 4
+    threads: int = 0
 
 
 _MODELS: dict[tuple[str, str], object] = {}
@@ -194,6 +196,10 @@ def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
     ``std`` (T, A) float32 in action units."""
     from labelers.idm import VideoTooShortError, label_video
 
+    if job.threads:
+        import torch
+
+        torch.set_num_threads(job.threads)
     loaded = _model(job)
     frames_total = 0
     for item in shard.items:
@@ -374,13 +380,13 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
                 f"{source}: no camera {camera!r} (the model {cfg.idm} was trained on it); "
                 f"the dataset has {cameras}"
             )
-        job = LabelJob(str(source), str(cfg.idm), camera, cfg.device)
+        job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, threads=cfg.threads)
         return job, [e.index for e in view.episodes], fingerprint(source)
     videos = tuple(sorted(p.name for p in source.glob("*.mp4"))) if source.is_dir() else ()
     if not videos:
         raise LabelError(f"{source}: neither a LeRobot dataset nor a folder of .mp4 files")
     sizes = {name: (source / name).stat().st_size for name in videos}
-    job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, videos)
+    job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, videos, threads=cfg.threads)
     return job, list(range(len(videos))), json.dumps(sizes, sort_keys=True)
 
 

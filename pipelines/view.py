@@ -188,3 +188,60 @@ def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
                 rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
                 counts[name] += 1
     return {f"episodes/{k}": v for k, v in counts.items()}
+
+
+def view_labeled(
+    root: Path, episode: int, ground_truth: Path, sink: Sink = Sink()
+) -> dict[str, int]:
+    """A labeled episode (``demoforge label``) with its true actions: the camera frames and,
+    per action dimension, one plot with the true and the predicted series overlaid
+    (``actions/<name>/true``, ``actions/<name>/predicted``) on ``frame_index``; returns rows
+    logged per entity path."""
+    from pipelines.label import read_ground_truth
+
+    view = open_dataset(root)
+    if "action" not in view.features:
+        raise ValueError(f"{root}: no action column: not a labeled dataset")
+    names = _names(view, "action")
+    truth, truth_names = read_ground_truth(ground_truth)
+    if truth_names != names or episode not in truth:
+        raise ValueError(
+            f"{ground_truth}: no true actions named {names} for episode {episode} of {root}"
+        )
+    predicted, true = view.column(episode, "action"), truth[episode]
+    ep = view.episode(episode)
+    layout = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                *[rrb.Spatial2DView(origin=k, name=k.rsplit(".", 1)[-1]) for k in view.video_keys]
+            ),
+            rrb.Grid(*[rrb.TimeSeriesView(origin=f"actions/{n}", name=n) for n in names]),
+        ),
+        collapse_panels=True,
+    )
+    rows: dict[str, int] = {}
+    with recording(f"{Path(root).name}/labels_{episode}", sink, layout) as rec:
+        for n in names:
+            rec.log(
+                f"actions/{n}/true",
+                rr.SeriesLines(names="true", colors=[30, 144, 255]),
+                static=True,
+            )
+            rec.log(
+                f"actions/{n}/predicted",
+                rr.SeriesLines(names="predicted", colors=[255, 140, 0]),
+                static=True,
+            )
+        videos = {key: read_video_frames(*ep.videos[key]) for key in view.video_keys}
+        for t in range(ep.length):
+            rec.set_time("frame_index", sequence=t)
+            for key, video in videos.items():
+                if t < len(video):
+                    rec.log(key, rr.Image(video[t]))
+                    rows[key] = rows.get(key, 0) + 1
+            for i, n in enumerate(names):
+                for kind, values in (("true", true), ("predicted", predicted)):
+                    path = f"actions/{n}/{kind}"
+                    rec.log(path, rr.Scalars(float(values[t, i])))
+                    rows[path] = rows.get(path, 0) + 1
+    return rows

@@ -213,3 +213,20 @@ def test_cli_label_and_score(action_free, idm_model, tmp_path):
         app, ["label", str(action_free), str(out), "--idm", str(idm_model[0]), "--resume"]
     )
     assert again.exit_code == 0, again.output
+
+
+def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path):
+    from pipelines.view import Sink, view_labeled
+    from tests.test_view import _column, read_rrd
+
+    rrd = tmp_path / "labels.rrd"
+    view_labeled(labeled, 1, action_free, Sink(rrd=rrd))
+    chunks = read_rrd(rrd)
+    truth, names = read_ground_truth(action_free)
+    predicted = open_dataset(labeled).column(1, "action")
+    for i, name in enumerate(names):
+        true_series = _column(chunks[f"/actions/{name}/true"], "Scalars:scalars")
+        pred_series = _column(chunks[f"/actions/{name}/predicted"], "Scalars:scalars")
+        np.testing.assert_allclose(true_series.ravel(), truth[1][:, i], atol=1e-6)
+        np.testing.assert_allclose(pred_series.ravel(), predicted[:, i], atol=1e-6)
+    assert "/observation.images.agentview" in chunks
