@@ -230,3 +230,16 @@ def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path
         np.testing.assert_allclose(true_series.ravel(), truth[1][:, i], atol=1e-6)
         np.testing.assert_allclose(pred_series.ravel(), predicted[:, i], atol=1e-6)
     assert "/observation.images.agentview" in chunks
+
+
+def test_cli_idm_train_and_its_bad_input(door_dataset, tmp_path):
+    out = tmp_path / "m"
+    base = ["idm", "train", str(door_dataset), str(out), "--val-episodes", "2"]
+    bad = runner.invoke(app, [*base, "--camera", "nope", "--steps", "5"])
+    assert bad.exit_code == 2 and "no camera 'nope'" in bad.output and not out.exists()
+    small = ["--steps", "20", "--val-every", "10", "--image-size", "16", "--channels", "8"]
+    result = runner.invoke(app, [*base, *small, "--device", "cpu", "--threads", "1"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["settings"]["steps"] == 20 and metrics["val_episodes"] == [2]
+    assert "validation R²" in result.output
