@@ -30,6 +30,15 @@ from labelers.idm.model import Normalisation
 NAMES = ["dx", "dy", "gripper"]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    # the test machines are shared: a single thread is much faster than oversubscribed ones
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _cfg(**kw) -> IDMConfig:
     norm = Normalisation([0.0] * 3, [1.0] * 3)
     return IDMConfig(
@@ -172,9 +181,23 @@ def test_training_beats_the_constant_mean_predictor():
     train = [_moving_square_episode(i, rng) for i in range(6)]
     val = [_moving_square_episode(10 + i, rng) for i in range(2)]
     cfg = IDMConfig(action_names=NAMES, camera="synthetic", image_size=16, channels=16)
-    settings = TrainSettings(steps=300, batch=32, lr=3e-3, warmup_steps=20, val_every=100)
+    settings = TrainSettings(steps=200, batch=32, lr=3e-3, warmup_steps=20, val_every=100)
     cfg, result = train_idm(cfg, train, val, settings)
     ens, const = result.metrics["ensemble"], result.metrics["constant_mean"]
-    assert ens["mse_mean"] < 0.5 * const["mse_mean"]
-    assert ens["r2"]["dx"] > 0.5 and ens["r2"]["dy"] > 0.5
-    assert [row["step"] for row in result.log] == [100, 200, 300]
+    assert ens["mse_mean"] < 0.2 * const["mse_mean"]  # seen: 0.01 vs 0.67
+    assert ens["r2"]["dx"] > 0.8 and ens["r2"]["dy"] > 0.8  # seen: 0.99, 0.97
+    assert [row["step"] for row in result.log] == [100, 200]
+
+
+def test_label_video_with_a_frame_gap_covers_every_frame():
+    cfg = _cfg(frame_gap=3)
+    cfg.ensemble = 2
+    models = [build_model(cfg, seed=s).eval() for s in (0, 1)]
+    frames = np.random.default_rng(0).integers(0, 256, size=(10, 20, 20, 3), dtype=np.uint8)
+    mean, std = label_video(models, cfg, frames)
+    assert mean.shape == std.shape == (10, 3) and mean.dtype == np.float32
+    np.testing.assert_array_equal(mean[-1], mean[-2])  # the last frame repeats
+    assert (std > 0).all()  # two differently initialised members disagree
+    # the mean over members of each member's window average
+    singles = [label_video([m], cfg, frames)[0] for m in models]
+    np.testing.assert_allclose(mean, np.mean(singles, axis=0), rtol=1e-5, atol=1e-6)
