@@ -681,3 +681,64 @@ def score_labels(cfg: ScoreConfig) -> dict:
         pq.write_table(table, tmp / "episodes.parquet")
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     return summary
+
+
+# --- the demo's label stage ----------------------------------------------------------------
+
+
+@dataclass
+class LabelStageConfig:
+    """Train an IDM on ``dataset`` (unless ``idm`` is given), collect ``held_episodes``
+    action-free episodes from ``seed`` per visual shift in ``shifts``, label and score them."""
+
+    dataset: Path
+    out: Path
+    val_episodes: list[int] | None = None
+    idm: Path | None = None
+    steps: int = 1500
+    lr: float = 1e-3
+    image_size: int = 32
+    held_episodes: int = 4
+    seed: int = 1000
+    shifts: tuple[str, ...] = ("none", "camera")
+    workers: int = 1
+
+
+def label_stage(cfg: LabelStageConfig) -> dict:
+    """Returns ``{"idm": folder, "validation": metrics, "scores": {shift: summary}}``; every
+    output goes under ``cfg.out`` (idm/, held_<shift>/, labeled_<shift>/, score_<shift>/)."""
+    from evaluators.sim_env import DoorEnvConfig
+    from labelers.idm import TrainSettings, load_idm
+    from pipelines.collect import CollectConfig, collect
+    from pipelines.idm import IDMTrainConfig, train_on_dataset
+
+    out = Path(cfg.out)
+    idm = cfg.idm or out / "idm"
+    if cfg.idm is None:
+        settings = TrainSettings(steps=cfg.steps, lr=cfg.lr, val_every=max(cfg.steps // 4, 1))
+        train_on_dataset(
+            IDMTrainConfig(
+                cfg.dataset,
+                idm,
+                val_episodes=cfg.val_episodes,
+                image_size=cfg.image_size,
+                settings=settings,
+            )
+        )
+    view = open_dataset(cfg.dataset)
+    size = int(view.features[f"observation.images.{load_idm(idm).cfg.camera}"]["shape"][0])
+    scores = {}
+    for shift in cfg.shifts:
+        held, raw = out / f"held_{shift}", out / f".held_{shift}.with-actions"
+        env = DoorEnvConfig(image_size=size, visual_shift=shift)
+        try:
+            collect(CollectConfig(raw, cfg.held_episodes, cfg.seed, workers=cfg.workers, env=env))
+            make_action_free(raw, held)
+        finally:
+            shutil.rmtree(raw, ignore_errors=True)
+        labeled = out / f"labeled_{shift}"
+        label(LabelConfig(held, labeled, idm, executor=ExecutorConfig(workers=cfg.workers)))
+        scores[shift] = score_labels(
+            ScoreConfig(labeled, held, out / f"score_{shift}", sim=True, workers=cfg.workers)
+        )
+    return {"idm": str(idm), "validation": load_idm(idm).metrics, "scores": scores}
