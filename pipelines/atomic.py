@@ -38,6 +38,28 @@ def atomic_output_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+class OverlapError(ValueError):
+    """An output would be written inside an input, or an input lies inside the output."""
+
+
+def check_disjoint(out: Path, inputs: list[Path]) -> None:
+    """Refuse an ``out`` that is an input, lies inside one, or contains one (before any work:
+    a run writes ``out``'s temporary siblings next to it, so inside means inside)."""
+    out_resolved = Path(out).resolve()
+    for source in inputs:
+        source_resolved = Path(source).resolve()
+        if out_resolved == source_resolved:
+            raise OverlapError(f"{out}: the output is the input {source}; choose another output")
+        if out_resolved.is_relative_to(source_resolved):
+            raise OverlapError(
+                f"{out}: the output lies inside the input {source}; choose a folder outside it"
+            )
+        if source_resolved.is_relative_to(out_resolved):
+            raise OverlapError(
+                f"{out}: the output would contain the input {source}; choose another output"
+            )
+
+
 def remove_leftovers(out: Path) -> None:
     """Remove the temporary siblings (``.OUT.tmp-*``, ``.OUT.work-*``, ``.OUT.old-*``) that a
     killed run of ``out`` left behind."""

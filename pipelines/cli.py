@@ -15,12 +15,16 @@ import logging  # noqa: E402
 # lerobot logs a long traceback when torchcodec cannot load FFmpeg; we pick pyav explicitly.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+from collections.abc import Iterator  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated  # noqa: E402
 
 import typer  # noqa: E402
+from rich.text import Text  # noqa: E402
 
 from pipelines import __version__  # noqa: E402
+from pipelines.cli_types import parse_cameras, parse_episode_spec  # noqa: E402
 from pipelines.progress import console, progress_bar  # noqa: E402
 
 app = typer.Typer(
@@ -51,12 +55,53 @@ def main(
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}")
+    """One short error line, printed as text (never as markup: paths may contain brackets)."""
+    console.print(Text.assemble(("error: ", "bold red"), str(message)))
     raise typer.Exit(code=2)
 
 
-def parse_cameras(text: str) -> tuple[str, ...]:
-    return tuple(c.strip() for c in text.split(",") if c.strip())
+@contextmanager
+def user_errors() -> Iterator[None]:
+    """Every user error (bad input, bad option, existing output) becomes ``_fail``: one
+    message naming the file, episode and frame, exit status 2, no traceback."""
+    from evaluators.policies.registry import PolicySpecError
+
+    try:
+        yield
+    except (ValueError, FileExistsError, PolicySpecError) as exc:
+        _fail(str(exc))
+
+
+def executor_config(kind: str, workers: int, ray_address: str | None):
+    from pipelines.shards import ExecutorConfig
+
+    return ExecutorConfig(kind=kind, workers=workers, ray_address=ray_address)
+
+
+WorkersOpt = Annotated[
+    int, typer.Option(min=1, help="Worker processes (local) or CPUs of a local Ray.")
+]
+ExecutorOpt = Annotated[
+    str, typer.Option(help="Where shards run: local (spawned processes) or ray.")
+]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Ray cluster to connect to (e.g. ray://head:10001 or auto); without it, --executor "
+        "ray starts a local Ray with --workers CPUs."
+    ),
+]
+ShardSizeOpt = Annotated[
+    int | None,
+    typer.Option(min=1, help="Items (episodes, seeds) per shard; default: about 64 shards."),
+]
+ResumeOpt = Annotated[
+    bool,
+    typer.Option(
+        help="Continue an interrupted run: finished shards of the same input and options are "
+        "kept; other work is refused, naming what differs."
+    ),
+]
 
 
 @app.command()
@@ -77,37 +122,52 @@ def collect(
         typer.Option(help="Comma-separated robosuite cameras, e.g. agentview,robot0_eye_in_hand."),
     ] = "agentview",
     max_steps: Annotated[int, typer.Option(min=1, help="Frames per episode at most.")] = 300,
+    settle_steps: Annotated[
+        int, typer.Option(min=1, help="Frames recorded after success before the episode ends.")
+    ] = 10,
     use_latch: Annotated[
         bool, typer.Option(help="Use the Door's latch (the handle must be turned).")
     ] = False,
-    workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 1,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
 ) -> None:
     """Record scripted-expert demonstrations of a door task as a LeRobot v3.0 dataset with
-    RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card."""
+    RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card.
+
+    Runs as shards of seeds; --resume continues an interrupted run of the same options."""
     from evaluators.sim_env import SUPPORTED_ENVS, DoorEnvConfig
-    from pipelines.atomic import OutputExistsError
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
 
     if env not in SUPPORTED_ENVS:
         _fail(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
-    cfg = CollectConfig(
-        out=out,
-        episodes=episodes,
-        seed=seed,
-        max_steps=max_steps,
-        workers=workers,
-        env=DoorEnvConfig(
-            cameras=parse_cameras(cameras), image_size=image_size, use_latch=use_latch
-        ),
-    )
-    try:
+    with user_errors():
+        cfg = CollectConfig(
+            out=out,
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            settle_steps=settle_steps,
+            env=DoorEnvConfig(
+                cameras=parse_cameras(cameras), image_size=image_size, use_latch=use_latch
+            ),
+            executor=executor_config(executor, workers, ray_address),
+            resume=resume,
+            shard_size=shard_size,
+        )
         report = collect_with_progress(cfg, run_collect)
-    except OutputExistsError as exc:
-        _fail(str(exc))
+    if report.skipped:
+        console.print(
+            f"{out} is complete already for these options (--resume): nothing to do", markup=False
+        )
+        return
     console.print(
         f"wrote {report.out}: {report.episodes} episodes, {report.frames} frames, "
-        f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})"
+        f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})",
+        markup=False,
     )
 
 
@@ -116,11 +176,11 @@ def collect_with_progress(cfg, run_collect):
         task = bar.add_task("collect", total=cfg.episodes, status="")
         successes = [0]
 
-        def tick(rollout) -> None:
-            successes[0] += int(rollout.success)
-            bar.update(task, advance=1, status=f"success {successes[0]}")
+        def tick(episodes: int, won: int) -> None:
+            successes[0] += won
+            bar.update(task, advance=episodes, status=f"success {successes[0]}")
 
-        return run_collect(cfg, on_episode=tick)
+        return run_collect(cfg, on_episodes=tick)
 
 
 @app.command()
@@ -132,11 +192,19 @@ def augment(
     concat_state: Annotated[
         bool, typer.Option(help="Also append the 11 handle values to observation.state.")
     ] = False,
-    episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Worker processes for replay.")] = 1,
-    resume: Annotated[
-        bool, typer.Option(help="Reuse finished episodes of an interrupted run.")
+    as_environment_state: Annotated[
+        bool,
+        typer.Option(
+            help="Write the 11 handle values as observation.environment_state (LeRobot's slot "
+            "for privileged object state, read by ACT and diffusion) instead of separate keys."
+        ),
     ] = False,
+    episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
     door_joint: Annotated[
         str | None, typer.Option(help="Door hinge joint name (overrides discovery).")
     ] = None,
@@ -144,34 +212,48 @@ def augment(
         str | None, typer.Option(help="Handle site/body/geom name (overrides discovery).")
     ] = None,
     eef: Annotated[str | None, typer.Option(help="End-effector site/body name.")] = None,
+    allow_fidelity_error: Annotated[
+        bool,
+        typer.Option(
+            help="Write episodes whose replayed eef is more than 1 cm from the recorded one "
+            "(by default that is an error naming the episode and frame)."
+        ),
+    ] = False,
 ) -> None:
     """Replay the saved MuJoCo states of every episode and write a new dataset with handle
-    features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction."""
+    features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction.
+
+    Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
+    continues an interrupted run of the same input and options."""
     from extractors.episode_features import Overrides
-    from pipelines.augment import AugmentConfig, parse_episode_spec
+    from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
 
-    cfg = AugmentConfig(
-        source=source,
-        out=out,
-        concat_state=concat_state,
-        episodes=parse_episode_spec(episodes),
-        workers=workers,
-        resume=resume,
-        overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef),
-    )
-    try:
+    with user_errors():
+        cfg = AugmentConfig(
+            source=source,
+            out=out,
+            concat_state=concat_state,
+            as_environment_state=as_environment_state,
+            episodes=parse_episode_spec(episodes),
+            executor=executor_config(executor, workers, ray_address),
+            resume=resume,
+            shard_size=shard_size,
+            overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef),
+            allow_fidelity_error=allow_fidelity_error,
+        )
         report = augment_with_progress(cfg, run_augment)
-    except (ValueError, FileExistsError) as exc:
-        _fail(str(exc))
     if report.skipped:
-        console.print(f"{out} is complete already (--resume): nothing to do")
+        console.print(
+            f"{out} is complete already for this input and options (--resume): nothing to do",
+            markup=False,
+        )
         return
-    for warning in report.warnings:
-        console.print(f"[yellow]warning:[/] {warning}")
     error = report.max_eef_error
     fidelity = f", max eef replay error {error:.2e} m" if error is not None else ""
-    console.print(f"wrote {report.out}: {len(report.episodes)} episodes augmented{fidelity}")
+    console.print(
+        f"wrote {report.out}: {report.episodes} episodes augmented{fidelity}", markup=False
+    )
 
 
 def augment_with_progress(cfg, run_augment):
@@ -180,9 +262,7 @@ def augment_with_progress(cfg, run_augment):
     total = len(cfg.episodes) if cfg.episodes else len(open_dataset(cfg.source).episodes)
     with progress_bar() as bar:
         task = bar.add_task("augment", total=total, status="")
-        return run_augment(
-            cfg, on_episode=lambda ep: bar.update(task, advance=1, status=ep.target_door)
-        )
+        return run_augment(cfg, on_episodes=lambda n: bar.update(task, advance=n))
 
 
 @app.command()
@@ -306,6 +386,10 @@ def eval_sim_cmd(
     workers: Annotated[
         int, typer.Option(min=1, help="Worker processes; results do not depend on it.")
     ] = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
     success: Annotated[
         str, typer.Option(help="Success criterion: env, any-door or all-doors.")
     ] = "env",
@@ -338,6 +422,10 @@ def eval_sim_cmd(
         videos=videos,
         rrd=rrd,
         dataset=dataset,
+        executor=executor,
+        ray_address=ray_address,
+        resume=resume,
+        shard_size=shard_size,
     )
     try:
         summary = eval_sim_with_progress(cfg, eval_sim)
@@ -355,11 +443,11 @@ def eval_sim_with_progress(cfg, run):
         task = bar.add_task(f"eval {cfg.policy}", total=cfg.episodes, status="")
         wins = [0]
 
-        def tick(result) -> None:
-            wins[0] += int(result.success)
-            bar.update(task, advance=1, status=f"success {wins[0]}")
+        def tick(episodes: int, successes: int) -> None:
+            wins[0] += successes
+            bar.update(task, advance=episodes, status=f"success {wins[0]}")
 
-        return run(cfg, on_episode=tick)
+        return run(cfg, on_episodes=tick)
 
 
 @eval_app.command("offline")
@@ -372,7 +460,6 @@ def eval_offline_cmd(
     """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
     units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
     from evaluators.policies.registry import PolicySpecError
-    from pipelines.augment import parse_episode_spec
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
 
     cfg = OfflineEvalConfig(
@@ -426,7 +513,6 @@ def train(
     """Train a LeRobot policy with lerobot-train itself, offline on the CPU (no hub, no
     wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model.
     lerobot-train's log is written to OUT/train_log.txt as it runs."""
-    from pipelines.augment import parse_episode_spec
     from pipelines.train import TrainConfig, TrainError, train_policy
 
     cfg = TrainConfig(

@@ -3,8 +3,10 @@ a LeRobot v3.0 dataset with RoboCasa-style ``extras/`` (saved states, model, epi
 
 from __future__ import annotations
 
+import json
+import shutil
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -12,11 +14,11 @@ import numpy as np
 from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, command_line, tool_versions
 from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS, DoorEnvConfig
-from pipelines.atomic import atomic_output_dir
 from pipelines.cards import write_card
 from pipelines.dataset_io import write_dataset
-from pipelines.extras import write_dataset_meta, write_episode_extras
-from pipelines.parallel import map_ordered
+from pipelines.extras import episode_dir, write_dataset_meta, write_episode_extras
+from pipelines.merge import merge_frame_shards
+from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 TASK = "open the door"
 ROBOT_TYPE = "panda"
@@ -29,8 +31,10 @@ class CollectConfig:
     seed: int = 0
     max_steps: int = 300
     settle_steps: int = 10
-    workers: int = 1
     env: DoorEnvConfig = field(default_factory=DoorEnvConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    resume: bool = False
+    shard_size: int | None = None
 
     def episode_seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.episodes)]
@@ -42,6 +46,7 @@ class CollectReport:
     episodes: int
     frames: int
     successes: int
+    skipped: bool = False
 
     @property
     def success_rate(self) -> float:
@@ -88,24 +93,50 @@ def rollout_frames(rollout: Rollout, cfg: DoorEnvConfig) -> list[dict]:
     return frames
 
 
-_WORKER_ENVS: dict[DoorEnvConfig, object] = {}
+_WORKER_ENVS: dict[DoorEnvConfig, object] = {}  # per process: the env is built once
 
 
-def _collect_one(args: tuple[DoorEnvConfig, int, int, int]) -> Rollout:
-    """Worker entry point: one expert episode (the env is built once per process)."""
+def expert_rollout(env_cfg: DoorEnvConfig, seed: int, max_steps: int, settle_steps: int) -> Rollout:
+    """One scripted-expert episode with ``seed``."""
     from evaluators.policies.expert import DoorExpert
     from evaluators.sim_env import make_door_env
 
-    env_cfg, seed, max_steps, settle_steps = args
     if env_cfg not in _WORKER_ENVS:
         _WORKER_ENVS[env_cfg] = make_door_env(env_cfg)
     return run_episode(_WORKER_ENVS[env_cfg], env_cfg, DoorExpert(), seed, max_steps, settle_steps)
 
 
-def iter_rollouts(cfg: CollectConfig) -> Iterator[Rollout]:
-    """Expert rollouts for every episode seed, in seed order, over ``cfg.workers`` processes."""
-    jobs = [(cfg.env, seed, cfg.max_steps, cfg.settle_steps) for seed in cfg.episode_seeds()]
-    yield from map_ordered(_collect_one, jobs, cfg.workers)
+def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
+    """Worker: the expert episodes of the shard's seeds as a small v3.0 dataset (episodes
+    0..k-1, videos encoded by lerobot's writer) with their extras."""
+    rollouts: list[Rollout] = []
+    root = shard_dir / "dataset"  # lerobot's writer creates its root itself
+
+    def episodes() -> Iterator[tuple[list[dict], str]]:
+        for local, seed in enumerate(shard.items):
+            rollout = expert_rollout(cfg.env, seed, cfg.max_steps, cfg.settle_steps)
+            write_episode_extras(
+                shard_dir / "extras",
+                local,
+                rollout.states,
+                rollout.model_xml,
+                episode_meta(rollout, local),
+            )
+            rollouts.append(rollout)
+            yield rollout_frames(rollout, cfg.env), TASK
+
+    write_dataset(
+        root,
+        fps=cfg.env.control_freq,
+        features=dataset_features(cfg.env),
+        robot_type=ROBOT_TYPE,
+        episodes=episodes(),
+    )
+    return {
+        "episodes": len(rollouts),
+        "frames": int(sum(r.steps for r in rollouts)),
+        "successes": int(sum(r.success for r in rollouts)),
+    }
 
 
 def episode_meta(rollout: Rollout, index: int) -> dict:
@@ -180,41 +211,68 @@ def card_meta(cfg: CollectConfig, report: CollectReport) -> CardMeta:
 
 
 def collect(
-    cfg: CollectConfig, on_episode: Callable[[Rollout], None] | None = None
+    cfg: CollectConfig, on_episodes: Callable[[int, int], None] | None = None
 ) -> CollectReport:
-    """Collect ``cfg.episodes`` expert episodes into ``cfg.out`` (written aside, then renamed)."""
-    report = CollectReport(out=Path(cfg.out), episodes=0, frames=0, successes=0)
-    with atomic_output_dir(Path(cfg.out)) as tmp:
-        extras = tmp / "extras"
+    """Collect ``cfg.episodes`` expert episodes into ``cfg.out`` as shards of seeds, merged
+    with lerobot's aggregation (see ``pipelines.shards``). ``on_episodes(n, successes)`` is
+    called as each shard finishes."""
+    seeds = cfg.episode_seeds()
+    shard_size = cfg.shard_size or default_shard_size(len(seeds), max_size=50)
+    fingerprint = {
+        "step": "collect",
+        **{k: v for k, v in asdict(cfg).items() if k not in ("out", "executor", "resume")},
+        "env": cfg.env.to_dict(),
+        "shard_size": shard_size,
+    }
+    summaries = run_sharded(
+        Path(cfg.out),
+        fingerprint,
+        plan_shards(seeds, shard_size),
+        collect_shard,
+        cfg,
+        lambda done, tmp: _merge(cfg, done, tmp),
+        executor=cfg.executor,
+        resume=cfg.resume,
+        on_shard=(lambda _s, summary, _r: on_episodes(summary["episodes"], summary["successes"]))
+        if on_episodes
+        else None,
+        noun="seeds",
+    )
+    return CollectReport(
+        out=Path(cfg.out),
+        episodes=sum(s["episodes"] for s in summaries),
+        frames=sum(s["frames"] for s in summaries),
+        successes=sum(s["successes"] for s in summaries),
+        skipped=not summaries,
+    )
 
-        def episodes() -> Iterator[tuple[list[dict], str]]:
-            for index, rollout in enumerate(iter_rollouts(cfg)):
-                write_episode_extras(
-                    extras, index, rollout.states, rollout.model_xml, episode_meta(rollout, index)
-                )
-                report.episodes += 1
-                report.frames += rollout.steps
-                report.successes += int(rollout.success)
-                if on_episode:
-                    on_episode(rollout)
-                yield rollout_frames(rollout, cfg.env), TASK
 
-        write_dataset(
-            tmp,
-            fps=cfg.env.control_freq,
-            features=dataset_features(cfg.env),
-            robot_type=ROBOT_TYPE,
-            episodes=episodes(),
-        )
-        write_dataset_meta(
-            extras,
-            {
-                "env_name": cfg.env.env_name,
-                "env_kwargs": cfg.env.to_dict(),
-                "controller": "robosuite BASIC composite, right arm OSC_POSE (delta, base frame)",
-                "versions": tool_versions(),
-                "state_layout": "[time, qpos, qvel]",
-            },
-        )
-        write_card(tmp, card_meta(cfg, report))
-    return report
+def _merge(cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path) -> None:
+    """Shard datasets -> one dataset (videos concatenated by stream copy), extras renumbered."""
+    merge_frame_shards([d / "dataset" for _, d, _ in done], tmp, concatenate_videos=True)
+    extras, offset = tmp / "extras", 0
+    for _, shard_dir, summary in done:
+        for local in range(summary["episodes"]):
+            target = episode_dir(extras, offset + local)
+            shutil.copytree(episode_dir(shard_dir / "extras", local), target)
+            meta_path = target / "ep_meta.json"
+            meta = json.loads(meta_path.read_text()) | {"episode_index": offset + local}
+            meta_path.write_text(json.dumps(meta, indent=2))
+        offset += summary["episodes"]
+    write_dataset_meta(
+        extras,
+        {
+            "env_name": cfg.env.env_name,
+            "env_kwargs": cfg.env.to_dict(),
+            "controller": "robosuite BASIC composite, right arm OSC_POSE (delta, base frame)",
+            "versions": tool_versions(),
+            "state_layout": "[time, qpos, qvel]",
+        },
+    )
+    report = CollectReport(
+        out=Path(cfg.out),
+        episodes=offset,
+        frames=sum(s["frames"] for _, _, s in done),
+        successes=sum(s["successes"] for _, _, s in done),
+    )
+    write_card(tmp, card_meta(cfg, report))

@@ -21,6 +21,14 @@ import pyarrow.parquet as pq
 from pipelines.extras import EpisodeExtras, read_dataset_meta, read_episode_extras
 
 VIDEO_BACKEND = "pyav"  # torchcodec needs system FFmpeg libraries; pyav is self-contained
+INFO_PATH = Path("meta") / "info.json"
+STATS_PATH = Path("meta") / "stats.json"
+TASKS_PATH = Path("meta") / "tasks.parquet"
+EPISODES_DIR = Path("meta") / "episodes"
+DATA_DIR = Path("data")
+EPISODE_STATS_PREFIX = "stats/"
+VIDEOS_DIR = Path("videos")
+AUGMENT_EPISODES_PATH = Path("meta") / "augment_episodes.parquet"  # per-episode facts of augment
 
 
 class DatasetError(ValueError):
@@ -64,10 +72,8 @@ class DatasetView:
 
     def __init__(self, root: Path | str):
         self.root = Path(root)
-        info_path = self.root / "meta" / "info.json"
-        if not info_path.exists():
-            raise DatasetError(f"{info_path}: not a LeRobot dataset (meta/info.json is missing)")
-        self.info: dict = json.loads(info_path.read_text(encoding="utf-8"))
+        info_path = self.root / INFO_PATH
+        self.info: dict = read_info(self.root)
         self.version: str = self.info.get("codebase_version", "")
         if not (self.version.startswith("v3") or self.version.startswith("v2")):
             raise DatasetError(f"{info_path}: unsupported codebase_version {self.version!r}")
@@ -97,7 +103,7 @@ class DatasetView:
     @cached_property
     def tasks(self) -> dict[int, str]:
         if self.version.startswith("v3"):
-            table = _read_parquet(self.root / "meta" / "tasks.parquet", "tasks").to_pandas()
+            table = _read_parquet(self.root / TASKS_PATH, "tasks").to_pandas()
             if "task" not in table.columns:
                 table = table.reset_index().rename(columns={"index": "task"})
             return {int(i): str(t) for i, t in zip(table["task_index"], table["task"], strict=True)}
@@ -108,14 +114,18 @@ class DatasetView:
     def episodes(self) -> list[EpisodeRecord]:
         return self._episodes_v3() if self.version.startswith("v3") else self._episodes_v2()
 
+    @cached_property
+    def _episodes_by_index(self) -> dict[int, EpisodeRecord]:
+        return {ep.index: ep for ep in self.episodes}
+
     def episode(self, index: int) -> EpisodeRecord:
-        for ep in self.episodes:
-            if ep.index == index:
-                return ep
-        raise DatasetError(f"{self.root}: episode {index} does not exist")
+        try:
+            return self._episodes_by_index[index]
+        except KeyError:
+            raise DatasetError(f"{self.root}: episode {index} does not exist") from None
 
     def _episodes_v3(self) -> list[EpisodeRecord]:
-        files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        files = episode_meta_files(self.root)
         if not files:
             raise DatasetError(f"{self.root / 'meta' / 'episodes'}: no episode metadata files")
         out = []
@@ -203,6 +213,35 @@ class DatasetView:
             )
         return rows.select(list(columns)) if columns is not None else rows
 
+    def episodes_frames(self, episodes: Iterable[int]) -> dict[int, pa.Table]:
+        """The frame rows of several episodes, each ordered by ``frame_index``, reading only
+        their row groups (nothing is cached: memory follows the episodes asked for)."""
+        wanted = sorted(set(episodes))
+        by_file: dict[Path, list[int]] = {}
+        for index in wanted:
+            by_file.setdefault(self.episode(index).data_path, []).append(index)
+        out: dict[int, pa.Table] = {}
+        for path, indices in by_file.items():
+            if not path.exists():
+                raise DatasetError(f"{path}: episodes {indices}: data file is missing")
+            try:
+                table = pq.read_table(path, filters=[("episode_index", "in", indices)])
+            except (pa.ArrowException, OSError) as exc:
+                raise DatasetError(
+                    f"{path}: episodes {indices}: cannot read parquet: {exc}"
+                ) from exc
+            episode_column = table["episode_index"].to_numpy()
+            for index in indices:
+                rows = table.filter(pa.array(episode_column == index))
+                rows = rows.sort_by([("frame_index", "ascending")])
+                expected = self.episode(index).length
+                if rows.num_rows != expected:
+                    raise DatasetError(
+                        f"{path}: episode {index}: {rows.num_rows} frame rows, metadata says {expected}"
+                    )
+                out[index] = rows
+        return out
+
     def column(self, episode_index: int, key: str) -> np.ndarray:
         """One feature of one episode as a (T, ...) array."""
         values = self.frames(episode_index, [key])[key]
@@ -213,6 +252,75 @@ class DatasetView:
         return read_episode_extras(
             self.extras_dir, episode_index, self.episode(episode_index).length
         )
+
+
+def data_files(root: Path) -> list[Path]:
+    """The v3.0 data parquet files of a dataset, in chunk/file order."""
+    return sorted((Path(root) / DATA_DIR).glob("chunk-*/file-*.parquet"))
+
+
+def episode_meta_files(root: Path) -> list[Path]:
+    """The v3.0 episode metadata parquet files of a dataset, in chunk/file order."""
+    return sorted((Path(root) / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
+
+
+def read_info(root: Path) -> dict:
+    """``meta/info.json`` as a dict; errors name the file."""
+    path = Path(root) / INFO_PATH
+    if not path.exists():
+        raise DatasetError(f"{path}: not a LeRobot dataset (meta/info.json is missing)")
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: not valid JSON: {exc}") from exc
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
+        raise DatasetError(f"{path}: no 'features' mapping: not a LeRobot info.json")
+    return info
+
+
+def write_info(root: Path, info: dict) -> None:
+    (Path(root) / INFO_PATH).parent.mkdir(parents=True, exist_ok=True)
+    (Path(root) / INFO_PATH).write_text(json.dumps(info, indent=4), encoding="utf-8")
+
+
+def read_stats(root: Path) -> dict:
+    path = Path(root) / STATS_PATH
+    return json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+
+
+def fingerprint_dataset(view: DatasetView) -> str:
+    """The identity of a dataset: a hash of its metadata (info.json, tasks, episode table),
+    not of its frames. What a resume must find unchanged; frames and extras are checked per
+    shard by ``files_digest``."""
+    import hashlib
+
+    digest = hashlib.sha256(json.dumps(view.info, sort_keys=True).encode())
+    meta = view.root / "meta"
+    for path in sorted(meta.rglob("*")):
+        if (
+            path.is_file()
+            and path.suffix in (".parquet", ".jsonl")
+            and path != view.root / AUGMENT_EPISODES_PATH
+        ):
+            digest.update(str(path.relative_to(view.root)).encode())
+            digest.update(path.read_bytes())
+    return f"{view.root.name}@sha256:{digest.hexdigest()[:16]}"
+
+
+def files_digest(paths: Iterable[Path]) -> str:
+    """A hash of the names, sizes and modification times of ``paths`` (files or folders)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for path in sorted({Path(p) for p in paths}):
+        files = sorted(path.rglob("*")) if path.is_dir() else [path]
+        for f in files:
+            if f.is_file():
+                st = f.stat()
+                digest.update(f"{f}:{st.st_size}:{st.st_mtime_ns}".encode())
+            elif not f.exists():
+                digest.update(f"{f}:missing".encode())
+    return digest.hexdigest()[:16]
 
 
 def open_dataset(root: Path | str) -> DatasetView:
@@ -260,6 +368,89 @@ def write_dataset(
                 on_episode(index)
     finally:
         dataset.finalize()
+
+
+def v3_info(view: DatasetView) -> dict:
+    """The dataset's info.json in v3.0 form (v2.1 converted as lerobot's converter does)."""
+    from lerobot.datasets.utils import (
+        DEFAULT_DATA_FILE_SIZE_IN_MB,
+        DEFAULT_DATA_PATH,
+        DEFAULT_VIDEO_FILE_SIZE_IN_MB,
+        DEFAULT_VIDEO_PATH,
+    )
+
+    info = json.loads(json.dumps(view.info))
+    if view.version.startswith("v3"):
+        return info
+    info["codebase_version"] = "v3.0"
+    info.pop("total_chunks", None)
+    info.pop("total_videos", None)
+    info["data_files_size_in_mb"] = DEFAULT_DATA_FILE_SIZE_IN_MB
+    info["video_files_size_in_mb"] = DEFAULT_VIDEO_FILE_SIZE_IN_MB
+    info["data_path"] = DEFAULT_DATA_PATH
+    info["video_path"] = DEFAULT_VIDEO_PATH if info.get("video_path") else None
+    info["fps"] = int(info["fps"])
+    for spec in info["features"].values():
+        if spec["dtype"] != "video":
+            spec["fps"] = info["fps"]
+    return info
+
+
+def write_frames_dataset(
+    root: Path,
+    info: dict,
+    tasks: dict[int, str],
+    frames: pa.Table,
+    episodes: list[dict],
+    episode_stats: list[dict],
+) -> None:
+    """A small v3.0 dataset without videos (a shard), written with lerobot's own writers.
+
+    info: v3.0 info.json whose features match ``frames``' columns (no video features).
+    frames: every frame row, ``episode_index`` 0..len(episodes)-1 and ``index`` 0..N-1.
+    episodes: per episode ``{"tasks": [str], "length": int}``, in order.
+    episode_stats: per episode ``{key: {stat: array}}`` from lerobot's ``compute_episode_stats``.
+    """
+    import pandas as pd
+    from lerobot.datasets.compute_stats import aggregate_stats
+    from lerobot.datasets.io_utils import (
+        write_stats,
+        write_table_one_row_group_per_episode,
+        write_tasks,
+    )
+    from lerobot.utils.utils import flatten_dict
+
+    root = Path(root)
+    data_path = root / "data" / "chunk-000" / "file-000.parquet"
+    data_path.parent.mkdir(parents=True, exist_ok=True)
+    write_table_one_row_group_per_episode(frames, data_path)
+    info = {**info, "total_episodes": len(episodes), "total_frames": frames.num_rows}
+    info.update(total_tasks=len(tasks), splits={"train": f"0:{len(episodes)}"})
+    write_info(root, info)
+    write_tasks(
+        pd.DataFrame(
+            {"task_index": list(tasks)}, index=pd.Index(list(tasks.values()), name="task")
+        ),
+        root,
+    )
+    rows, start = [], 0
+    for index, (episode, stats) in enumerate(zip(episodes, episode_stats, strict=True)):
+        row = {"episode_index": index, "tasks": episode["tasks"], "length": episode["length"]}
+        row.update({"data/chunk_index": 0, "data/file_index": 0})
+        row.update(dataset_from_index=start, dataset_to_index=start + episode["length"])
+        row.update(
+            {
+                k: np.asarray(v).reshape(-1).tolist()
+                for k, v in flatten_dict({"stats": stats}).items()
+            }
+        )
+        row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+        rows.append(row)
+        start += episode["length"]
+    meta_path = root / EPISODES_DIR / "chunk-000" / "file-000.parquet"
+    meta_path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(rows), meta_path)
+    write_stats(aggregate_stats(episode_stats), root)
 
 
 def read_video_frames(path: Path, from_s: float, to_s: float) -> np.ndarray:

@@ -7,7 +7,8 @@ simulation, ``videos/`` of the first K episodes and an optional ``eval.rrd``.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+import shutil
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -28,7 +29,8 @@ from evaluators.stats import (
 )
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
-from pipelines.parallel import map_ordered
+from pipelines.recordings import merge_recordings
+from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 
 class EvalError(ValueError):
@@ -49,6 +51,10 @@ class SimEvalConfig:
     videos: int = 0
     rrd: bool = False
     dataset: Path | None = None  # the dataset the policy was trained on (observation layout)
+    executor: str = "local"  # where shards run: local processes or ray
+    ray_address: str | None = None
+    resume: bool = False
+    shard_size: int | None = None
 
 
 @dataclass
@@ -130,9 +136,25 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
     return result, (rollout if keep else None)
 
 
-def iter_sim_episodes(cfg: SimEvalConfig) -> Iterator[tuple[EpisodeResult, Rollout | None]]:
-    jobs = [(cfg, i) for i in range(cfg.episodes)]
-    yield from map_ordered(_eval_one, jobs, cfg.workers)
+def eval_shard(cfg: SimEvalConfig, shard: Shard, shard_dir: Path) -> dict:
+    """Worker: the episodes of one shard of seeds; rows, videos and rollouts of its own."""
+    rows, kept = [], []
+    _, _, _, spec = _worker_state(cfg)
+    for episode in shard.items:
+        result, rollout = _eval_one((cfg, episode))
+        rows.append(asdict(result))
+        if rollout is None:
+            continue
+        if episode < cfg.videos:
+            for cam, frames in rollout.images.items():
+                path = shard_dir / "videos" / f"episode_{episode:03d}_{cam}.mp4"
+                write_video(frames, path, spec.fps)
+        if cfg.rrd:
+            kept.append((result, rollout))
+    pq.write_table(pa.Table.from_pylist(rows), shard_dir / "episodes.parquet")
+    if kept:
+        _log_rollouts(shard_dir / "eval.rrd", kept, recording=Path(cfg.out).name)
+    return {"episodes": len(rows), "successes": int(sum(r["success"] for r in rows))}
 
 
 def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
@@ -152,10 +174,12 @@ def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
         container.mux(stream.encode())
 
 
-def _log_rollouts(path: Path, rollouts: list[tuple[EpisodeResult, Rollout]]) -> None:
+def _log_rollouts(
+    path: Path, rollouts: list[tuple[EpisodeResult, Rollout]], recording: str
+) -> None:
     import rerun as rr
 
-    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{path.parent.name}")
+    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{recording}")
     rec.save(path)
     for result, rollout in rollouts:
         base = f"episodes/{result.episode:03d}"
@@ -196,35 +220,58 @@ def _validate_sim(cfg: SimEvalConfig):
     return policy, spec
 
 
-def eval_sim(cfg: SimEvalConfig, on_episode: Callable[[EpisodeResult], None] | None = None) -> dict:
-    """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds and write the run folder."""
+def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None = None) -> dict:
+    """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds, as shards of seeds (see
+    ``pipelines.shards``), and write the run folder. ``on_episodes(n, successes)`` is called
+    as each shard finishes."""
     policy, spec = _validate_sim(cfg)
-    if cfg.workers <= 1:  # episodes run in this process: use the policy just loaded
+    if cfg.workers <= 1 and cfg.executor == "local":  # shards run here: reuse the policy
         _WORKER.clear()
         _worker_state(cfg, policy)
-    results: list[EpisodeResult] = []
-    kept: list[tuple[EpisodeResult, Rollout]] = []
-    with atomic_output_dir(Path(cfg.out)) as tmp:
-        tmp.mkdir(parents=True)
-        for result, rollout in iter_sim_episodes(cfg):
-            results.append(result)
-            if rollout is not None:
-                kept.append((result, rollout))
-                if result.episode < cfg.videos:
-                    for cam, frames in rollout.images.items():
-                        write_video(
-                            frames,
-                            tmp / "videos" / f"episode_{result.episode:03d}_{cam}.mp4",
-                            spec.fps,
-                        )
-            if on_episode:
-                on_episode(result)
-        pq.write_table(pa.Table.from_pylist([asdict(r) for r in results]), tmp / "episodes.parquet")
-        if cfg.rrd:
-            _log_rollouts(tmp / "eval.rrd", kept)
-        summary = sim_summary(cfg, results, spec)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    episodes = list(range(cfg.episodes))
+    shard_size = cfg.shard_size or default_shard_size(len(episodes), max_size=25)
+    fingerprint = {
+        "step": "eval sim",
+        **{k: v for k, v in asdict(cfg).items() if k not in _NOT_IN_FINGERPRINT},
+        "shard_size": shard_size,
+    }
+    run_sharded(
+        Path(cfg.out),
+        fingerprint,
+        plan_shards(episodes, shard_size),
+        eval_shard,
+        cfg,
+        lambda done, tmp: _merge_sim(cfg, spec, done, tmp),
+        executor=ExecutorConfig(cfg.executor, cfg.workers, cfg.ray_address),
+        resume=cfg.resume,
+        on_shard=(lambda _s, summary, _r: on_episodes(summary["episodes"], summary["successes"]))
+        if on_episodes
+        else None,
+        noun="episodes",
+        inputs=[p for p in (cfg.dataset,) if p is not None],
+    )
+    return json.loads((Path(cfg.out) / "summary.json").read_text())
+
+
+_NOT_IN_FINGERPRINT = ("out", "workers", "executor", "ray_address", "resume")
+
+
+def _merge_sim(cfg: SimEvalConfig, spec: ObservationSpec, done: list, tmp: Path) -> None:
+    """Shard rows concatenated in seed order, videos and recordings moved, summary recomputed."""
+    tmp.mkdir(parents=True)
+    tables = [pq.read_table(d / "episodes.parquet") for _, d, _ in done]
+    table = pa.concat_tables(tables)
+    pq.write_table(table, tmp / "episodes.parquet")
+    for _, shard_dir, _ in done:
+        for video in sorted((shard_dir / "videos").glob("*.mp4")):
+            (tmp / "videos").mkdir(exist_ok=True)
+            shutil.move(video, tmp / "videos" / video.name)
+    parts = [d / "eval.rrd" for _, d, _ in done if (d / "eval.rrd").exists()]
+    if parts:
+        merge_recordings(parts, tmp / "eval.rrd")
+    results = [EpisodeResult(**row) for row in table.to_pylist()]
+    summary = sim_summary(cfg, results, spec)
+    (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
 def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: ObservationSpec) -> dict:

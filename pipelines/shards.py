@@ -13,6 +13,10 @@ OUT.partial/shards/.shard-00003.tmp-*  a shard being written (removed on the nex
 OUT/.demoforge-run.json                the fingerprint of a finished output
 ```
 
+The fingerprint holds every option and the identity of the input (its metadata); each done
+marker also holds a digest of the files its shard read, so that fixing one episode of the
+input redoes that episode's shard and keeps the others.
+
 ``resume=True`` skips shards whose marker matches the current fingerprint and refuses a
 partial or finished output of other work, naming the parameters that differ. A failed shard
 fails the run with its items named; every finished shard stays for the next ``--resume``.
@@ -29,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipelines.atomic import OutputExistsError, remove_leftovers
+from pipelines.atomic import OutputExistsError, check_disjoint, remove_leftovers
 
 RUN_FILE = "run.json"
 DONE_FILE = "done.json"
@@ -151,8 +155,8 @@ def _write_json(path: Path, value: dict) -> None:
     tmp.replace(path)
 
 
-def read_done(shard_dir: Path, digest: str) -> dict | None:
-    """The summary of a finished shard of the same fingerprint, else None."""
+def read_done(shard_dir: Path, digest: str, input_digest: str | None) -> dict | None:
+    """The summary of a finished shard of the same fingerprint and shard input, else None."""
     marker = shard_dir / DONE_FILE
     if not marker.exists():
         return None
@@ -160,7 +164,9 @@ def read_done(shard_dir: Path, digest: str) -> dict | None:
         done = json.loads(marker.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return done["summary"] if done.get("fingerprint") == digest else None
+    if done.get("fingerprint") != digest or done.get("input") != input_digest:
+        return None
+    return done["summary"]
 
 
 def execute_shard(
@@ -169,14 +175,23 @@ def execute_shard(
     shard: Shard,
     shards_dir: Path,
     digest: str,
+    shard_input: Callable[[Any, Shard], str] | None = None,
 ) -> dict:
-    """Worker side: run one shard into a temporary folder, mark it done, rename it into place."""
+    """Worker side: run one shard into a temporary folder, mark it done (with the digest of
+    the shard's own input files), rename it into place."""
     final = shards_dir / shard.id
     tmp = shards_dir / f".{shard.id}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
+        input_digest = shard_input(job, shard) if shard_input else None
         summary = run_shard(job, shard, tmp)
-        _write_json(tmp / DONE_FILE, {"fingerprint": digest, "shard": shard.id, "summary": summary})
+        marker = {
+            "fingerprint": digest,
+            "input": input_digest,
+            "shard": shard.id,
+            "summary": summary,
+        }
+        _write_json(tmp / DONE_FILE, marker)
         if final.exists():
             shutil.rmtree(final)
         tmp.rename(final)
@@ -198,10 +213,16 @@ def run_sharded(
     resume: bool,
     on_shard: Callable[[Shard, dict, bool], None] | None = None,
     noun: str = "items",
+    inputs: Sequence[Path] = (),
+    shard_input: Callable[[Any, Shard], str] | None = None,
 ) -> list[dict]:
     """Run ``shards`` (see the module docstring) and merge them into ``out``; returns the
-    shard summaries in plan order. ``run_shard`` must be a module-level function."""
+    shard summaries in plan order (empty when a resume finds ``out`` complete already).
+    ``run_shard`` must be a module-level function; ``out`` may not overlap ``inputs``.
+    ``shard_input(job, shard)`` (module-level) digests the input files a shard reads (names,
+    sizes, times): a resumed shard whose input changed since (a fixed episode) is redone."""
     out = Path(out)
+    check_disjoint(out, list(inputs))
     fingerprint = _json_roundtrip(fingerprint)
     partial = out.with_name(out.name + ".partial")
     remove_leftovers(out)
@@ -217,7 +238,8 @@ def run_sharded(
     summaries: dict[int, dict] = {}
     todo = []
     for shard in shards:
-        done = read_done(shards_dir / shard.id, digest) if resume else None
+        input_digest = shard_input(job, shard) if (resume and shard_input) else None
+        done = read_done(shards_dir / shard.id, digest, input_digest) if resume else None
         if done is None:
             todo.append(shard)
             continue
@@ -225,7 +247,7 @@ def run_sharded(
         if on_shard:
             on_shard(shard, done, True)
     errors: list[str] = []
-    jobs = [(run_shard, job, shard, shards_dir, digest) for shard in todo]
+    jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
     for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
         shard = todo[position]
         if isinstance(result, BaseException):
@@ -235,16 +257,22 @@ def run_sharded(
         if on_shard:
             on_shard(shard, result, False)
     if errors:
-        kept = len(summaries)
-        raise ShardError(
-            f"{len(errors)} shard(s) failed: "
-            + " | ".join(errors)
-            + f". {kept} finished shard(s) are kept in {partial}; fix the input and rerun with --resume"
-        )
+        raise ShardError(_failure_message(errors, len(summaries), partial))
     done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
     _merge_into_place(out, merge, done_shards, fingerprint)
     shutil.rmtree(partial, ignore_errors=True)
     return [summaries[s.index] for s in shards]
+
+
+def _failure_message(errors: list[str], kept: int, partial: Path) -> str:
+    shown = " | ".join(errors[:3]) + (f" | and {len(errors) - 3} more" if len(errors) > 3 else "")
+    if not kept:  # nothing to resume
+        shutil.rmtree(partial, ignore_errors=True)
+        return f"{len(errors)} shard(s) failed: {shown}"
+    return (
+        f"{len(errors)} shard(s) failed: {shown}. {kept} finished shard(s) are kept in "
+        f"{partial}; fix the input and rerun with --resume"
+    )
 
 
 def _merge_into_place(out: Path, merge, done_shards, fingerprint: dict) -> None:

@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 
 from evaluators.sim_env import DoorEnvConfig, make_door_env
-from extractors.doors import DiscoveryError
 from extractors.episode_features import Overrides
 from extractors.handle_features import HANDLE_FEATURE_NAMES
-from extractors.replay import StateError
 from extractors.scene import read_model_xml
-from pipelines.augment import AugmentConfig, augment, parse_episode_spec
+from pipelines.augment import AugmentConfig, augment
+from pipelines.cli_types import SpecError, parse_episode_spec
 from pipelines.dataset_io import load_lerobot, open_dataset
-from pipelines.extras import ExtrasError
+from pipelines.shards import ShardError
 from tests.test_dataset_io import make_v21_copy
 
 NEW_FEATURES = list(HANDLE_FEATURE_NAMES)
@@ -120,6 +119,9 @@ def test_v21_input_becomes_v30_output(door_dataset, tmp_path):
 def test_parse_episode_spec():
     assert parse_episode_spec("0,3,5-9") == [0, 3, 5, 6, 7, 8, 9]
     assert parse_episode_spec(None) is None
+    for bad in ("3-1", "abc", "-1", "1-", "1-3-5"):
+        with pytest.raises(SpecError, match="bad episode spec"):
+            parse_episode_spec(bad)
 
 
 @pytest.fixture
@@ -130,13 +132,14 @@ def scratch(door_dataset, tmp_path) -> Path:
 
 
 def _assert_nothing_written(tmp_path: Path) -> None:
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+    """No output; at most the partial folder that keeps finished shards for --resume."""
+    assert set(p.name for p in tmp_path.iterdir()) <= {"src", "out.partial"}
 
 
 def test_frame_count_mismatch_is_an_error_naming_the_episode(scratch, tmp_path):
     path = scratch / "extras" / "episode_000001" / "states.npz"
     np.savez(path, states=np.load(path)["states"][:10])
-    with pytest.raises(ExtrasError, match="episode 1: states have 10 rows"):
+    with pytest.raises(ShardError, match="episode 1: states have 10 rows"):
         augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
     _assert_nothing_written(tmp_path)
 
@@ -146,13 +149,13 @@ def test_nan_state_is_an_error_naming_episode_and_frame(scratch, tmp_path):
     states = np.load(path)["states"]
     states[7, 3] = np.nan
     np.savez(path, states=states)
-    with pytest.raises(StateError, match="episode 2: frame 7: states contain NaN or inf"):
+    with pytest.raises(ShardError, match="StateError.*episode 2: frame 7: states contain NaN"):
         augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
     _assert_nothing_written(tmp_path)
 
 
 def test_override_naming_nothing_is_an_error(scratch, tmp_path):
-    with pytest.raises(DiscoveryError, match="no joint named 'nope'.*Door_hinge"):
+    with pytest.raises(ShardError, match="DiscoveryError.*no joint named 'nope'.*Door_hinge"):
         augment(
             AugmentConfig(
                 source=scratch, out=tmp_path / "out", overrides=Overrides(door_joint="nope")
@@ -168,24 +171,85 @@ def test_missing_extras_is_an_error(scratch, tmp_path):
     _assert_nothing_written(tmp_path)
 
 
-def test_resume_reuses_finished_episodes(door_dataset, tmp_path):
+def test_resume_skips_finished_shards_and_refuses_other_work(door_dataset, tmp_path):
     out = tmp_path / "out"
-    seen: list[int] = []
+    shards = {"run": 0}
 
-    def interrupt_after_first(ep) -> None:
-        seen.append(ep.episode_index)
-        if len(seen) == 1:
+    def interrupt_after_first(n: int) -> None:
+        shards["run"] += 1
+        if shards["run"] == 1:
             raise KeyboardInterrupt
 
+    cfg = AugmentConfig(source=door_dataset, out=out, shard_size=1)
     with pytest.raises(KeyboardInterrupt):
-        augment(AugmentConfig(source=door_dataset, out=out), on_episode=interrupt_after_first)
+        augment(cfg, on_episodes=interrupt_after_first)
     assert not out.exists()
-    assert (tmp_path / ".out.partial" / "episode_000000.npz").exists()
-    report = augment(AugmentConfig(source=door_dataset, out=out, resume=True))
-    assert [e.episode_index for e in report.episodes] == [0, 1, 2]
+    assert (tmp_path / "out.partial" / "shards" / "shard-00000" / "done.json").exists()
+    with pytest.raises(ValueError, match=r"cannot resume.*handle: null -> \"Door_handle\""):
+        augment(
+            AugmentConfig(
+                source=door_dataset,
+                out=out,
+                shard_size=1,
+                resume=True,
+                overrides=Overrides(handle="Door_handle"),
+            )
+        )
+    shards["run"] = 0
+    report = augment(AugmentConfig(source=door_dataset, out=out, shard_size=1, resume=True))
+    assert report.resumed_shards == 1 and report.episodes == 3
     assert load_lerobot(out).num_episodes == 3
-    assert not (tmp_path / ".out.partial").exists()
-    assert augment(AugmentConfig(source=door_dataset, out=out, resume=True)).skipped
+    assert not (tmp_path / "out.partial").exists()
+    assert augment(AugmentConfig(source=door_dataset, out=out, shard_size=1, resume=True)).skipped
+    with pytest.raises(ValueError, match="cannot resume.*concat_state: false -> true"):
+        augment(
+            AugmentConfig(
+                source=door_dataset, out=out, shard_size=1, resume=True, concat_state=True
+            )
+        )
+
+
+@pytest.mark.parametrize("where", ["in", "in/sub", "in/extras/aug", "."])
+def test_output_overlapping_the_input_is_refused_before_any_work(scratch, tmp_path, where):
+    before = {p: p.read_bytes() for p in scratch.rglob("*") if p.is_file()}
+    out = (
+        scratch
+        if where == "in"
+        else (scratch / where.removeprefix("in/") if where != "." else tmp_path)
+    )
+    with pytest.raises(ValueError, match="output (is|lies inside|would contain) the input"):
+        augment(AugmentConfig(source=scratch, out=out))
+    after = {p: p.read_bytes() for p in scratch.rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_corrupt_data_beyond_the_fidelity_limit_is_an_error(scratch, tmp_path):
+    """A data parquet whose eef column decodes to garbage: the replay no longer reproduces
+    it, which must fail naming episode and frame (not warn and write)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = open_dataset(scratch).episode(1).data_path
+    table = pq.read_table(path)
+    state = np.asarray(table["observation.state"].to_pylist(), dtype=np.float32)
+    episode = table["episode_index"].to_numpy()
+    frame = table["frame_index"].to_numpy()
+    state[(episode == 1) & (frame == 5), 0] += 2.5e3  # as flipped bytes in a page decode
+    column = pa.FixedSizeListArray.from_arrays(pa.array(state.reshape(-1)), state.shape[1])
+    pq.write_table(
+        table.set_column(
+            table.column_names.index("observation.state"), "observation.state", column
+        ),
+        path,
+    )
+    with pytest.raises(
+        ShardError, match=r"episode 1, frame 5: replayed eef position is 2.5e\+03 m"
+    ):
+        augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
+    report = augment(
+        AugmentConfig(source=scratch, out=tmp_path / "out2", allow_fidelity_error=True)
+    )
+    assert report.max_eef_error > 1e3
 
 
 def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
@@ -223,8 +287,8 @@ def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
         src / "extras", 0, np.stack(states), HINGE_CABINET, {"fixture_refs": {"fxtr": "cab_1"}}
     )
     report = augment(AugmentConfig(source=src, out=tmp_path / "out"))
-    assert report.episodes[0].target_door == "cab_1_rightdoorhinge"  # nearest of cab_1's doors
-    assert "fixture_refs.fxtr = 'cab_1'" in report.episodes[0].target_rule
+    assert report.records[0]["target_door"] == "cab_1_rightdoorhinge"  # nearest of cab_1's doors
+    assert "fixture_refs.fxtr = 'cab_1'" in report.records[0]["target_rule"]
     view = open_dataset(tmp_path / "out")
     names = view.features["observation.door_openness_all"]["names"]
     assert names == ["door_openness_cab_1_leftdoorhinge", "door_openness_cab_1_rightdoorhinge"]

@@ -129,9 +129,9 @@ def test_states_length_mismatch_names_file_and_episode(scratch):
 
 
 def test_corrupt_parquet_names_file_and_episode(scratch):
-    data = scratch / "data" / "chunk-000" / "file-000.parquet"
+    data = open_dataset(scratch).episode(2).data_path
     data.write_bytes(data.read_bytes()[:200])
-    with pytest.raises(DatasetError, match=r"file-000\.parquet: episode 2: cannot read parquet"):
+    with pytest.raises(DatasetError, match=rf"{data.name}: episode 2: cannot read parquet"):
         open_dataset(scratch).frames(2)
 
 

@@ -48,7 +48,7 @@ def test_two_datasets_in_one_query(door_dataset, v21):
     counts = query(
         [door_dataset, v21], "SELECT dataset, count(*) AS n FROM frames GROUP BY 1 ORDER BY 1"
     ).to_pydict()
-    total = pq.read_table(next((door_dataset / "data").glob("*/*.parquet"))).num_rows
+    total = sum(pq.read_table(p).num_rows for p in (door_dataset / "data").glob("*/*.parquet"))
     assert counts["n"] == [total, total]
 
 

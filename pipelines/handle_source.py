@@ -1,0 +1,149 @@
+"""The handle feature source: replay an episode's saved MuJoCo states and give the target
+door's handle features per frame (see ``extractors.handle_features`` for the conventions)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+from data_cards.card import FeatureDoc
+from extractors.episode_features import Overrides, episode_features
+from extractors.handle_features import (
+    HANDLE_FEATURE_NAMES,
+    HANDLE_FEATURE_UNITS,
+    split_handle_features,
+)
+from pipelines.dataset_io import DatasetError, DatasetView
+from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
+
+FIDELITY_LIMIT_M = 0.01  # replayed vs recorded eef position; above it the replay is wrong
+EEF_POS_NAMES = ("eef_pos_x", "eef_pos_y", "eef_pos_z")
+OPENNESS_ALL = "observation.door_openness_all"
+HANDLE_DEFINITIONS = {
+    "observation.handle_pos": "world position of the target door's handle",
+    "observation.handle_to_eef_pos": "handle_pos - eef_pos: the vector from the end effector to the handle",
+    "observation.door_openness": "(q - lo) / (hi - lo) of the target door's hinge, flipped when lo < 0",
+    "observation.handle_xaxis": "x axis of the handle frame in world coordinates",
+    "observation.hinge_direction": "+1 if the target door opens counter-clockwise about world +z, else -1",
+}
+
+
+class FidelityError(DatasetError):
+    """The replayed end effector is far from the recorded one: the states do not belong to
+    the frames (or the data is corrupt)."""
+
+
+def recorded_eef(view: DatasetView, frames: pa.Table) -> np.ndarray | None:
+    """(T, 3) recorded eef position from ``observation.state``'s named columns, or None."""
+    names = view.features.get("observation.state", {}).get("names") or []
+    if not all(n in names for n in EEF_POS_NAMES):
+        return None
+    state = np.asarray(frames["observation.state"].to_pylist(), dtype=np.float64)
+    return state[:, [names.index(n) for n in EEF_POS_NAMES]]
+
+
+@dataclass
+class HandleFeatureSource:
+    overrides: Overrides = field(default_factory=Overrides)
+    allow_fidelity_error: bool = False
+    name: str = "handles"
+    state_keys: tuple[str, ...] = tuple(HANDLE_FEATURE_NAMES)
+
+    def parameters(self) -> dict:
+        return {
+            "door_joint": self.overrides.door_joint,
+            "handle": self.overrides.handle,
+            "eef": self.overrides.eef,
+            "allow_fidelity_error": self.allow_fidelity_error,
+            "fidelity_limit_m": FIDELITY_LIMIT_M,
+        }
+
+    def episode(self, view: DatasetView, episode: int, frames: pa.Table) -> EpisodeColumns:
+        extras = view.extras(episode)
+        fixture = (extras.ep_meta.get("fixture_refs") or {}).get("fxtr")
+        recorded = recorded_eef(view, frames)
+        result = episode_features(
+            episode, extras.model_path, extras.states, self.overrides, fixture, recorded
+        )
+        error_frame = None
+        if recorded is not None:
+            error_frame = int(np.abs(result.eef_pos - recorded).max(axis=1).argmax())
+            if result.eef_error > FIDELITY_LIMIT_M and not self.allow_fidelity_error:
+                raise FidelityError(
+                    f"{extras.model_path.parent}: episode {episode}, frame {error_frame}: replayed "
+                    f"eef position is {result.eef_error:.3g} m from the recorded one (limit "
+                    f"{FIDELITY_LIMIT_M} m): the saved states do not reproduce the data "
+                    "(corrupt input?); --allow-fidelity-error to write it anyway"
+                )
+        columns = {
+            key: FeatureColumn(
+                values.astype(np.float32),
+                HANDLE_FEATURE_NAMES[key],
+                FeatureDoc(HANDLE_FEATURE_UNITS[key], HANDLE_DEFINITIONS[key]),
+            )
+            for key, values in split_handle_features(result.handle).items()
+        }
+        if len(result.door_names) > 1:
+            columns[OPENNESS_ALL] = FeatureColumn(
+                result.openness_all.astype(np.float32),
+                [f"door_openness_{n}" for n in result.door_names],
+                FeatureDoc(
+                    "fraction of hinge range", "openness of every door, one named entry per door"
+                ),
+            )
+        record = {
+            "target_door": result.target_door,
+            "target_rule": result.target_rule,
+            "handle": result.handle_name,
+            "door_names": list(result.door_names),
+            "eef_replay_error_m": result.eef_error,
+            "eef_replay_error_frame": error_frame,
+        }
+        return EpisodeColumns(columns, record)
+
+    def check(self, records: list[dict]) -> None:
+        first = records[0]
+        for r in records[1:]:
+            if r["door_names"] != first["door_names"]:
+                raise DatasetError(
+                    f"episode {r['episode_index']} has doors {r['door_names']}, episode "
+                    f"{first['episode_index']} has {first['door_names']}: door_openness_all "
+                    "needs the same doors in every episode"
+                )
+
+    def card(self, records: list[dict]) -> CardSection:
+        errors = [r["eef_replay_error_m"] for r in records if r["eef_replay_error_m"] is not None]
+        rules = Counter(r["target_rule"] for r in records)
+        targets = Counter(f"{r['target_door']} ({r['handle']})" for r in records)
+        summary = {"target doors": ", ".join(f"{t}: {n}" for t, n in sorted(targets.items()))}
+        figures: dict = {"episodes augmented": len(records)}
+        if errors:
+            errors_arr = np.asarray(errors)
+            summary["replay fidelity (max eef error)"] = f"{errors_arr.max():.2e} m"
+            figures["eef replay error (m)"] = {
+                "max": float(f"{errors_arr.max():.3e}"),
+                "median": float(f"{np.median(errors_arr):.3e}"),
+                "p99": float(f"{np.quantile(errors_arr, 0.99):.3e}"),
+                "episodes above 1e-4 m": int((errors_arr > 1e-4).sum()),
+            }
+        figures["episodes per target rule"] = dict(sorted(rules.items()))
+        return CardSection(
+            description=(
+                "each episode's saved MuJoCo states were replayed (positions only, "
+                "`mj_kinematics`) to add per-frame handle features of the episode's target door"
+            ),
+            conventions=[
+                "Handle features: world-frame metres; handle_to_eef_pos = handle_pos - eef_pos; "
+                "door_openness in [0, 1] (0 closed, 1 at the hinge limit away from closed); "
+                "hinge_direction +1 when the door opens counter-clockwise about world +z.",
+                "Target door per episode: "
+                + "; ".join(f"{rule} ({n} episodes)" for rule, n in sorted(rules.items()))
+                + ". It stays fixed for the whole episode; per-episode choices and replay errors "
+                "are in meta/augment_episodes.parquet.",
+            ],
+            summary=summary,
+            figures=figures,
+        )
