@@ -1,23 +1,31 @@
-"""Handle features of one whole episode: load its model, find its doors, fix the target door
-at frame 0, replay every state. Pure: takes paths and arrays, returns arrays."""
+"""Handle features of one whole episode: load its model, find its doors, decide which saved
+state rows are its frames, pick its target door, replay every state. Pure: takes paths and
+arrays, returns arrays."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from extractors.doors import discover_doors, find_eef, select_target_door
-from extractors.replay import check_states, first_frame_positions, replay
+from extractors.alignment import RULE_GIVEN, StateAlignment, choose_alignment, frame_rows
+from extractors.doors import discover_doors, find_eef
+from extractors.handle_features import door_openness
+from extractors.replay import StateError, check_states, trace_kinematics
 from extractors.scene import load_model
+from extractors.target_door import choose_target_door, finger_bodies, first_grasp_frame
 
 
 @dataclass(frozen=True)
 class Overrides:
+    """User overrides of discovery. target_door: a door joint name, ``"opened"``,
+    ``"nearest"`` (see ``extractors.target_door``) or None for the default rule."""
+
     door_joint: str | None = None
     handle: str | None = None
     eef: str | None = None
+    target_door: str | None = None
 
 
 @dataclass
@@ -28,8 +36,15 @@ class EpisodeFeatures:
     openness_all: (T, D) openness of every door (``door_names`` order), float64.
     eef_pos: (T, 3) replayed end-effector position, world metres.
     hinge_anchor, hinge_axis: (T, 3) target hinge position (world m) and unit axis.
-    eef_error: max |replayed - recorded| eef position in metres, or None when the dataset
-        records no eef position.
+    target_rule: the rule that chose the target door (categorical, ``extractors.target_door``).
+    eef_error: max |replayed - recorded| eef distance in metres over the frames, and
+        eef_error_frame the frame where it occurs; both None when the dataset records no eef
+        position.
+    state_alignment: ``"first"`` or ``"last"``: which T of the saved state rows are the
+        frames; state_alignment_rule why (``extractors.alignment.RULE_*``) and
+        state_alignment_errors the max eef error (m) of each candidate when it was decided
+        from the recorded eef.
+    grasp_frame: the frame where the gripper first closes, or None.
     """
 
     episode_index: int
@@ -43,6 +58,40 @@ class EpisodeFeatures:
     target_rule: str
     handle_name: str
     eef_error: float | None
+    eef_error_frame: int | None = None
+    state_alignment: str = "first"
+    state_alignment_rule: str = ""
+    state_alignment_errors: dict[str, float] = field(default_factory=dict)
+    grasp_frame: int | None = None
+
+
+def _alignment(
+    replayed_eef: np.ndarray,
+    num_frames: int,
+    recorded_eef: np.ndarray | None,
+    forced: str | None,
+    where: str,
+) -> StateAlignment:
+    if recorded_eef is not None and len(recorded_eef) != num_frames:
+        raise StateError(
+            f"{where}: {len(recorded_eef)} recorded eef positions for {num_frames} frames"
+        )
+    if forced is not None:
+        frame_rows(len(replayed_eef), num_frames, forced)  # validates the name
+        return StateAlignment(forced, RULE_GIVEN)
+    return choose_alignment(replayed_eef, num_frames, recorded_eef, where)
+
+
+def _fidelity(
+    replayed_eef: np.ndarray, recorded_eef: np.ndarray | None
+) -> tuple[float | None, int | None]:
+    """Max eef distance (m) between replay and recording, (T, 3) world metres each, and its
+    frame; (None, None) without a recording."""
+    if recorded_eef is None:
+        return None, None
+    distance = np.linalg.norm(replayed_eef - recorded_eef, axis=1)
+    frame = int(np.argmax(distance))
+    return float(distance[frame]), frame
 
 
 def episode_features(
@@ -52,23 +101,36 @@ def episode_features(
     overrides: Overrides = Overrides(),
     fixture: str | None = None,
     recorded_eef: np.ndarray | None = None,
+    num_frames: int | None = None,
+    state_alignment: str | None = None,
 ) -> EpisodeFeatures:
-    """Replay ``states`` (T, 1+nq+nv) of one episode and compute its handle features.
+    """Replay the saved ``states`` (R, 1+nq+nv) of one episode of T frames and compute its
+    handle features (T rows).
 
-    recorded_eef: (T, 3) eef position the dataset recorded (world metres), for the fidelity
-        check; None to skip it.
+    R is T or T + 1; which T rows are the frames is decided from ``recorded_eef`` (see
+    ``extractors.alignment``) unless ``state_alignment`` (``"first"``/``"last"``) forces it.
+    recorded_eef: (T, 3) eef position the dataset recorded (world metres), for the alignment
+        and the fidelity check; None to skip both.
+    num_frames: T; defaults to ``len(recorded_eef)``, else to R (every row a frame).
+    fixture: RoboCasa's ``ep_meta["fixture_refs"]["fxtr"]``.
     """
     where = f"{model_path.parent}: episode {episode_index}"
     model = load_model(model_path)
     check_states(states, model, where)
+    if num_frames is None:
+        num_frames = len(recorded_eef) if recorded_eef is not None else len(states)
     doors = discover_doors(model, overrides.door_joint, overrides.handle)
     eef = find_eef(model, overrides.eef)
-    handles0, eef0 = first_frame_positions(model, states, doors, eef)
-    target, rule = select_target_door(doors, handles0, eef0, fixture)
-    result = replay(model, states, doors, target, eef)
-    error = None
-    if recorded_eef is not None:
-        error = float(np.abs(result.eef_pos - recorded_eef).max())
+    trace = trace_kinematics(model, states, doors, eef, finger_bodies(model))
+    alignment = _alignment(trace.eef_pos, num_frames, recorded_eef, state_alignment, where)
+    trace = trace.rows(frame_rows(len(states), num_frames, alignment.alignment))
+    grasp = first_grasp_frame(trace.finger_pos)
+    openness_all = np.stack([door_openness(trace.qpos, d) for d in doors], axis=1)
+    target = choose_target_door(
+        doors, openness_all, trace.handle_pos, trace.eef_pos, grasp, fixture, overrides.target_door
+    )
+    result = trace.result(doors, target.index)
+    error, error_frame = _fidelity(result.eef_pos, recorded_eef)
     return EpisodeFeatures(
         episode_index=episode_index,
         handle=result.handle,
@@ -77,8 +139,13 @@ def episode_features(
         hinge_anchor=result.hinge_anchor,
         hinge_axis=result.hinge_axis,
         door_names=[d.joint_name for d in doors],
-        target_door=doors[target].joint_name,
-        target_rule=rule,
-        handle_name=doors[target].handle.name,
+        target_door=doors[target.index].joint_name,
+        target_rule=target.rule,
+        handle_name=doors[target.index].handle.name,
         eef_error=error,
+        eef_error_frame=error_frame,
+        state_alignment=alignment.alignment,
+        state_alignment_rule=alignment.rule,
+        state_alignment_errors=dict(alignment.errors),
+        grasp_frame=grasp,
     )

@@ -65,6 +65,97 @@ def _frame_arrays(data: mujoco.MjData, frame: Frame) -> tuple[np.ndarray, np.nda
     return data.geom_xpos, data.geom_xmat
 
 
+@dataclass
+class KinematicTrace:
+    """Frames of every door, the end effector and the gripper fingers over R replayed rows.
+
+    qpos: (R, nq) joint positions (m or rad per joint).
+    eef_pos: (R, 3) end-effector position, world metres.
+    handle_pos: (R, D, 3) world metres and handle_rot: (R, D, 3, 3) world rotation (columns
+        are the handle frame's axes) of each door's handle, ``doors`` order.
+    hinge_anchor: (R, D, 3) world metres and hinge_axis: (R, D, 3) unit world axis of each
+        door's hinge joint.
+    finger_pos: (R, F, 3) world metres of the gripper finger bodies (F may be 0).
+    """
+
+    qpos: np.ndarray
+    eef_pos: np.ndarray
+    handle_pos: np.ndarray
+    handle_rot: np.ndarray
+    hinge_anchor: np.ndarray
+    hinge_axis: np.ndarray
+    finger_pos: np.ndarray
+
+    def rows(self, selection: slice) -> KinematicTrace:
+        """The same trace restricted to ``selection`` of its rows."""
+        return KinematicTrace(*(array[selection] for array in vars(self).values()))
+
+    def result(self, doors: list[Door], target: int) -> ReplayResult:
+        """The target door's features per row and every door's openness."""
+        door = doors[target]
+        handle_pos = self.handle_pos[:, target]
+        handle = stack_features(
+            handle_pos,
+            self.handle_rot[:, target],
+            self.eef_pos,
+            self.qpos,
+            self.hinge_axis[:, target],
+            door,
+        )
+        openness_all = np.stack([door_openness(self.qpos, d) for d in doors], axis=1)
+        return ReplayResult(
+            handle,
+            openness_all,
+            self.eef_pos,
+            self.hinge_anchor[:, target],
+            self.hinge_axis[:, target],
+        )
+
+
+def trace_kinematics(
+    model: mujoco.MjModel,
+    states: np.ndarray,
+    doors: list[Door],
+    eef: Frame,
+    finger_bodies: list[int] | tuple[int, ...] = (),
+    data: mujoco.MjData | None = None,
+) -> KinematicTrace:
+    """Replay every row of ``states`` (R, 1+nq+nv) with ``mj_kinematics`` and keep the frames
+    that features and target selection read (see ``KinematicTrace``).
+
+    The loop only runs ``mj_kinematics`` and copies a few rows per frame.
+    """
+    data = mujoco.MjData(model) if data is None else data
+    qpos = qpos_of(states, model)
+    n, d = len(qpos), len(doors)
+    handles = [(*_frame_arrays(data, door.handle), door.handle.id) for door in doors]
+    eef_xpos, _ = _frame_arrays(data, eef)
+    joints = np.array([door.joint_id for door in doors], dtype=np.int64)
+    fingers = np.asarray(finger_bodies, dtype=np.int64)
+    handle_pos, handle_rot = np.empty((n, d, 3)), np.empty((n, d, 9))
+    hinge_anchor, hinge_axis = np.empty((n, d, 3)), np.empty((n, d, 3))
+    eef_pos, finger_pos = np.empty((n, 3)), np.empty((n, len(fingers), 3))
+    for t in range(n):
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, data)
+        for i, (xpos, xmat, idx) in enumerate(handles):
+            handle_pos[t, i] = xpos[idx]
+            handle_rot[t, i] = xmat[idx]
+        eef_pos[t] = eef_xpos[eef.id]
+        hinge_axis[t] = data.xaxis[joints]
+        hinge_anchor[t] = data.xanchor[joints]
+        finger_pos[t] = data.xpos[fingers]
+    return KinematicTrace(
+        np.array(qpos, dtype=np.float64),
+        eef_pos,
+        handle_pos,
+        handle_rot.reshape(n, d, 3, 3),
+        hinge_anchor,
+        hinge_axis,
+        finger_pos,
+    )
+
+
 def replay(
     model: mujoco.MjModel,
     states: np.ndarray,
@@ -73,33 +164,8 @@ def replay(
     eef: Frame,
     data: mujoco.MjData | None = None,
 ) -> ReplayResult:
-    """Replay ``states`` (T, 1+nq+nv) and compute the target door's features per frame.
-
-    The loop only runs ``mj_kinematics`` and copies four rows per frame; the features are
-    computed for all frames at once afterwards.
-    """
-    data = mujoco.MjData(model) if data is None else data
-    qpos = qpos_of(states, model)
-    n = len(qpos)
-    door = doors[target]
-    handle_xpos, handle_xmat = _frame_arrays(data, door.handle)
-    eef_xpos, _ = _frame_arrays(data, eef)
-    handle_pos, handle_rot = np.empty((n, 3)), np.empty((n, 9))
-    eef_pos, hinge_axis, hinge_anchor = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-    h, e, j = door.handle.id, eef.id, door.joint_id
-    for t in range(n):
-        data.qpos[:] = qpos[t]
-        mujoco.mj_kinematics(model, data)
-        handle_pos[t] = handle_xpos[h]
-        handle_rot[t] = handle_xmat[h]
-        eef_pos[t] = eef_xpos[e]
-        hinge_axis[t] = data.xaxis[j]
-        hinge_anchor[t] = data.xanchor[j]
-    handle = stack_features(
-        handle_pos, handle_rot.reshape(n, 3, 3), eef_pos, qpos, hinge_axis, door
-    )
-    openness_all = np.stack([door_openness(qpos, d) for d in doors], axis=1)
-    return ReplayResult(handle, openness_all, eef_pos, hinge_anchor, hinge_axis)
+    """Replay ``states`` (T, 1+nq+nv) and compute the target door's features per frame."""
+    return trace_kinematics(model, states, doors, eef, data=data).result(doors, target)
 
 
 def first_frame_positions(

@@ -144,6 +144,14 @@ def augment(
         str | None, typer.Option(help="Handle site/body/geom name (overrides discovery).")
     ] = None,
     eef: Annotated[str | None, typer.Option(help="End-effector site/body name.")] = None,
+    target_door: Annotated[
+        str | None,
+        typer.Option(
+            help="Target door: a door joint name, 'opened' (the door the episode opens most) or "
+            "'nearest' (the handle nearest the gripper when it first closes, else at frame 0). "
+            "Default: ep_meta's fixture_refs.fxtr, then 'opened', then 'nearest'."
+        ),
+    ] = None,
 ) -> None:
     """Replay the saved MuJoCo states of every episode and write a new dataset with handle
     features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction."""
@@ -158,7 +166,7 @@ def augment(
         episodes=parse_episode_spec(episodes),
         workers=workers,
         resume=resume,
-        overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef),
+        overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef, target_door=target_door),
     )
     try:
         report = augment_with_progress(cfg, run_augment)

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from extractors.alignment import frame_rows
+
 
 class ExtrasError(ValueError):
     """The ``extras/`` folder is missing, incomplete or does not match the dataset."""
@@ -29,12 +31,29 @@ def episode_dir(extras: Path, episode_index: int) -> Path:
 
 @dataclass
 class EpisodeExtras:
-    """Saved simulator data of one episode. states: (T, 1+nq+nv) float64."""
+    """Saved simulator data of one episode of ``num_frames`` (T) frames.
+
+    saved_states: (R, 1+nq+nv) float64, every saved row ``[time, qpos, qvel]``; R is T or
+        T + 1. Which T rows are the frames is for the extractor to decide from the recorded
+        end effector: pass ``saved_states`` and ``num_frames`` to
+        ``extractors.episode_features.episode_features``.
+    states: (T, 1+nq+nv) the first T rows (the usual alignment), for callers that do not
+        decide; ``frame_states("last")`` gives the other one.
+    """
 
     episode_index: int
-    states: np.ndarray
+    saved_states: np.ndarray
     model_path: Path
     ep_meta: dict
+    num_frames: int
+
+    @property
+    def states(self) -> np.ndarray:
+        return self.frame_states("first")
+
+    def frame_states(self, alignment: str = "first") -> np.ndarray:
+        """(T, 1+nq+nv) the rows of the frames: the first T or the last T of the saved rows."""
+        return self.saved_states[frame_rows(len(self.saved_states), self.num_frames, alignment)]
 
 
 def write_episode_extras(
@@ -61,7 +80,8 @@ def read_dataset_meta(extras: Path) -> dict:
 
 
 def read_episode_extras(extras: Path, episode_index: int, num_frames: int) -> EpisodeExtras:
-    """Read one episode's extras and check that ``T`` is ``num_frames`` or ``num_frames + 1``.
+    """Read one episode's extras and check that it has ``num_frames`` or ``num_frames + 1``
+    state rows; all of them are returned (``EpisodeExtras.saved_states``).
 
     Errors name the file and the episode.
     """
@@ -90,4 +110,4 @@ def read_episode_extras(extras: Path, episode_index: int, num_frames: int) -> Ep
         raise ExtrasError(f"{folder}: episode {episode_index}: model.xml(.gz) is missing")
     meta_path = folder / "ep_meta.json"
     ep_meta = json.loads(meta_path.read_text(encoding="utf-8")) if meta_path.exists() else {}
-    return EpisodeExtras(episode_index, states[:num_frames], model_path, ep_meta)
+    return EpisodeExtras(episode_index, states, model_path, ep_meta, num_frames)

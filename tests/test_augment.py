@@ -223,13 +223,14 @@ def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
         src / "extras", 0, np.stack(states), HINGE_CABINET, {"fixture_refs": {"fxtr": "cab_1"}}
     )
     report = augment(AugmentConfig(source=src, out=tmp_path / "out"))
-    assert report.episodes[0].target_door == "cab_1_rightdoorhinge"  # nearest of cab_1's doors
-    assert "fixture_refs.fxtr = 'cab_1'" in report.episodes[0].target_rule
+    # the door the episode opens, not the one nearest the eef at frame 0
+    assert report.episodes[0].target_door == "cab_1_leftdoorhinge"
+    assert report.episodes[0].target_rule == "fixture_refs.fxtr = 'cab_1', opened most"
     view = open_dataset(tmp_path / "out")
     names = view.features["observation.door_openness_all"]["names"]
     assert names == ["door_openness_cab_1_leftdoorhinge", "door_openness_cab_1_rightdoorhinge"]
     openness_all = view.column(0, "observation.door_openness_all")
     np.testing.assert_allclose(openness_all[:, 0], np.arange(frames) / frames, atol=1e-5)
     np.testing.assert_allclose(openness_all[:, 1], 0.0, atol=1e-6)
-    assert set(view.column(0, "observation.hinge_direction").reshape(-1)) == {1.0}
+    assert set(view.column(0, "observation.hinge_direction").reshape(-1)) == {-1.0}
     assert "observation.door_openness_all" in load_lerobot(tmp_path / "out").meta.stats
