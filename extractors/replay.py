@@ -128,23 +128,25 @@ def trace_kinematics(
     data = mujoco.MjData(model) if data is None else data
     qpos = qpos_of(states, model)
     n, d = len(qpos), len(doors)
-    handles = [(*_frame_arrays(data, door.handle), door.handle.id) for door in doors]
-    eef_xpos, _ = _frame_arrays(data, eef)
-    joints = np.array([door.joint_id for door in doors], dtype=np.int64)
-    fingers = np.asarray(finger_bodies, dtype=np.int64)
     handle_pos, handle_rot = np.empty((n, d, 3)), np.empty((n, d, 9))
     hinge_anchor, hinge_axis = np.empty((n, d, 3)), np.empty((n, d, 3))
-    eef_pos, finger_pos = np.empty((n, 3)), np.empty((n, len(fingers), 3))
+    eef_pos, finger_pos = np.empty((n, 3)), np.empty((n, len(finger_bodies), 3))
+    # (destination, its column, source, its row): plain row copies, no fancy indexing, so the
+    # loop costs little more than mj_kinematics itself
+    plan: list[tuple[np.ndarray, int, np.ndarray, int]] = []
+    for i, door in enumerate(doors):
+        xpos, xmat = _frame_arrays(data, door.handle)
+        plan += [(handle_pos, i, xpos, door.handle.id), (handle_rot, i, xmat, door.handle.id)]
+        plan += [(hinge_axis, i, data.xaxis, door.joint_id)]
+        plan += [(hinge_anchor, i, data.xanchor, door.joint_id)]
+    plan += [(finger_pos, k, data.xpos, int(body)) for k, body in enumerate(finger_bodies)]
+    eef_xpos, _ = _frame_arrays(data, eef)
     for t in range(n):
         data.qpos[:] = qpos[t]
         mujoco.mj_kinematics(model, data)
-        for i, (xpos, xmat, idx) in enumerate(handles):
-            handle_pos[t, i] = xpos[idx]
-            handle_rot[t, i] = xmat[idx]
         eef_pos[t] = eef_xpos[eef.id]
-        hinge_axis[t] = data.xaxis[joints]
-        hinge_anchor[t] = data.xanchor[joints]
-        finger_pos[t] = data.xpos[fingers]
+        for dst, column, src, row in plan:
+            dst[t, column] = src[row]
     return KinematicTrace(
         np.array(qpos, dtype=np.float64),
         eef_pos,
