@@ -19,7 +19,10 @@ from extractors.replay import StateError
 
 ALIGNMENTS = ("first", "last")
 REPRODUCE_LIMIT_M = 0.01  # max eef distance between replay and recording that "reproduces"
-DECISIVE_RATIO = 2.0  # the other alignment's error must be this many times larger to decide
+# the other alignment's error must be this many times larger, and larger by this much, to
+# decide (an arm that barely moves fits both alignments to float precision)
+DECISIVE_RATIO = 2.0
+DECISIVE_MARGIN_M = 1e-4
 
 RULE_ONE_ROW_PER_FRAME = "one state row per frame"
 RULE_RECORDED_EEF = "replay reproduces the recorded eef position"
@@ -54,7 +57,7 @@ class StateAlignment:
             return False
         chosen = self.errors[self.alignment]
         other = max(v for k, v in self.errors.items() if k != self.alignment)
-        return other > DECISIVE_RATIO * chosen
+        return other > max(DECISIVE_RATIO * chosen, chosen + DECISIVE_MARGIN_M)
 
 
 def frame_rows(num_rows: int, num_frames: int, alignment: str) -> slice:

@@ -214,7 +214,9 @@ def discover_doors(
 def select_target_door(
     doors: list[Door], handle_positions: np.ndarray, eef_pos: np.ndarray, fixture: str | None = None
 ) -> tuple[int, str]:
-    """Index of the episode's target door and the rule that chose it.
+    """Index of the target door at one frame, for a live env at reset (no later frames to
+    look at), and the rule that chose it. A recorded episode's target is chosen from all its
+    frames by ``extractors.target_door.choose_target_door``.
 
     handle_positions: (D, 3) world-frame metres, one row per door at the first frame.
     eef_pos: (3,) world-frame metres at the first frame.

@@ -9,12 +9,20 @@ from pathlib import Path
 
 import numpy as np
 
-from extractors.alignment import RULE_GIVEN, StateAlignment, choose_alignment, frame_rows
+from extractors.alignment import (
+    REPRODUCE_LIMIT_M,
+    RULE_GIVEN,
+    StateAlignment,
+    choose_alignment,
+    frame_rows,
+)
 from extractors.doors import discover_doors, find_eef
 from extractors.handle_features import door_openness
 from extractors.replay import StateError, check_states, trace_kinematics
 from extractors.scene import load_model
 from extractors.target_door import choose_target_door, finger_bodies, first_grasp_frame
+
+FIDELITY_LIMIT_M = REPRODUCE_LIMIT_M  # hard limit on the eef replay error (issue 9: 1 cm)
 
 
 @dataclass(frozen=True)
@@ -63,6 +71,32 @@ class EpisodeFeatures:
     state_alignment_rule: str = ""
     state_alignment_errors: dict[str, float] = field(default_factory=dict)
     grasp_frame: int | None = None
+
+    @property
+    def alignment(self) -> StateAlignment:
+        """The state alignment as ``extractors.alignment.dataset_state_alignment`` takes it."""
+        return StateAlignment(
+            self.state_alignment, self.state_alignment_rule, dict(self.state_alignment_errors)
+        )
+
+
+class ReplayFidelityError(StateError):
+    """The replayed end effector is farther from the recorded one than the hard limit."""
+
+
+def check_replay_fidelity(
+    features: EpisodeFeatures, limit_m: float = FIDELITY_LIMIT_M, where: str = ""
+) -> None:
+    """Raise ``ReplayFidelityError`` naming ``where``, the episode and the frame when the max
+    eef replay error of ``features`` exceeds ``limit_m`` metres; no recording: no check."""
+    if features.eef_error is None or features.eef_error <= limit_m:
+        return
+    prefix = f"{where}: " if where else ""
+    raise ReplayFidelityError(
+        f"{prefix}episode {features.episode_index}: frame {features.eef_error_frame}: the "
+        f"replayed eef position is {features.eef_error:.3g} m from the recorded one (limit "
+        f"{limit_m:g} m): the saved states do not reproduce the recorded episode"
+    )
 
 
 def _alignment(

@@ -128,6 +128,30 @@ def test_target_is_fixed_from_the_first_frame(cabinet):
     assert "fixture_refs.fxtr = 'cab_1'" in rule
 
 
+def test_one_pass_trace_gives_every_door_the_single_frame_features(cabinet):
+    from extractors.replay import trace_kinematics
+
+    doors, eef = discover_doors(cabinet), find_eef(cabinet)
+    angles = np.linspace(0.0, 1.0, 7)
+    states = np.stack(
+        [
+            np.concatenate([[0.0], _qpos(cabinet, -1.2 * a, 0.9 * a, (0.3 * a, -0.1)), [0] * 4])
+            for a in angles
+        ]
+    )
+    trace = trace_kinematics(cabinet, states, doors, eef)
+    data = mujoco.MjData(cabinet)
+    for i, door in enumerate(doors):
+        result = trace.result(doors, i)
+        for t in range(len(states)):
+            data.qpos[:] = states[t, 1 : 1 + cabinet.nq]
+            mujoco.mj_kinematics(cabinet, data)
+            np.testing.assert_allclose(result.handle[t], handle_features(data, door, eef))
+            np.testing.assert_allclose(result.hinge_anchor[t], data.xanchor[door.joint_id])
+    last = trace.rows(slice(1, None))
+    np.testing.assert_array_equal(last.result(doors, 1).handle, trace.result(doors, 1).handle[1:])
+
+
 def test_override_naming_nothing_lists_existing_names(cabinet):
     with pytest.raises(DiscoveryError, match=r"no joint named 'nope'.*cab_1_leftdoorhinge"):
         discover_doors(cabinet, door_joint="nope")

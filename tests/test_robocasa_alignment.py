@@ -18,7 +18,12 @@ from extractors.alignment import (
     StateAlignmentError,
     dataset_state_alignment,
 )
-from extractors.episode_features import EpisodeFeatures, episode_features
+from extractors.episode_features import (
+    EpisodeFeatures,
+    ReplayFidelityError,
+    check_replay_fidelity,
+    episode_features,
+)
 from extractors.scene import load_model
 from pipelines.dataset_io import DatasetView, open_dataset
 
@@ -93,9 +98,8 @@ def test_shifted_states_are_read_as_the_last_rows_with_the_same_features(door_da
         before = features_of(original, ep.index)
         after = features_of(moved, ep.index)
         assert after.state_alignment == "last"
-        choices[ep.index] = StateAlignment(
-            after.state_alignment, after.state_alignment_rule, after.state_alignment_errors
-        )
+        choices[ep.index] = after.alignment
+        assert after.alignment.decisive
         for key in ("handle", "openness_all", "eef_pos", "hinge_anchor", "hinge_axis"):
             np.testing.assert_array_equal(getattr(after, key), getattr(before, key), err_msg=key)
         assert (after.target_door, after.target_rule) == (before.target_door, before.target_rule)
@@ -159,13 +163,17 @@ def test_worst_replay_error_names_its_frame(door_dataset, tmp_path):
     )
     assert exact.state_alignment_rule == RULE_ONE_ROW_PER_FRAME
     assert (exact.eef_error, exact.eef_error_frame) == (result.eef_error, bad_frame)
+    check_replay_fidelity(result)  # a few mm: under the 1 cm hard limit
+    with pytest.raises(ReplayFidelityError, match=rf"^ds: episode 2: frame {bad_frame}: .* m from"):
+        check_replay_fidelity(result, limit_m=1e-3, where="ds")
 
 
 def test_episodes_that_decide_must_agree():
     first = StateAlignment("first", RULE_RECORDED_EEF, {"first": 1e-6, "last": 0.01})
     last = StateAlignment("last", RULE_RECORDED_EEF, {"first": 0.01, "last": 1e-6})
-    still = StateAlignment("first", RULE_RECORDED_EEF, {"first": 1e-6, "last": 1.5e-6})
-    assert not still.decisive
+    still = StateAlignment("first", RULE_RECORDED_EEF, {"first": 1e-8, "last": 5e-8})
+    assert not still.decisive  # five times larger, but both at float precision
+    assert first.decisive and last.decisive
     assert dataset_state_alignment({0: last, 1: still, 2: last}) == "last"
     with pytest.raises(
         StateAlignmentError, match=r"first T rows: episodes \[0\]; last T rows: episodes \[2, 5\]"
