@@ -108,7 +108,8 @@ def find_eef(model: mujoco.MjModel, override: str | None = None) -> Frame:
     )
 
 
-def _is_ancestor(model: mujoco.MjModel, ancestor: int, body: int) -> bool:
+def is_ancestor(model: mujoco.MjModel, ancestor: int, body: int) -> bool:
+    """True when ``body`` is ``ancestor`` or descends from it (every body descends from 0)."""
     while body > 0:
         if body == ancestor:
             return True
@@ -180,7 +181,7 @@ def discover_doors(
     best: dict[int, Frame] = {}
     for frame in handles:
         body = frame_body(model, frame)
-        owners = [j for j in joints if _is_ancestor(model, int(model.jnt_bodyid[j]), body)]
+        owners = [j for j in joints if is_ancestor(model, int(model.jnt_bodyid[j]), body)]
         if not owners:
             continue
         owner = max(owners, key=lambda j: _depth(model, int(model.jnt_bodyid[j])))

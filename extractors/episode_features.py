@@ -16,7 +16,7 @@ from extractors.alignment import (
     choose_alignment,
     frame_rows,
 )
-from extractors.doors import discover_doors, find_eef
+from extractors.doors import discover_doors, find_eef, frame_body
 from extractors.handle_features import door_openness
 from extractors.replay import StateError, check_states, trace_kinematics
 from extractors.scene import load_model
@@ -155,7 +155,8 @@ def episode_features(
         num_frames = len(recorded_eef) if recorded_eef is not None else len(states)
     doors = discover_doors(model, overrides.door_joint, overrides.handle)
     eef = find_eef(model, overrides.eef)
-    trace = trace_kinematics(model, states, doors, eef, finger_bodies(model))
+    fingers = finger_bodies(model, frame_body(model, eef))
+    trace = trace_kinematics(model, states, doors, eef, fingers)
     alignment = _alignment(trace.eef_pos, num_frames, recorded_eef, state_alignment, where)
     trace = trace.rows(frame_rows(len(states), num_frames, alignment.alignment))
     grasp = first_grasp_frame(trace.finger_pos)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from extractors.doors import DiscoveryError, Door
+from extractors.doors import DiscoveryError, Door, is_ancestor
 
 TARGET_OPENED = "opened"
 TARGET_NEAREST = "nearest"
@@ -46,13 +46,16 @@ class TargetChoice:
     frame: int | None = None
 
 
-def finger_bodies(model: mujoco.MjModel) -> list[int]:
-    """Bodies moved by joints named with ``finger`` (robosuite's grippers), in joint order."""
+def finger_bodies(model: mujoco.MjModel, eef_body: int | None = None) -> list[int]:
+    """Bodies moved by joints named with ``finger`` (robosuite's grippers), in joint order;
+    with ``eef_body``, only those of its gripper (descendants of the eef body's parent), so
+    that a second arm's fingers do not count."""
+    mount = int(model.body_parentid[eef_body]) if eef_body is not None else 0
     bodies: list[int] = []
     for j in range(model.njnt):
         name = (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or "").lower()
         body = int(model.jnt_bodyid[j])
-        if "finger" in name and body not in bodies:
+        if "finger" in name and body not in bodies and is_ancestor(model, mount, body):
             bodies.append(body)
     return bodies
 

@@ -89,6 +89,10 @@ def test_demo_states_are_the_first_rows(door_dataset):
         assert (result.state_alignment, result.state_alignment_rule) == ("first", RULE_RECORDED_EEF)
         errors = result.state_alignment_errors
         assert errors["first"] < 1e-5 < 1e-3 < errors["last"]
+        # the expert closes the Panda's fingers on the bar once, after its approach
+        assert 10 < result.grasp_frame < ep.length - 10
+        closing = view.column(ep.index, "action")[:, -1] > 0
+        assert abs(result.grasp_frame - int(np.argmax(closing))) <= 5
 
 
 def test_shifted_states_are_read_as_the_last_rows_with_the_same_features(door_dataset, shifted):

@@ -18,6 +18,7 @@ from extractors.target_door import (
     RULE_GRASP,
     RULE_OPENED,
     RULE_OVERRIDE,
+    finger_bodies,
     first_grasp_frame,
 )
 
@@ -163,6 +164,31 @@ def test_first_grasp_frame_ignores_opening_and_needs_two_fingers():
     fingers[:, 1, 1] = spread
     assert first_grasp_frame(fingers) == 5  # 0.09 - 0.07 >= 1 cm; 0.09 - 0.085 is not
     assert first_grasp_frame(fingers[:, :1]) is None
+
+
+def test_only_the_eef_gripper_fingers_count():
+    arm = """
+    <body name="gripper{g}_right_gripper" pos="0 {y} 1">
+      <body name="gripper{g}_right_eef"><site name="gripper{g}_right_grip_site"/></body>
+      <body name="gripper{g}_finger_a"><joint name="gripper{g}_finger_joint1" type="slide"/>
+        <geom size="0.01"/></body>
+      <body name="gripper{g}_finger_b"><joint name="gripper{g}_finger_joint2" type="slide"/>
+        <geom size="0.01"/></body>
+    </body>"""
+    xml = (
+        "<mujoco><worldbody>"
+        + arm.format(g=0, y=0)
+        + arm.format(g=1, y=1)
+        + "</worldbody></mujoco>"
+    )
+    two_arms = mujoco.MjModel.from_xml_string(xml)
+    eef = mujoco.mj_name2id(two_arms, mujoco.mjtObj.mjOBJ_BODY, "gripper0_right_eef")
+    names = [
+        mujoco.mj_id2name(two_arms, mujoco.mjtObj.mjOBJ_BODY, b)
+        for b in finger_bodies(two_arms, eef)
+    ]
+    assert names == ["gripper0_finger_a", "gripper0_finger_b"]
+    assert len(finger_bodies(two_arms)) == 4
 
 
 def _two_door_dataset(root: Path, model: mujoco.MjModel) -> Path:
