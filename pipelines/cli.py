@@ -219,6 +219,14 @@ def augment(
             "(by default that is an error naming the episode and frame)."
         ),
     ] = False,
+    target_door: Annotated[
+        str | None,
+        typer.Option(
+            help="Target door: a door joint name, 'opened' (the door the episode opens most) or "
+            "'nearest' (the handle nearest the gripper when it first closes, else at frame 0). "
+            "Default: ep_meta's fixture_refs.fxtr, then 'opened', then 'nearest'."
+        ),
+    ] = None,
 ) -> None:
     """Replay the saved MuJoCo states of every episode and write a new dataset with handle
     features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction.
@@ -239,7 +247,9 @@ def augment(
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
             shard_size=shard_size,
-            overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef),
+            overrides=Overrides(
+                door_joint=door_joint, handle=handle, eef=eef, target_door=target_door
+            ),
             allow_fidelity_error=allow_fidelity_error,
         )
         report = augment_with_progress(cfg, run_augment)
