@@ -219,31 +219,45 @@ def view(
     rrd: Annotated[Path | None, typer.Option(help="Write a .rrd recording here.")] = None,
     spawn: Annotated[bool, typer.Option(help="Open a local Rerun viewer.")] = False,
     serve: Annotated[
-        int | None, typer.Option(help="Serve the recording over gRPC on this port.")
+        int | None,
+        typer.Option(help="Serve the recording over gRPC on this port (127.0.0.1 unless --host)."),
     ] = None,
+    host: Annotated[
+        str,
+        typer.Option(help="Address --serve listens on; anything but 127.0.0.1 exposes the data."),
+    ] = "127.0.0.1",
 ) -> None:
     """Show a dataset episode in Rerun: camera frames, named state/action series on the
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
     run folder: per-episode success and door openness, and the run summary."""
+    from contextlib import nullcontext
+
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import Sink, view_dataset, view_eval_run
+    from pipelines.view import ServeError, Sink, grpc_server, view_dataset, view_eval_run
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
+    is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
     try:
-        if (path / "episodes.parquet").exists() and (path / "summary.json").exists():
-            rows = view_eval_run(path, Sink(rrd, spawn, serve))
-        else:
-            rows = view_dataset(path, episode, Sink(rrd, spawn, serve))
-    except (DatasetError, ValueError) as exc:
+        with grpc_server(serve, host) if serve is not None else nullcontext() as url:
+            sink = Sink(rrd, spawn, url)
+            rows = view_eval_run(path, sink) if is_run else view_dataset(path, episode, sink)
+            where = (
+                f"wrote {rrd}"
+                if rrd
+                else ("spawned viewer" if spawn else f"serving on {url} (rerun {url})")
+            )
+            what = (
+                f"{max(rows.values(), default=0)} episodes"
+                if is_run
+                else f"episode {episode}, {max(rows.values(), default=0)} frames"
+            )
+            console.print(f"{where}: {what}, {len(rows)} entities", markup=False)
+            if serve is not None:
+                typer.prompt("press enter to stop serving", default="", show_default=False)
+    except (DatasetError, ServeError, ValueError, OSError) as exc:
         _fail(str(exc))
-    where = f"wrote {rrd}" if rrd else ("spawned viewer" if spawn else f"serving on port {serve}")
-    console.print(
-        f"{where}: episode {episode}, {max(rows.values(), default=0)} frames, {len(rows)} entities"
-    )
-    if serve is not None:
-        typer.prompt("press enter to stop serving", default="", show_default=False)
 
 
 @app.command()
@@ -254,30 +268,42 @@ def query(
     sql: Annotated[
         str, typer.Option("--sql", "-q", help="SQL over the views frames, episodes, tasks, evals.")
     ],
-    format: Annotated[str, typer.Option(help="table, csv, json or parquet.")] = "table",
+    format: Annotated[
+        str, typer.Option(help="table, csv (lists as JSON text), json or parquet.")
+    ] = "table",
     out: Annotated[
-        Path | None, typer.Option(help="Write the result to this file (required for parquet).")
+        Path | None,
+        typer.Option(help="Write the result to this file (required for parquet; not inside PATH)."),
     ] = None,
+    allow_external_access: Annotated[
+        bool,
+        typer.Option(
+            help="Let the SQL read and write files other than the views (read_csv, COPY TO...)."
+        ),
+    ] = False,
 ) -> None:
     """Run SQL over datasets and eval runs with DuckDB, reading the files in place.
 
     Views: frames (one row per frame; vector elements also as "feature.name" columns),
-    episodes (joined with extras ep_meta.json), tasks, evals. Example:
+    episodes (joined with extras ep_meta.json), tasks, evals. The SQL can touch no other
+    file unless --allow-external-access. Example:
 
       demoforge query runs/demo/door_demo -q "SELECT success, avg(length) FROM episodes GROUP BY 1"
     """
-    from pipelines.query import QueryError, format_table
+    from pipelines.query import FORMATS, QueryError, check_output_path, format_table
     from pipelines.query import query as run_query
 
-    if format not in ("table", "csv", "json", "parquet"):
-        _fail(f"unknown format {format!r}; use table, csv, json or parquet")
+    if format not in FORMATS:
+        _fail(f"unknown format {format!r}; use {', '.join(FORMATS)}")
     if format == "parquet" and out is None:
         _fail("--format parquet needs --out FILE")
     try:
-        table = run_query(paths, sql)
-    except (QueryError, ValueError) as exc:
+        if out is not None:
+            check_output_path(out, paths)
+        table = run_query(paths, sql, allow_external_access=allow_external_access)
+        text = format_table(table, format, out, inputs=paths)
+    except (QueryError, ValueError, OSError) as exc:
         _fail(str(exc))
-    text = format_table(table, format, out)
     if text:
         typer.echo(text)
 

@@ -1,30 +1,49 @@
 """SQL over datasets and evaluation runs with DuckDB, reading the files in place.
 
-Views, each with a ``dataset`` column naming the folder it came from:
+Views, each with a ``dataset`` (or ``run``) column naming the folder it came from:
 
 - ``frames``: one row per frame (v3.0 ``data/*/*.parquet`` or v2.1 per-episode parquet);
   vector features are DuckDB lists (``"observation.state"[1]``, 1-based) and every named
   element is also a scalar column ``"<feature>.<name>"`` (``"action.gripper"``);
 - ``episodes``: one row per episode (``episode_index``, ``length``, ``tasks``), joined with
   ``extras/episode_*/ep_meta.json`` when present (``success``, ``seed``, door openness...);
+  the episode of an ``ep_meta.json`` is its folder's name (RoboCasa's ep_meta has no
+  ``episode_index``), never a field inside it;
 - ``tasks``: ``task_index``, ``task``;
 - ``evals``: one row per evaluated episode of ``eval`` run folders (``episodes.parquet``).
+
+Datasets are untrusted input: nothing read from one is spliced into SQL unquoted. Files are
+opened by pyarrow and handed to DuckDB as Arrow relations, so DuckDB itself needs no file
+access and runs with ``enable_external_access = false`` and a locked configuration: SQL can
+neither read other files (``read_csv('/etc/passwd')``) nor write any (``COPY ... TO``).
+``allow_external_access=True`` lifts that for SQL the user trusts. A new view is one
+function plus one entry in ``DATASET_VIEWS`` or ``EVAL_VIEWS``.
 """
 
 from __future__ import annotations
 
+import io
 import json
-from dataclasses import dataclass
+import re
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
 import pyarrow as pa
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
 
-from pipelines.dataset_io import DatasetView
+from pipelines.dataset_io import DatasetError, DatasetView
+
+FORMATS = ("table", "csv", "json", "parquet")
+EPISODE_FOLDER = re.compile(r"episode_(\d+)")
 
 
 class QueryError(ValueError):
-    """A path that is neither a dataset nor an eval run, or SQL that DuckDB rejects."""
+    """A path that is neither a dataset nor an eval run, unreadable metadata, an output that
+    would overwrite an input, or SQL that DuckDB rejects."""
 
 
 @dataclass(frozen=True)
@@ -44,116 +63,345 @@ def classify(path: Path) -> Source:
     )
 
 
-def _sql_str(value: str | Path) -> str:
+def quote_ident(name: str) -> str:
+    """``name`` as a DuckDB identifier: double-quoted, inner quotes doubled."""
+    return '"' + str(name).replace('"', '""') + '"'
+
+
+def sql_literal(value: str | Path) -> str:
+    """``value`` as a DuckDB string literal: single-quoted, inner quotes doubled."""
     return "'" + str(value).replace("'", "''") + "'"
 
 
-def _named_columns(info: dict) -> list[str]:
-    """``"feature"[i] AS "feature.name"`` for every named element of list-valued features."""
-    out = []
-    for key, spec in info["features"].items():
+@dataclass(frozen=True)
+class Relation:
+    """One source's part of a view: the Arrow objects DuckDB scans, by key, and the SELECT
+    over them, given each key's registered name as a quoted identifier. (A function rather
+    than a template: dataset names and feature names may contain any character.)"""
+
+    tables: dict[str, pa.Table | pads.Dataset]
+    select: Callable[[dict[str, str]], str]
+
+
+# --- dataset views ---------------------------------------------------------------------
+
+
+def _parquet_dataset(files: list[Path], what: str) -> pads.Dataset:
+    """A lazily read Arrow dataset over ``files`` whose schemas are unified by name."""
+    schemas = []
+    for path in files:
+        try:
+            schemas.append(pq.read_schema(path))
+        except (pa.ArrowException, OSError) as exc:
+            raise QueryError(f"{path}: {what}: cannot read parquet: {exc}") from exc
+    try:
+        schema = pa.unify_schemas(schemas)
+    except pa.ArrowException as exc:
+        raise QueryError(f"{files[0].parent}: {what}: files disagree on columns: {exc}") from exc
+    return pads.dataset([str(p) for p in files], schema=schema, format="parquet")
+
+
+def _named_columns(info: dict, columns: set[str]) -> list[str]:
+    """``"feature"[i] AS "feature.name"`` for every named element of 1-d vector features,
+    identifiers quoted (names come from the dataset); names that would collide are skipped."""
+    out, taken = [], set(columns)
+    for key, spec in info.get("features", {}).items():
         names = spec.get("names")
-        if spec["dtype"] in ("video", "image", "string") or not isinstance(names, list):
+        shape = spec.get("shape") or []
+        if key not in columns or spec.get("dtype") in ("video", "image", "string"):
             continue
-        if len(spec["shape"]) != 1 or spec["shape"][0] <= 1:
+        if not isinstance(names, list) or len(shape) != 1 or shape[0] <= 1:
             continue
-        for i, name in enumerate(names):
-            out.append(f'"{key}"[{i + 1}] AS "{key}.{name}"')
+        for i, name in enumerate(names[: shape[0]]):
+            alias = f"{key}.{name}"
+            if alias not in taken:
+                taken.add(alias)
+                out.append(f"{quote_ident(key)}[{i + 1}] AS {quote_ident(alias)}")
     return out
 
 
-def _frames_sql(view: DatasetView) -> str:
-    files = _sql_str(view.root / "data" / "*" / "*.parquet")
-    extra = ", ".join(_named_columns(view.info))
-    return f"SELECT {_sql_str(view.root.name)} AS dataset, *{', ' + extra if extra else ''} FROM read_parquet({files})"
+def frames_relation(view: DatasetView) -> Relation:
+    files = sorted(view.root.glob("data/*/*.parquet"))
+    if not files:
+        raise QueryError(f"{view.root / 'data'}: no data parquet files")
+    dataset = _parquet_dataset(files, "frames")
+    named = _named_columns(view.info, set(dataset.schema.names))
+    extra = "".join(f", {c}" for c in named)
+    head = f"SELECT {sql_literal(view.root.name)} AS dataset, *{extra} FROM "
+    return Relation({"rel": dataset}, lambda rel: head + rel["rel"])
 
 
-def _episodes_sql(view: DatasetView) -> str:
-    name = _sql_str(view.root.name)
+def _json_safe_column(values: list) -> pa.Array:
+    """``values`` as an Arrow column DuckDB can read; mixed or empty-struct values as JSON text."""
+
+    def has_empty_struct(t: pa.DataType) -> bool:
+        if pa.types.is_struct(t):
+            return t.num_fields == 0 or any(has_empty_struct(f.type) for f in t)
+        if pa.types.is_list(t) or pa.types.is_large_list(t):
+            return has_empty_struct(t.value_type)
+        return False
+
+    try:
+        array = pa.array(values)
+        if not has_empty_struct(array.type):
+            return array
+    except (pa.ArrowException, TypeError, ValueError, OverflowError):
+        pass
+    return pa.array([None if v is None else json.dumps(v) for v in values], pa.string())
+
+
+def ep_meta_table(extras_dir: Path, reserved: set[str]) -> pa.Table | None:
+    """One row per ``extras/episode_NNNNNN/ep_meta.json``: ``episode_index`` from the folder
+    name, then every top-level field (a field named like a column in ``reserved`` becomes
+    ``ep_meta.<field>``; an ``episode_index`` field inside the JSON is ignored)."""
+    rows: dict[int, dict] = {}
+    for folder in sorted(Path(extras_dir).glob("episode_*")):
+        match = EPISODE_FOLDER.fullmatch(folder.name)
+        path = folder / "ep_meta.json"
+        if not match or not path.is_file():
+            continue
+        episode = int(match[1])
+        try:
+            meta = json.loads(path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise QueryError(f"{path}: episode {episode}: invalid JSON: {exc}") from exc
+        if not isinstance(meta, dict):
+            raise QueryError(f"{path}: episode {episode}: expected a JSON object")
+        rows[episode] = meta
+    if not rows:
+        return None
+    keys: list[str] = []
+    for meta in rows.values():
+        keys += [k for k in meta if k not in keys and k != "episode_index"]
+    columns = {"episode_index": pa.array(list(rows), pa.int64())}
+    for key in keys:
+        name = f"ep_meta.{key}" if key in reserved else key
+        columns[name] = _json_safe_column([meta.get(key) for meta in rows.values()])
+    return pa.table(columns)
+
+
+def _episode_table(view: DatasetView) -> pa.Table:
+    """``episode_index``, ``length``, ``tasks`` of every episode (v3.0 episode parquet files,
+    only those columns; v2.1 ``episodes.jsonl``)."""
     if view.version.startswith("v3"):
-        files = _sql_str(view.root / "meta" / "episodes" / "*" / "*.parquet")
-        base = f"SELECT episode_index, length, tasks FROM read_parquet({files})"
-    else:
-        base = f"SELECT episode_index, length, tasks FROM read_json_auto({_sql_str(view.root / 'meta' / 'episodes.jsonl')})"
-    metas = sorted(view.extras_dir.glob("episode_*/ep_meta.json"))
-    if not metas:
-        return f"SELECT {name} AS dataset, * FROM ({base})"
-    meta = _sql_str(view.extras_dir / "episode_*" / "ep_meta.json")
-    return (
-        f"SELECT {name} AS dataset, e.*, m.* EXCLUDE (episode_index) FROM ({base}) e "
-        f"LEFT JOIN read_json_auto({meta}, union_by_name = true) m USING (episode_index)"
+        files = sorted((view.root / "meta" / "episodes").glob("*/*.parquet"))
+        if not files:
+            raise QueryError(f"{view.root / 'meta' / 'episodes'}: no episode metadata files")
+        columns = ["episode_index", "length", "tasks"]
+        dataset = _parquet_dataset(files, "episode metadata")
+        missing = [c for c in columns if c not in dataset.schema.names]
+        if missing:
+            raise QueryError(f"{files[0].parent}: episode metadata lacks columns {missing}")
+        return dataset.to_table(columns=columns).sort_by("episode_index")
+    episodes = view.episodes
+    return pa.table(
+        {
+            "episode_index": pa.array([e.index for e in episodes], pa.int64()),
+            "length": pa.array([e.length for e in episodes], pa.int64()),
+            "tasks": pa.array([e.tasks for e in episodes], pa.list_(pa.string())),
+        }
     )
 
 
-def _tasks_sql(view: DatasetView) -> str:
-    name = _sql_str(view.root.name)
-    rows = [(int(i), t) for i, t in view.tasks.items()]
-    values = ", ".join(f"({i}, {_sql_str(t)})" for i, t in rows) or "(NULL, NULL)"
-    return f"SELECT {name} AS dataset, * FROM (VALUES {values}) AS t(task_index, task)"
-
-
-def _evals_sql(path: Path) -> str:
-    summary = (
-        json.loads((path / "summary.json").read_text()) if (path / "summary.json").exists() else {}
+def episodes_relation(view: DatasetView) -> Relation:
+    base = _episode_table(view)
+    name = sql_literal(view.root.name)
+    meta = ep_meta_table(view.extras_dir, {"dataset", "length", "tasks"})
+    if meta is None:
+        return Relation({"rel": base}, lambda rel: f"SELECT {name} AS dataset, * FROM {rel['rel']}")
+    return Relation(
+        {"e": base, "m": meta},
+        lambda rel: (
+            f"SELECT {name} AS dataset, e.*, m.* EXCLUDE (episode_index) "
+            f"FROM {rel['e']} e LEFT JOIN {rel['m']} m USING (episode_index) ORDER BY e.episode_index"
+        ),
     )
-    policy = _sql_str(summary.get("policy", ""))
-    return f"SELECT {_sql_str(path.name)} AS run, {policy} AS policy, * FROM read_parquet({_sql_str(path / 'episodes.parquet')})"
 
 
-def connect(paths: list[Path | str]) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with the views above over ``paths``."""
+def tasks_relation(view: DatasetView) -> Relation:
+    tasks = view.tasks
+    table = pa.table(
+        {
+            "task_index": pa.array(list(tasks), pa.int64()),
+            "task": pa.array(list(tasks.values()), pa.string()),
+        }
+    )
+    head = f"SELECT {sql_literal(view.root.name)} AS dataset, * FROM "
+    return Relation({"rel": table}, lambda rel: head + rel["rel"])
+
+
+def evals_relation(path: Path) -> Relation:
+    summary_path = path / "summary.json"
+    summary = {}
+    if summary_path.exists():
+        try:
+            summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise QueryError(f"{summary_path}: invalid JSON: {exc}") from exc
+    policy = sql_literal(str(summary.get("policy", "")) if isinstance(summary, dict) else "")
+    dataset = _parquet_dataset([path / "episodes.parquet"], "eval episodes")
+    head = f"SELECT {sql_literal(path.name)} AS run, {policy} AS policy, * FROM "
+    return Relation({"rel": dataset}, lambda rel: head + rel["rel"])
+
+
+DATASET_VIEWS: dict[str, Callable[[DatasetView], Relation | None]] = {
+    "frames": frames_relation,
+    "episodes": episodes_relation,
+    "tasks": tasks_relation,
+}
+EVAL_VIEWS: dict[str, Callable[[Path], Relation | None]] = {"evals": evals_relation}
+
+
+# --- connection -------------------------------------------------------------------------
+
+
+@dataclass
+class _Views:
+    relations: dict[str, list[Relation]] = field(default_factory=dict)
+
+    def add(self, name: str, relation: Relation | None) -> None:
+        if relation is not None:
+            self.relations.setdefault(name, []).append(relation)
+
+
+def _collect_views(sources: list[Source]) -> _Views:
+    views = _Views()
+    for source in sources:
+        if source.kind == "dataset":
+            try:
+                dataset = DatasetView(source.path)
+                for name, build in DATASET_VIEWS.items():
+                    views.add(name, build(dataset))
+            except (DatasetError, KeyError) as exc:
+                raise QueryError(f"{source.path}: cannot read the dataset: {exc}") from exc
+        else:
+            for name, build in EVAL_VIEWS.items():
+                views.add(name, build(source.path))
+    return views
+
+
+def connect(
+    paths: list[Path | str], allow_external_access: bool = False
+) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with the views above over ``paths``. Unless
+    ``allow_external_access``, DuckDB may touch no file and its configuration is locked."""
     sources = [classify(Path(p)) for p in paths]
     if not sources:
         raise QueryError("no dataset or eval run given")
-    con = duckdb.connect()
-    parts: dict[str, list[str]] = {"frames": [], "episodes": [], "tasks": [], "evals": []}
-    for source in sources:
-        if source.kind == "dataset":
-            view = DatasetView(source.path)
-            parts["frames"].append(_frames_sql(view))
-            parts["episodes"].append(_episodes_sql(view))
-            parts["tasks"].append(_tasks_sql(view))
-        else:
-            parts["evals"].append(_evals_sql(source.path))
-    for name, selects in parts.items():
-        if selects:
-            con.execute(
-                f"CREATE VIEW {name} AS " + " UNION ALL BY NAME ".join(f"({s})" for s in selects)
-            )
+    views = _collect_views(sources)
+    con = duckdb.connect(config={"python_enable_replacements": False})
+    for name, relations in views.relations.items():
+        selects = []
+        for i, relation in enumerate(relations):
+            names = {}
+            for key, arrow in relation.tables.items():
+                names[key] = quote_ident(f"_{name}_{i}_{key}")
+                con.register(f"_{name}_{i}_{key}", arrow)
+            selects.append(f"({relation.select(names)})")
+        con.execute(f"CREATE VIEW {quote_ident(name)} AS " + " UNION ALL BY NAME ".join(selects))
+    if not allow_external_access:
+        con.execute("SET enable_external_access = false")
+        con.execute("SET lock_configuration = true")
     return con
 
 
-def query(paths: list[Path | str], sql: str) -> pa.Table:
+def query(paths: list[Path | str], sql: str, allow_external_access: bool = False) -> pa.Table:
     """Run ``sql`` over the views of ``paths``; DuckDB's errors come back as ``QueryError``."""
-    con = connect(paths)
+    con = connect(paths, allow_external_access)
     try:
         return con.sql(sql).to_arrow_table()
+    except duckdb.PermissionException as exc:
+        raise QueryError(
+            f"SQL error: {exc} (demoforge query reads only the views over the given paths; "
+            "pass --allow-external-access to let SQL read or write other files)"
+        ) from exc
     except duckdb.Error as exc:
         raise QueryError(f"SQL error: {exc}") from exc
     finally:
         con.close()
 
 
-def format_table(table: pa.Table, fmt: str, out: Path | None = None) -> str:
-    """Render ``table`` as ``table`` (aligned text), ``csv`` or ``json`` text, or write it to
-    ``out`` (parquet, or any format); returns the text to print ('' when written)."""
-    import io
+# --- output -----------------------------------------------------------------------------
 
+
+def check_output_path(out: Path, inputs: list[Path | str]) -> None:
+    """Refuse an ``out`` that is, or lies inside, one of the queried ``inputs``."""
+    target = Path(out).resolve()
+    for path in inputs:
+        root = Path(path).resolve()
+        if target == root or target.is_relative_to(root):
+            raise QueryError(
+                f"--out {out} is inside the queried {path}: write the result elsewhere"
+            )
+
+
+def _nested(t: pa.DataType) -> bool:
+    return (
+        pa.types.is_list(t)
+        or pa.types.is_large_list(t)
+        or pa.types.is_fixed_size_list(t)
+        or pa.types.is_struct(t)
+        or pa.types.is_map(t)
+    )
+
+
+def lists_as_json(table: pa.Table) -> pa.Table:
+    """``table`` with every list/struct/map column as JSON text (CSV has no nested types);
+    binary columns are refused, as CSV cannot hold them faithfully."""
+    for i, column_field in enumerate(table.schema):
+        if pa.types.is_binary(column_field.type) or pa.types.is_large_binary(column_field.type):
+            raise QueryError(
+                f"column {column_field.name!r} holds binary data, which CSV cannot hold: "
+                "select other columns or use --format parquet"
+            )
+        if _nested(column_field.type):
+            try:
+                text = [None if v is None else json.dumps(v) for v in table.column(i).to_pylist()]
+            except TypeError as exc:
+                raise QueryError(
+                    f"column {column_field.name!r} cannot be written as JSON text: {exc}; "
+                    "use --format parquet"
+                ) from exc
+            table = table.set_column(i, column_field.name, pa.array(text, pa.string()))
+    return table
+
+
+def format_table(
+    table: pa.Table, fmt: str, out: Path | None = None, inputs: list[Path | str] = ()
+) -> str:
+    """Render ``table`` as ``table`` (aligned text), ``csv`` (lists as JSON text) or ``json``
+    text, or write it to ``out`` (parquet, or any format) through a temporary sibling;
+    returns the text to print ('' when written). ``out`` may not lie inside ``inputs``."""
     import pyarrow.csv as pacsv
-    import pyarrow.parquet as pq
 
+    if fmt not in FORMATS:
+        raise QueryError(f"unknown format {fmt!r}; use {', '.join(FORMATS)}")
+    if out is not None:
+        check_output_path(out, list(inputs))
     if fmt == "parquet":
-        pq.write_table(table, out)
+        if out is None:
+            raise QueryError("--format parquet needs --out FILE")
+        _write_atomic(Path(out), lambda tmp: pq.write_table(table, tmp))
         return ""
     if fmt == "csv":
         buffer = io.BytesIO()
-        pacsv.write_csv(table, buffer)
+        pacsv.write_csv(lists_as_json(table), buffer)
         text = buffer.getvalue().decode()
     elif fmt == "json":
         text = json.dumps(table.to_pylist(), indent=2, default=str)
     else:
         text = table.to_pandas().to_string(index=False, max_colwidth=60)
     if out is not None:
-        Path(out).write_text(text, encoding="utf-8")
+        _write_atomic(Path(out), lambda tmp: tmp.write_text(text, encoding="utf-8"))
         return ""
     return text
+
+
+def _write_atomic(out: Path, write: Callable[[Path], None]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        write(tmp)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)

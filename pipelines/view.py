@@ -5,6 +5,10 @@ the door's hinge axis and its openness."""
 
 from __future__ import annotations
 
+import socket
+import subprocess
+import time
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -119,40 +123,95 @@ def log_episode(view: DatasetView, episode: int, rec: rr.RecordingStream) -> dic
 
 @dataclass(frozen=True)
 class Sink:
-    """Where a recording goes: exactly one of a ``.rrd`` file, a spawned viewer, a gRPC port."""
+    """Where a recording goes: exactly one of a ``.rrd`` file, a spawned viewer, or the gRPC
+    URL of a running server (``grpc_server``)."""
 
     rrd: Path | None = None
     spawn: bool = False
-    serve_port: int | None = None
+    serve_url: str | None = None
+
+
+LOCALHOST = "127.0.0.1"
+
+
+class ServeError(RuntimeError):
+    """The ``rerun`` gRPC server could not be started."""
+
+
+def rerun_executable() -> Path:
+    """The ``rerun`` binary shipped with rerun-sdk (not its Python wrapper, so that stopping
+    it stops the server)."""
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).parent / "rerun"
+
+
+def _wait_listening(host: str, port: int, server: subprocess.Popen, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            err = server.stderr.read().decode(errors="replace") if server.stderr else ""
+            raise ServeError(f"rerun --serve-grpc on {host}:{port} exited: {err.strip()[-400:]}")
+        try:
+            socket.create_connection((host, port), timeout=0.2).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise ServeError(f"rerun --serve-grpc did not listen on {host}:{port} within {timeout_s:.0f} s")
+
+
+@contextmanager
+def grpc_server(port: int, host: str = LOCALHOST, timeout_s: float = 20.0) -> Iterator[str]:
+    """A ``rerun --serve-grpc`` server listening on ``host:port`` only (loopback unless told
+    otherwise: rerun-sdk's own ``serve_grpc`` binds every interface); yields the URL a
+    recording connects to. The server keeps the data for viewers connecting later
+    (``rerun rerun+http://HOST:PORT/proxy``) and is stopped on exit."""
+    command = [str(rerun_executable()), "--serve-grpc", "--bind", host, "--port", str(port)]
+    server = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        _wait_listening(host, port, server, timeout_s)
+        yield f"rerun+http://{host}:{port}/proxy"
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+        if server.stderr:
+            server.stderr.close()
 
 
 @contextmanager
 def recording(recording_id: str, sink: Sink, layout: rrb.Blueprint) -> Iterator[rr.RecordingStream]:
     """A recording stream sent to ``sink``; a ``.rrd`` is written aside and renamed into
-    place once logging finished without error."""
+    place once logging finished without error (and removed otherwise)."""
     rec = rr.RecordingStream(application_id="demoforge", recording_id=recording_id)
     tmp = None
     if sink.rrd is not None:
         Path(sink.rrd).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(sink.rrd).with_name(f".{Path(sink.rrd).name}.tmp")
+        tmp = Path(sink.rrd).with_name(f".{Path(sink.rrd).name}.tmp-{uuid.uuid4().hex[:8]}")
         rec.save(tmp, default_blueprint=layout)
     elif sink.spawn:
         rec.spawn(default_blueprint=layout)
-    elif sink.serve_port is not None:
-        rec.serve_grpc(grpc_port=sink.serve_port, default_blueprint=layout)
+    elif sink.serve_url is not None:
+        rec.connect_grpc(sink.serve_url, default_blueprint=layout)
     try:
         yield rec
         rec.flush()
+        if tmp is not None:
+            rec.disconnect()
+            tmp.replace(sink.rrd)
     finally:
         if tmp is not None:
             rec.disconnect()
-    if tmp is not None:
-        tmp.replace(sink.rrd)
+            tmp.unlink(missing_ok=True)
 
 
 def view_dataset(root: Path, episode: int = 0, sink: Sink = Sink()) -> dict[str, int]:
     """Show one dataset episode in ``sink``; returns rows logged per entity path."""
     view = open_dataset(root)
+    view.episode(episode)  # an episode that does not exist fails before anything is written
     has_handle = all(k in view.features for k in HANDLE_KEYS)
     with recording(
         f"{Path(root).name}/episode_{episode}", sink, blueprint(view, has_handle)
@@ -160,24 +219,52 @@ def view_dataset(root: Path, episode: int = 0, sink: Sink = Sink()) -> dict[str,
         return log_episode(view, episode, rec)
 
 
-def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
-    """An eval run in Rerun: per-episode success and door openness on the ``episode``
-    timeline, and the run's summary. Per-frame rollouts are in the run's ``eval.rrd``
-    (``eval sim --rrd``); open both files in one viewer to see them together."""
+class EvalRunError(ValueError):
+    """An eval run folder whose summary or episode table cannot be read."""
+
+
+def read_eval_run(run: Path) -> tuple[dict, list[dict]]:
+    """``summary.json`` and the rows of ``episodes.parquet`` of an eval run; errors name the file."""
     import json
 
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
+    summary_path, table_path = Path(run) / "summary.json", Path(run) / "episodes.parquet"
+    try:
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise EvalRunError(f"{summary_path}: cannot read the run summary: {exc}") from exc
+    try:
+        rows = pq.read_table(table_path).to_pylist()
+    except (OSError, pa.ArrowException) as exc:
+        raise EvalRunError(f"{table_path}: cannot read the episode table: {exc}") from exc
+    if not isinstance(summary, dict) or any("episode" not in r for r in rows):
+        raise EvalRunError(f"{Path(run)}: not an eval run (no summary object or episode column)")
+    return summary, rows
+
+
+def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
+    """An eval run in Rerun: every per-episode number of ``episodes.parquet`` (success, door
+    openness, for offline runs the errors) on the ``episode`` timeline, and the run's
+    summary; returns episodes logged per entity path. Per-frame rollouts are in the run's
+    ``eval.rrd`` (``eval sim --rrd``); open both files in one viewer to see them together."""
+    import json
+
     run = Path(run)
-    summary = json.loads((run / "summary.json").read_text())
-    rows = pq.read_table(run / "episodes.parquet").to_pylist()
+    summary, rows = read_eval_run(run)
+    skip = {"episode", "seed"}
+    series = [
+        k
+        for k, v in (rows[0].items() if rows else ())
+        if k not in skip and isinstance(v, (bool, int, float))
+    ]
     layout = rrb.Blueprint(
         rrb.Horizontal(
             rrb.TimeSeriesView(origin="episodes", name="per episode"),
             rrb.TextDocumentView(origin="summary", name="summary"),
         )
     )
-    series = ("success", "max_door_openness", "final_door_openness")
     counts = dict.fromkeys(series, 0)
     with recording(f"eval/{run.name}", sink, layout) as rec:
         text = rr.TextDocument(json.dumps(summary, indent=2), media_type="text/markdown")
@@ -185,6 +272,7 @@ def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
         for row in rows:
             rec.set_time("episode", sequence=int(row["episode"]))
             for name in series:
-                rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
-                counts[name] += 1
+                if row.get(name) is not None:
+                    rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
+                    counts[name] += 1
     return {f"episodes/{k}": v for k, v in counts.items()}
