@@ -20,6 +20,7 @@ from typing import Annotated  # noqa: E402
 
 import typer  # noqa: E402
 
+from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.progress import console, progress_bar  # noqa: E402
 
@@ -308,6 +309,25 @@ def query(
         typer.echo(text)
 
 
+TrustRemoteCode = Annotated[
+    bool,
+    typer.Option(
+        help="Let a lerobot: checkpoint's processor import the module paths it names "
+        "(runs code from the checkpoint)."
+    ),
+]
+
+
+def _trust_remote_code(trust: bool) -> None:
+    """Pass --trust-remote-code to every process that builds the policy (workers too)."""
+    from evaluators.policies.registry import TRUST_REMOTE_CODE_ENV
+
+    if trust:
+        os.environ[TRUST_REMOTE_CODE_ENV] = "1"
+    else:
+        os.environ.pop(TRUST_REMOTE_CODE_ENV, None)
+
+
 eval_app = typer.Typer(
     help="Score policies in simulation and offline, and compare runs.", no_args_is_help=True
 )
@@ -316,12 +336,7 @@ app.add_typer(eval_app, name="eval")
 
 @eval_app.command("sim")
 def eval_sim_cmd(
-    policy: Annotated[
-        str,
-        typer.Option(
-            help="expert, zero, random, replay:DATASET[:EP], lerobot:PATH, python:mod:factory"
-        ),
-    ],
+    policy: Annotated[str, typer.Option(help=f"Policy spec: {spec_usage()}.")],
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     env: Annotated[str, typer.Option(help="Simulation task; only 'door'.")] = "door",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes, one seed each.")] = 50,
@@ -345,10 +360,13 @@ def eval_sim_cmd(
     dataset: Annotated[
         Path | None, typer.Option(help="Training dataset: observations follow its info.json.")
     ] = None,
+    trust_remote_code: TrustRemoteCode = False,
 ) -> None:
     """Roll a policy out on seeded episodes; writes episodes.parquet and summary.json (success
     rate with a Wilson 95% interval), videos and a Rerun recording when asked."""
     from evaluators.policies.registry import PolicySpecError
+
+    _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
 
     cfg = SimEvalConfig(
@@ -390,14 +408,17 @@ def eval_sim_with_progress(cfg, run):
 
 @eval_app.command("offline")
 def eval_offline_cmd(
-    policy: Annotated[str, typer.Option(help="Policy spec, as for eval sim.")],
+    policy: Annotated[str, typer.Option(help=f"Policy spec: {spec_usage()}.")],
     dataset: Annotated[Path, typer.Option(help="Dataset with the held-out demonstrations.")],
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     episodes: Annotated[str | None, typer.Option(help="Episodes to score, e.g. 15-19.")] = None,
+    trust_remote_code: TrustRemoteCode = False,
 ) -> None:
     """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
     units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
     from evaluators.policies.registry import PolicySpecError
+
+    _trust_remote_code(trust_remote_code)
     from pipelines.augment import parse_episode_spec
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
 

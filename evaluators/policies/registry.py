@@ -1,39 +1,66 @@
-"""Policy specs -> policy objects. A new adapter is one module plus one entry here.
+"""Policy specs -> policy objects. A new adapter is one module plus one entry in ``ADAPTERS``;
+CLI help and error messages list ``ADAPTERS``.
 
 Specs: ``expert``, ``zero``, ``random``, ``replay:DATASET[:EPISODE]``, ``lerobot:PATH``,
 ``python:module:factory`` (a user's own policy, imported only when named).
+
+Reading datasets is pipelines' job: ``make_policy`` takes the reader a ``replay:`` policy
+needs (``read_episode(dataset, episode) -> RecordedEpisode``); ``pipelines.policy_io``
+passes it.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+
+from evaluators.policies.base import Policy, missing_methods
+from evaluators.policies.replay import RecordedEpisode
+
+EpisodeReader = Callable[[Path, int], RecordedEpisode]
+# set by ``--trust-remote-code`` so that worker processes, which build their own policy, see it
+TRUST_REMOTE_CODE_ENV = "DEMOFORGE_TRUST_REMOTE_CODE"
 
 
 class PolicySpecError(ValueError):
     """A policy spec that names no known adapter, or whose target cannot be loaded."""
 
 
-def _expert(arg: str):
+@dataclass(frozen=True)
+class LoadOptions:
+    read_episode: EpisodeReader | None = None
+    trust_remote_code: bool = False
+
+
+@dataclass(frozen=True)
+class Adapter:
+    usage: str  # the spec as the user writes it
+    help: str
+    build: Callable[[str, LoadOptions], Policy]
+
+
+def _expert(arg: str, options: LoadOptions) -> Policy:
     from evaluators.policies.expert import DoorExpert
 
     return DoorExpert()
 
 
-def _zero(arg: str):
+def _zero(arg: str, options: LoadOptions) -> Policy:
     from evaluators.policies.baselines import ZeroPolicy
 
     return ZeroPolicy()
 
 
-def _random(arg: str):
+def _random(arg: str, options: LoadOptions) -> Policy:
     from evaluators.policies.baselines import RandomPolicy
 
     return RandomPolicy()
 
 
-def _replay(arg: str):
+def _replay(arg: str, options: LoadOptions) -> Policy:
     from evaluators.policies.replay import ReplayPolicy
 
     dataset, _, episode = (
@@ -41,18 +68,23 @@ def _replay(arg: str):
     )
     if not dataset:
         raise PolicySpecError("replay needs a dataset: replay:DATASET[:EPISODE]")
-    return ReplayPolicy(Path(dataset), int(episode or 0))
+    read = options.read_episode
+    if read is None:
+        # Transitional: until every caller passes pipelines' reader (pipelines.policy_io),
+        # fall back to it here. TODO: remove once pipelines/evaluate.py uses policy_io.
+        read = importlib.import_module("pipelines.policy_io").read_recorded_episode
+    return ReplayPolicy(read(Path(dataset), int(episode or 0)))
 
 
-def _lerobot(arg: str):
+def _lerobot(arg: str, options: LoadOptions) -> Policy:
     from evaluators.policies.lerobot_policy import LeRobotPolicy
 
     if not arg:
         raise PolicySpecError("lerobot needs a checkpoint folder: lerobot:PATH")
-    return LeRobotPolicy(Path(arg))
+    return LeRobotPolicy(Path(arg), trust_remote_code=options.trust_remote_code)
 
 
-def _python(arg: str):
+def _python(arg: str, options: LoadOptions) -> Policy:
     module_name, _, factory_name = arg.rpartition(":")
     if not module_name or not factory_name:
         raise PolicySpecError(f"python policies are named python:module:factory, got python:{arg}")
@@ -61,30 +93,39 @@ def _python(arg: str):
     except (ImportError, AttributeError) as exc:
         raise PolicySpecError(f"cannot load python:{arg}: {exc}") from exc
     policy = factory()
-    for method in ("reset", "act"):
-        if not callable(getattr(policy, method, None)):
-            raise PolicySpecError(f"python:{arg} returned an object without {method}()")
-    if not hasattr(policy, "name"):
+    missing = missing_methods(policy)
+    if missing:
+        raise PolicySpecError(f"python:{arg} returned an object without {', '.join(missing)}()")
+    if not isinstance(getattr(policy, "name", None), str):
         policy.name = f"python:{arg}"
     return policy
 
 
-ADAPTERS: dict[str, Callable[[str], object]] = {
-    "expert": _expert,
-    "zero": _zero,
-    "random": _random,
-    "replay": _replay,
-    "lerobot": _lerobot,
-    "python": _python,
+ADAPTERS: dict[str, Adapter] = {
+    "expert": Adapter("expert", "the scripted door opener (reads the simulator)", _expert),
+    "zero": Adapter("zero", "always the zero action", _zero),
+    "random": Adapter("random", "uniform actions in [-1, 1]", _random),
+    "replay": Adapter(
+        "replay:DATASET[:EPISODE]", "open-loop replay of a recorded episode", _replay
+    ),
+    "lerobot": Adapter("lerobot:PATH", "a LeRobot checkpoint folder", _lerobot),
+    "python": Adapter("python:module:factory", "your own object with reset() and act()", _python),
 }
 
 
-def make_policy(spec: str):
-    """The policy a spec names (see module docstring)."""
+def spec_usage() -> str:
+    """Every spec form, comma-separated, for help texts and errors."""
+    return ", ".join(a.usage for a in ADAPTERS.values())
+
+
+def make_policy(
+    spec: str, read_episode: EpisodeReader | None = None, trust_remote_code: bool = False
+) -> Policy:
+    """The policy a spec names (see module docstring). ``trust_remote_code`` (or the
+    ``DEMOFORGE_TRUST_REMOTE_CODE=1`` environment variable) lets a LeRobot checkpoint's
+    processor name module paths to import."""
     kind, _, arg = spec.partition(":")
     if kind not in ADAPTERS:
-        raise PolicySpecError(
-            f"unknown policy {spec!r}; use one of: expert, zero, random, "
-            "replay:DATASET[:EPISODE], lerobot:PATH, python:module:factory"
-        )
-    return ADAPTERS[kind](arg)
+        raise PolicySpecError(f"unknown policy {spec!r}; use one of: {spec_usage()}")
+    trust = trust_remote_code or os.environ.get(TRUST_REMOTE_CODE_ENV) == "1"
+    return ADAPTERS[kind].build(arg, LoadOptions(read_episode, trust))

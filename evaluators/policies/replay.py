@@ -2,9 +2,25 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class RecordedEpisode:
+    """One recorded episode, as pipelines read it from a dataset.
+
+    actions: (T, A) float64, the recorded actions in the dataset's units;
+    states: (S, 1+nq+nv) float64, the saved ``[time, qpos, qvel]`` per frame (S >= 1);
+    model_xml: the episode's MuJoCo model as an XML string.
+    """
+
+    dataset: str
+    episode: int
+    actions: np.ndarray
+    states: np.ndarray
+    model_xml: str
 
 
 class ReplayPolicy:
@@ -13,20 +29,20 @@ class ReplayPolicy:
 
     needs_sim = True
 
-    def __init__(self, dataset: Path, episode: int = 0):
-        from pipelines.dataset_io import open_dataset  # reading datasets lives in pipelines
-
-        view = open_dataset(dataset)
-        self.extras = view.extras(episode)
-        self.actions = view.column(episode, "action")
-        self.name = f"replay:{dataset}:{episode}"
+    def __init__(self, recorded: RecordedEpisode):
+        if recorded.actions.ndim != 2 or recorded.states.ndim != 2 or not len(recorded.states):
+            raise ValueError(
+                f"{recorded.dataset}: episode {recorded.episode}: expected actions (T, A) and "
+                f"states (S, 1+nq+nv), got {recorded.actions.shape} and {recorded.states.shape}"
+            )
+        self.recorded = recorded
+        self.actions = np.asarray(recorded.actions, dtype=np.float64)
+        self.name = f"replay:{recorded.dataset}:{recorded.episode}"
         self._t = 0
 
     def reset(self, env) -> dict:
-        from extractors.scene import read_model_xml
-
-        env.reset_from_xml_string(read_model_xml(self.extras.model_path))
-        env.sim.set_state_from_flattened(self.extras.states[0])
+        env.reset_from_xml_string(self.recorded.model_xml)
+        env.sim.set_state_from_flattened(self.recorded.states[0])
         env.sim.forward()
         self._t = 0
         return env._get_observations(force_update=True)

@@ -1,0 +1,32 @@
+"""What policies need from datasets, read here (``evaluators`` never reads datasets): the
+recorded episode a ``replay:`` policy plays, and ``make_policy`` with these readers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from evaluators.policies.registry import make_policy as _make_policy
+from evaluators.policies.replay import RecordedEpisode
+from pipelines.dataset_io import open_dataset
+
+
+def read_recorded_episode(dataset: Path, episode: int) -> RecordedEpisode:
+    """The actions, saved states and model XML of one episode of ``dataset``."""
+    from extractors.scene import read_model_xml
+
+    view = open_dataset(dataset)
+    extras = view.extras(episode)
+    return RecordedEpisode(
+        dataset=str(dataset),
+        episode=episode,
+        actions=view.column(episode, "action"),
+        states=extras.states,
+        model_xml=read_model_xml(extras.model_path),
+    )
+
+
+def make_policy(spec: str, trust_remote_code: bool = False):
+    """The policy ``spec`` names, with pipelines' dataset readers."""
+    return _make_policy(
+        spec, read_episode=read_recorded_episode, trust_remote_code=trust_remote_code
+    )
