@@ -268,12 +268,19 @@ def _collect_views(sources: list[Source]) -> _Views:
     views = _Views()
     for source in sources:
         if source.kind == "dataset":
+            info = source.path / "meta" / "info.json"
             try:
                 dataset = DatasetView(source.path)
                 for name, build in DATASET_VIEWS.items():
                     views.add(name, build(dataset))
-            except (DatasetError, KeyError) as exc:
-                raise QueryError(f"{source.path}: cannot read the dataset: {exc}") from exc
+            except QueryError:
+                raise
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise QueryError(f"{info}: invalid JSON: {exc}") from exc
+            except KeyError as exc:
+                raise QueryError(f"{info}: missing field {exc}") from exc
+            except DatasetError as exc:
+                raise QueryError(str(exc)) from exc
         else:
             for name, build in EVAL_VIEWS.items():
                 views.add(name, build(source.path))

@@ -175,3 +175,13 @@ def test_csv_of_every_frame_column_writes_lists_as_json(door_dataset):
         json.loads(first["observation.state"]), view.column(1, "observation.state")[0], rtol=1e-6
     )
     assert float(first["action.gripper"]) == pytest.approx(view.column(1, "action")[0, 6])
+
+
+def test_unreadable_info_json_names_the_file(copy):
+    info = copy / "meta" / "info.json"
+    info.write_text("{broken")
+    with pytest.raises(QueryError, match=r"meta/info.json: invalid JSON"):
+        query([copy], "SELECT count(*) FROM frames")
+    info.write_text(json.dumps({"fps": 20}))
+    with pytest.raises(QueryError, match=r"meta/info.json: unsupported codebase_version"):
+        query([copy], "SELECT count(*) FROM frames")
