@@ -124,3 +124,14 @@ def test_view_of_an_eval_run_counts_episodes(tmp_path):
     (run / "summary.json").write_text("{broken")
     bad = CliRunner().invoke(app, ["view", str(run), "--rrd", str(tmp_path / "bad.rrd")])
     assert bad.exit_code == 2 and "summary.json" in bad.output
+
+
+def test_cli_serve_prints_the_loopback_url_and_stops(door_dataset):
+    port = _free_port()
+    result = CliRunner().invoke(
+        app, ["view", str(door_dataset), "--episode", "0", "--serve", str(port)], input="\n"
+    )
+    said = "".join(result.output.split())
+    assert result.exit_code == 0, result.output
+    assert f"rerun+http://127.0.0.1:{port}/proxy" in said
+    assert _listening_addresses(port) == set()
