@@ -132,7 +132,26 @@ def _permuted_copy(dataset: Path, out: Path, order: np.ndarray) -> list[str]:
         names.extend(feature["names"])
 
     _edit_json(out / "meta" / "info.json", reorder)
+
+    def reorder_stats(stats):
+        for key, value in stats["observation.state"].items():
+            if key != "count":
+                stats["observation.state"][key] = [value[i] for i in order]
+
+    _edit_json(out / "meta" / "stats.json", reorder_stats)
     return names
+
+
+def _permute_normalizer(checkpoint: Path, order: np.ndarray) -> None:
+    """Rewrite a checkpoint's normaliser stats as if it had been trained on permuted data."""
+    from safetensors.numpy import load_file, save_file
+
+    for path in checkpoint.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"):
+        state = load_file(str(path))
+        for key, value in state.items():
+            if key.startswith("observation.state.") and not key.endswith(".count"):
+                state[key] = np.ascontiguousarray(value[order])
+        save_file(state, str(path))
 
 
 def test_state_order_comes_from_the_training_dataset(checkpoint, copy, door_dataset, tmp_path):
@@ -144,9 +163,14 @@ def test_state_order_comes_from_the_training_dataset(checkpoint, copy, door_data
         list(policy.observation_spec().state_names)
         == open_dataset(door_dataset).features["observation.state"]["names"]
     )
+    # the dataset at the recorded path was rewritten with its columns in another order
+    # since training: the checkpoint's normaliser tells, and the policy is refused
+    _edit_json(copy / "train_config.json", lambda c: c["dataset"].update(root=str(permuted)))
+    with pytest.raises(CheckpointError, match="columns were reordered"):
+        make_policy(f"lerobot:{copy}")
     # a checkpoint trained on the permuted dataset expects the permuted order (not a guess
     # from the state's length, which would give the 16 names in their default order)
-    _edit_json(copy / "train_config.json", lambda c: c["dataset"].update(root=str(permuted)))
+    _permute_normalizer(copy, order)
     assert list(make_policy(f"lerobot:{copy}").observation_spec().state_names) == names
     # scored on a dataset whose columns are in another order, the policy sees the same inputs
     runs = {}

@@ -131,12 +131,63 @@ def training_feature_names(folder: Path, keys: list[str]) -> dict[str, list[str]
     if not isinstance(features, dict):
         raise CheckpointError(f"{info_path}: no 'features'")
     rename = train.get("rename_map") if isinstance(train.get("rename_map"), dict) else {}
-    dataset_key = {str(v): str(k) for k, v in rename.items()}
+    dataset_key = {key: {str(v): str(k) for k, v in rename.items()}.get(key, key) for key in keys}
+    check_training_stats(folder, Path(str(root)), dataset_key)
     out = {}
     for key in keys:
-        names = (features.get(dataset_key.get(key, key)) or {}).get("names")
+        names = (features.get(dataset_key[key]) or {}).get("names")
         out[key] = [str(n) for n in names] if isinstance(names, list) else []
     return out
+
+
+def _normalizer_means(folder: Path) -> dict[str, np.ndarray]:
+    """``{feature: mean}`` of the checkpoint's saved normaliser (the training data's stats)."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    path = folder / PROCESSOR_FILES[0]
+    steps = read_json_object(path).get("steps") or []
+    out: dict[str, np.ndarray] = {}
+    for step in steps:
+        if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
+            try:
+                state = load_file(str(folder / step["state_file"]))
+            except (SafetensorError, OSError) as exc:
+                raise CheckpointError(f"{folder / step['state_file']}: unreadable: {exc}") from exc
+            out.update({k[: -len(".mean")]: v for k, v in state.items() if k.endswith(".mean")})
+    return out
+
+
+def check_training_stats(folder: Path, root: Path, dataset_key: dict[str, str]) -> None:
+    """Refuse a recorded training dataset whose ``meta/stats.json`` means of the policy's
+    vector inputs differ from those the checkpoint normalises with: the dataset at that path
+    is no longer the one the policy was trained on (re-written, or its columns reordered)."""
+    stats_path = root / "meta" / "stats.json"
+    if not stats_path.is_file():
+        return  # nothing to compare with
+    stats = read_json_object(stats_path)
+    means = _normalizer_means(folder)
+    for key, data_key in dataset_key.items():
+        saved, recorded = means.get(key), (stats.get(data_key) or {}).get("mean")
+        if saved is None or recorded is None:
+            continue
+        recorded = np.asarray(recorded, dtype=np.float64).reshape(-1)
+        saved = np.asarray(saved, dtype=np.float64).reshape(-1)
+        if recorded.shape == saved.shape and np.allclose(recorded, saved, rtol=1e-4, atol=1e-5):
+            continue
+        reordered = recorded.shape == saved.shape and np.allclose(
+            np.sort(recorded), np.sort(saved), rtol=1e-4, atol=1e-5
+        )
+        raise CheckpointError(
+            f"{stats_path}: the {data_key} means of the recorded training dataset differ from "
+            f"those the checkpoint {folder} normalises with"
+            + (
+                " (the same values in another order: its columns were reordered)"
+                if reordered
+                else ""
+            )
+            + ": it is not the data the policy was trained on, so its names cannot be trusted"
+        )
 
 
 def _feature_specs(cfg, names: dict[str, list[str]], source: Path) -> dict[str, dict]:
