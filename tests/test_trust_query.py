@@ -122,7 +122,17 @@ def _robocasa_ep_meta(copy: Path, episode: int) -> dict:
     }
 
 
-def test_robocasa_ep_meta_without_episode_index_queries(copy):
+@pytest.fixture(scope="module")
+def v21(door_dataset, tmp_path_factory) -> Path:
+    from tests.test_dataset_io import make_v21_copy
+
+    return make_v21_copy(door_dataset, tmp_path_factory.mktemp("trust_v21") / "v21")
+
+
+@pytest.mark.parametrize("layout", ["v3", "v21"])
+def test_robocasa_ep_meta_without_episode_index_queries(layout, door_dataset, v21, tmp_path):
+    copy = tmp_path / "robocasa"
+    shutil.copytree(door_dataset if layout == "v3" else v21, copy)
     for episode in range(3):
         path = copy / "extras" / f"episode_{episode:06d}" / "ep_meta.json"
         path.write_text(json.dumps(_robocasa_ep_meta(copy, episode)))
