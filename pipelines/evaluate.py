@@ -19,6 +19,12 @@ import pyarrow.parquet as pq
 from evaluators.criteria import get_criterion
 from evaluators.observations import ObservationError, ObservationSpec
 from evaluators.offline import OfflineScores, phases_of, score_actions
+from evaluators.policies.base import (
+    as_chunking,
+    declared_observation_spec,
+    lerobot_config,
+    needs_sim,
+)
 from evaluators.rollout import Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig
 from evaluators.stats import (
@@ -74,10 +80,16 @@ def observation_spec(policy, dataset: Path | None) -> ObservationSpec:
     policy declares (LeRobot input features), else the 16-d state without cameras."""
     if dataset is not None:
         view = open_dataset(dataset)
-        return ObservationSpec.from_features(view.features, view.fps)
-    if hasattr(policy, "observation_spec"):
-        return policy.observation_spec()
-    return ObservationSpec(cameras=())
+        spec = ObservationSpec.from_features(view.features, view.fps)
+        declared = declared_observation_spec(policy, view.fps)
+        if declared is not None and declared.state_names != spec.state_names:
+            raise ObservationError(
+                f"{dataset}: observation.state names {list(spec.state_names)} differ from "
+                f"those the policy was trained on {list(declared.state_names)}"
+            )
+        return spec
+    declared = declared_observation_spec(policy)
+    return declared if declared is not None else ObservationSpec(cameras=())
 
 
 _WORKER: dict = {}
@@ -90,8 +102,8 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
     if key not in _WORKER:
         import torch
 
-        from evaluators.policies.registry import make_policy
         from evaluators.sim_env import make_door_env
+        from pipelines.policy_io import make_policy
 
         torch.set_num_threads(1)  # same numerics whatever the worker count
         policy = policy or make_policy(cfg.policy)
@@ -199,20 +211,21 @@ def _log_rollouts(
 
 
 def _validate_sim(cfg: SimEvalConfig):
-    from evaluators.policies.registry import make_policy
+    from pipelines.policy_io import make_policy
 
     if cfg.env not in SUPPORTED_ENVS:
         raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
     get_criterion(cfg.success)
     policy = make_policy(cfg.policy)  # fail here, before any output, on a bad policy
     spec = observation_spec(policy, cfg.dataset)
-    if hasattr(policy, "config"):  # a LeRobot policy: its inputs must be in the spec
+    config = lerobot_config(policy)
+    if config is not None:  # a LeRobot policy: its inputs must be in the spec
         provided = {
             "observation.state",
             *spec.handle_keys,
             *(f"observation.images.{c}" for c in spec.cameras),
         }
-        missing = sorted(set(policy.config.input_features) - provided)
+        missing = sorted(set(config.input_features) - provided)
         if missing:
             raise ObservationError(
                 f"the env cannot provide the policy's input features: {', '.join(missing)}"
@@ -359,7 +372,7 @@ def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> Offli
     phases = phases_of(openness, recorded[:, -1])
     predicted = np.empty_like(recorded)
     chunks: list[np.ndarray] = []
-    if getattr(policy, "needs_sim", False):
+    if needs_sim(policy):
         from extractors.scene import read_model_xml
 
         extras = view.extras(episode)
@@ -370,19 +383,16 @@ def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> Offli
             env.sim.forward()
             predicted[t] = policy.act({})
     else:
-        spec = (
-            policy.observation_spec(view.fps)
-            if hasattr(policy, "observation_spec")
-            else ObservationSpec(cameras=())
-        )
+        spec = declared_observation_spec(policy, view.fps) or ObservationSpec(cameras=())
         observations = _dataset_observations(view, episode, spec)
         policy.reset(None)
         for t, obs in enumerate(observations):
             predicted[t] = policy.act(obs)
-        if hasattr(policy, "predict_chunk"):
-            step = policy.chunk_stride
+        chunker = as_chunking(policy)
+        if chunker is not None:
+            step = chunker.chunk_stride
             for t in range(0, len(recorded), step):
-                chunk = policy.predict_chunk(observations[t])
+                chunk = chunker.predict_chunk(observations[t])
                 horizon = min(len(chunk), len(recorded) - t)
                 chunks.append(((chunk[:horizon] - recorded[t : t + horizon]) ** 2).mean(axis=1))
     return OfflineEpisode(episode, predicted, recorded, phases, chunks)
@@ -390,7 +400,7 @@ def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> Offli
 
 def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
     """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
-    from evaluators.policies.registry import make_policy
+    from pipelines.policy_io import make_policy
 
     view = open_dataset(cfg.dataset)
     episodes = cfg.episodes or [e.index for e in view.episodes]
@@ -398,7 +408,7 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
         view.episode(ep)  # raises for episodes that do not exist
     policy = make_policy(cfg.policy)
     env = None
-    if getattr(policy, "needs_sim", False):
+    if needs_sim(policy):
         from evaluators.sim_env import make_door_env
 
         env = make_door_env(DoorEnvConfig(cameras=()))

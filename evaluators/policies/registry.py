@@ -68,12 +68,11 @@ def _replay(arg: str, options: LoadOptions) -> Policy:
     )
     if not dataset:
         raise PolicySpecError("replay needs a dataset: replay:DATASET[:EPISODE]")
-    read = options.read_episode
-    if read is None:
-        # Transitional: until every caller passes pipelines' reader (pipelines.policy_io),
-        # fall back to it here. TODO: remove once pipelines/evaluate.py uses policy_io.
-        read = importlib.import_module("pipelines.policy_io").read_recorded_episode
-    return ReplayPolicy(read(Path(dataset), int(episode or 0)))
+    if options.read_episode is None:
+        raise PolicySpecError(
+            "replay:DATASET needs a dataset reader: build it with pipelines.policy_io.make_policy"
+        )
+    return ReplayPolicy(options.read_episode(Path(dataset), int(episode or 0)))
 
 
 def _lerobot(arg: str, options: LoadOptions) -> Policy:
