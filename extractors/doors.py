@@ -108,7 +108,8 @@ def find_eef(model: mujoco.MjModel, override: str | None = None) -> Frame:
     )
 
 
-def _is_ancestor(model: mujoco.MjModel, ancestor: int, body: int) -> bool:
+def is_ancestor(model: mujoco.MjModel, ancestor: int, body: int) -> bool:
+    """True when ``body`` is ``ancestor`` or descends from it (every body descends from 0)."""
     while body > 0:
         if body == ancestor:
             return True
@@ -180,7 +181,7 @@ def discover_doors(
     best: dict[int, Frame] = {}
     for frame in handles:
         body = frame_body(model, frame)
-        owners = [j for j in joints if _is_ancestor(model, int(model.jnt_bodyid[j]), body)]
+        owners = [j for j in joints if is_ancestor(model, int(model.jnt_bodyid[j]), body)]
         if not owners:
             continue
         owner = max(owners, key=lambda j: _depth(model, int(model.jnt_bodyid[j])))
@@ -214,7 +215,9 @@ def discover_doors(
 def select_target_door(
     doors: list[Door], handle_positions: np.ndarray, eef_pos: np.ndarray, fixture: str | None = None
 ) -> tuple[int, str]:
-    """Index of the episode's target door and the rule that chose it.
+    """Index of the target door at one frame, for a live env at reset (no later frames to
+    look at), and the rule that chose it. A recorded episode's target is chosen from all its
+    frames by ``extractors.target_door.choose_target_door``.
 
     handle_positions: (D, 3) world-frame metres, one row per door at the first frame.
     eef_pos: (3,) world-frame metres at the first frame.

@@ -15,12 +15,17 @@ import logging  # noqa: E402
 # lerobot logs a long traceback when torchcodec cannot load FFmpeg; we pick pyav explicitly.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+from collections.abc import Iterator  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated  # noqa: E402
 
 import typer  # noqa: E402
+from rich.text import Text  # noqa: E402
 
+from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
+from pipelines.cli_types import parse_cameras, parse_episode_spec  # noqa: E402
 from pipelines.progress import console, progress_bar  # noqa: E402
 
 app = typer.Typer(
@@ -51,12 +56,53 @@ def main(
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}")
+    """One short error line, printed as text (never as markup: paths may contain brackets)."""
+    console.print(Text.assemble(("error: ", "bold red"), str(message)))
     raise typer.Exit(code=2)
 
 
-def parse_cameras(text: str) -> tuple[str, ...]:
-    return tuple(c.strip() for c in text.split(",") if c.strip())
+@contextmanager
+def user_errors() -> Iterator[None]:
+    """Every user error (bad input, bad option, existing output) becomes ``_fail``: one
+    message naming the file, episode and frame, exit status 2, no traceback."""
+    from evaluators.policies.registry import PolicySpecError
+
+    try:
+        yield
+    except (ValueError, FileExistsError, PolicySpecError) as exc:
+        _fail(str(exc))
+
+
+def executor_config(kind: str, workers: int, ray_address: str | None):
+    from pipelines.shards import ExecutorConfig
+
+    return ExecutorConfig(kind=kind, workers=workers, ray_address=ray_address)
+
+
+WorkersOpt = Annotated[
+    int, typer.Option(min=1, help="Worker processes (local) or CPUs of a local Ray.")
+]
+ExecutorOpt = Annotated[
+    str, typer.Option(help="Where shards run: local (spawned processes) or ray.")
+]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Ray cluster to connect to (e.g. ray://head:10001 or auto); without it, --executor "
+        "ray starts a local Ray with --workers CPUs."
+    ),
+]
+ShardSizeOpt = Annotated[
+    int | None,
+    typer.Option(min=1, help="Items (episodes, seeds) per shard; default: about 64 shards."),
+]
+ResumeOpt = Annotated[
+    bool,
+    typer.Option(
+        help="Continue an interrupted run: finished shards of the same input and options are "
+        "kept; other work is refused, naming what differs."
+    ),
+]
 
 
 @app.command()
@@ -77,10 +123,17 @@ def collect(
         typer.Option(help="Comma-separated robosuite cameras, e.g. agentview,robot0_eye_in_hand."),
     ] = "agentview",
     max_steps: Annotated[int, typer.Option(min=1, help="Frames per episode at most.")] = 300,
+    settle_steps: Annotated[
+        int, typer.Option(min=1, help="Frames recorded after success before the episode ends.")
+    ] = 10,
     use_latch: Annotated[
         bool, typer.Option(help="Use the Door's latch (the handle must be turned).")
     ] = False,
-    workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 1,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
     action_free: Annotated[
         bool,
         typer.Option(help="Drop the action column; true actions go to ground_truth/ for scoring."),
@@ -90,10 +143,11 @@ def collect(
     ] = "none",
 ) -> None:
     """Record scripted-expert demonstrations of a door task as a LeRobot v3.0 dataset with
-    RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card."""
+    RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card.
+
+    Runs as shards of seeds; --resume continues an interrupted run of the same options."""
     from evaluators.sim_env import SUPPORTED_ENVS, DoorEnvConfig
     from evaluators.visual_shift import VISUAL_SHIFTS
-    from pipelines.atomic import OutputExistsError
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
 
@@ -103,37 +157,41 @@ def collect(
         _fail(f"unknown visual shift {visual_shift!r}; choose {', '.join(VISUAL_SHIFTS)}")
     if action_free and out.exists():
         _fail(f"{out} already exists; choose another output")
+    # --action-free: collect beside the output, then copy without the action column
     final_out, out = out, (out.with_name(f".{out.name}.with-actions") if action_free else out)
-    cfg = CollectConfig(
-        out=out,
-        episodes=episodes,
-        seed=seed,
-        max_steps=max_steps,
-        workers=workers,
-        env=DoorEnvConfig(
-            cameras=parse_cameras(cameras),
-            image_size=image_size,
-            use_latch=use_latch,
-            visual_shift=visual_shift,
-        ),
-    )
-    try:
+    with user_errors():
+        cfg = CollectConfig(
+            out=out,
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            settle_steps=settle_steps,
+            env=DoorEnvConfig(
+                cameras=parse_cameras(cameras),
+                image_size=image_size,
+                use_latch=use_latch,
+                visual_shift=visual_shift,
+            ),
+            executor=executor_config(executor, workers, ray_address),
+            resume=resume,
+            shard_size=shard_size,
+        )
         report = collect_with_progress(cfg, run_collect)
         if action_free:
             from pipelines.label import make_action_free
 
             make_action_free(out, final_out)
             report.out = final_out
-    except (OutputExistsError, ValueError) as exc:
-        _fail(str(exc))
-    finally:
-        if action_free:
-            import shutil
-
-            shutil.rmtree(out, ignore_errors=True)
+            __import__("shutil").rmtree(out)
+    if report.skipped:
+        console.print(
+            f"{out} is complete already for these options (--resume): nothing to do", markup=False
+        )
+        return
     console.print(
         f"wrote {report.out}: {report.episodes} episodes, {report.frames} frames, "
-        f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})"
+        f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})",
+        markup=False,
     )
 
 
@@ -142,11 +200,11 @@ def collect_with_progress(cfg, run_collect):
         task = bar.add_task("collect", total=cfg.episodes, status="")
         successes = [0]
 
-        def tick(rollout) -> None:
-            successes[0] += int(rollout.success)
-            bar.update(task, advance=1, status=f"success {successes[0]}")
+        def tick(episodes: int, won: int) -> None:
+            successes[0] += won
+            bar.update(task, advance=episodes, status=f"success {successes[0]}")
 
-        return run_collect(cfg, on_episode=tick)
+        return run_collect(cfg, on_episodes=tick)
 
 
 @app.command()
@@ -158,11 +216,19 @@ def augment(
     concat_state: Annotated[
         bool, typer.Option(help="Also append the 11 handle values to observation.state.")
     ] = False,
-    episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Worker processes for replay.")] = 1,
-    resume: Annotated[
-        bool, typer.Option(help="Reuse finished episodes of an interrupted run.")
+    as_environment_state: Annotated[
+        bool,
+        typer.Option(
+            help="Write the 11 handle values as observation.environment_state (LeRobot's slot "
+            "for privileged object state, read by ACT and diffusion) instead of separate keys."
+        ),
     ] = False,
+    episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
     door_joint: Annotated[
         str | None, typer.Option(help="Door hinge joint name (overrides discovery).")
     ] = None,
@@ -170,34 +236,58 @@ def augment(
         str | None, typer.Option(help="Handle site/body/geom name (overrides discovery).")
     ] = None,
     eef: Annotated[str | None, typer.Option(help="End-effector site/body name.")] = None,
+    allow_fidelity_error: Annotated[
+        bool,
+        typer.Option(
+            help="Write episodes whose replayed eef is more than 1 cm from the recorded one "
+            "(by default that is an error naming the episode and frame)."
+        ),
+    ] = False,
+    target_door: Annotated[
+        str | None,
+        typer.Option(
+            help="Target door: a door joint name, 'opened' (the door the episode opens most) or "
+            "'nearest' (the handle nearest the gripper when it first closes, else at frame 0). "
+            "Default: ep_meta's fixture_refs.fxtr, then 'opened', then 'nearest'."
+        ),
+    ] = None,
 ) -> None:
     """Replay the saved MuJoCo states of every episode and write a new dataset with handle
-    features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction."""
+    features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction.
+
+    Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
+    continues an interrupted run of the same input and options."""
     from extractors.episode_features import Overrides
-    from pipelines.augment import AugmentConfig, parse_episode_spec
+    from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
 
-    cfg = AugmentConfig(
-        source=source,
-        out=out,
-        concat_state=concat_state,
-        episodes=parse_episode_spec(episodes),
-        workers=workers,
-        resume=resume,
-        overrides=Overrides(door_joint=door_joint, handle=handle, eef=eef),
-    )
-    try:
+    with user_errors():
+        cfg = AugmentConfig(
+            source=source,
+            out=out,
+            concat_state=concat_state,
+            as_environment_state=as_environment_state,
+            episodes=parse_episode_spec(episodes),
+            executor=executor_config(executor, workers, ray_address),
+            resume=resume,
+            shard_size=shard_size,
+            overrides=Overrides(
+                door_joint=door_joint, handle=handle, eef=eef, target_door=target_door
+            ),
+            allow_fidelity_error=allow_fidelity_error,
+        )
         report = augment_with_progress(cfg, run_augment)
-    except (ValueError, FileExistsError) as exc:
-        _fail(str(exc))
     if report.skipped:
-        console.print(f"{out} is complete already (--resume): nothing to do")
+        console.print(
+            f"{out} is complete already for this input and options (--resume): nothing to do",
+            markup=False,
+        )
         return
-    for warning in report.warnings:
-        console.print(f"[yellow]warning:[/] {warning}")
     error = report.max_eef_error
     fidelity = f", max eef replay error {error:.2e} m" if error is not None else ""
-    console.print(f"wrote {report.out}: {len(report.episodes)} episodes augmented{fidelity}")
+    console.print(
+        f"wrote {report.out}: {report.episodes} episodes augmented{fidelity}", markup=False
+    )
 
 
 def augment_with_progress(cfg, run_augment):
@@ -206,9 +296,7 @@ def augment_with_progress(cfg, run_augment):
     total = len(cfg.episodes) if cfg.episodes else len(open_dataset(cfg.source).episodes)
     with progress_bar() as bar:
         task = bar.add_task("augment", total=total, status="")
-        return run_augment(
-            cfg, on_episode=lambda ep: bar.update(task, advance=1, status=ep.target_door)
-        )
+        return run_augment(cfg, on_episodes=lambda n: bar.update(task, advance=n))
 
 
 @app.command()
@@ -245,8 +333,13 @@ def view(
     rrd: Annotated[Path | None, typer.Option(help="Write a .rrd recording here.")] = None,
     spawn: Annotated[bool, typer.Option(help="Open a local Rerun viewer.")] = False,
     serve: Annotated[
-        int | None, typer.Option(help="Serve the recording over gRPC on this port.")
+        int | None,
+        typer.Option(help="Serve the recording over gRPC on this port (127.0.0.1 unless --host)."),
     ] = None,
+    host: Annotated[
+        str,
+        typer.Option(help="Address --serve listens on; anything but 127.0.0.1 exposes the data."),
+    ] = "127.0.0.1",
     ground_truth: Annotated[
         Path | None,
         typer.Option(help="Labeled dataset: overlay these true actions on the predicted ones."),
@@ -256,28 +349,38 @@ def view(
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
     run folder: per-episode success and door openness, and the run summary."""
+    from contextlib import nullcontext
+
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import Sink, view_dataset, view_eval_run
+    from pipelines.view import ServeError, Sink, grpc_server, view_dataset, view_eval_run
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
+    is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
     try:
-        if ground_truth is not None:
-            from pipelines.view import view_labeled
+        with grpc_server(serve, host) if serve is not None else nullcontext() as url:
+            sink = Sink(rrd, spawn, url)
+            if ground_truth is not None:
+                from pipelines.view import view_labeled
 
-            rows = view_labeled(path, episode, ground_truth, Sink(rrd, spawn, serve))
-        elif (path / "episodes.parquet").exists() and (path / "summary.json").exists():
-            rows = view_eval_run(path, Sink(rrd, spawn, serve))
-        else:
-            rows = view_dataset(path, episode, Sink(rrd, spawn, serve))
-    except (DatasetError, ValueError) as exc:
+                rows = view_labeled(path, episode, ground_truth, sink)
+            else:
+                rows = view_eval_run(path, sink) if is_run else view_dataset(path, episode, sink)
+            where = (
+                f"wrote {rrd}"
+                if rrd
+                else ("spawned viewer" if spawn else f"serving on {url} (rerun {url})")
+            )
+            what = (
+                f"{max(rows.values(), default=0)} episodes"
+                if is_run and ground_truth is None
+                else f"episode {episode}, {max(rows.values(), default=0)} frames"
+            )
+            console.print(f"{where}: {what}, {len(rows)} entities", markup=False)
+            if serve is not None:
+                typer.prompt("press enter to stop serving", default="", show_default=False)
+    except (DatasetError, ServeError, ValueError, OSError) as exc:
         _fail(str(exc))
-    where = f"wrote {rrd}" if rrd else ("spawned viewer" if spawn else f"serving on port {serve}")
-    console.print(
-        f"{where}: episode {episode}, {max(rows.values(), default=0)} frames, {len(rows)} entities"
-    )
-    if serve is not None:
-        typer.prompt("press enter to stop serving", default="", show_default=False)
 
 
 @app.command()
@@ -288,32 +391,63 @@ def query(
     sql: Annotated[
         str, typer.Option("--sql", "-q", help="SQL over the views frames, episodes, tasks, evals.")
     ],
-    format: Annotated[str, typer.Option(help="table, csv, json or parquet.")] = "table",
+    format: Annotated[
+        str, typer.Option(help="table, csv (lists as JSON text), json or parquet.")
+    ] = "table",
     out: Annotated[
-        Path | None, typer.Option(help="Write the result to this file (required for parquet).")
+        Path | None,
+        typer.Option(help="Write the result to this file (required for parquet; not inside PATH)."),
     ] = None,
+    allow_external_access: Annotated[
+        bool,
+        typer.Option(
+            help="Let the SQL read and write files other than the views (read_csv, COPY TO...)."
+        ),
+    ] = False,
 ) -> None:
     """Run SQL over datasets and eval runs with DuckDB, reading the files in place.
 
     Views: frames (one row per frame; vector elements also as "feature.name" columns),
-    episodes (joined with extras ep_meta.json), tasks, evals. Example:
+    episodes (joined with extras ep_meta.json), tasks, evals. The SQL can touch no other
+    file unless --allow-external-access. Example:
 
       demoforge query runs/demo/door_demo -q "SELECT success, avg(length) FROM episodes GROUP BY 1"
     """
-    from pipelines.query import QueryError, format_table
+    from pipelines.query import FORMATS, QueryError, check_output_path, format_table
     from pipelines.query import query as run_query
 
-    if format not in ("table", "csv", "json", "parquet"):
-        _fail(f"unknown format {format!r}; use table, csv, json or parquet")
+    if format not in FORMATS:
+        _fail(f"unknown format {format!r}; use {', '.join(FORMATS)}")
     if format == "parquet" and out is None:
         _fail("--format parquet needs --out FILE")
     try:
-        table = run_query(paths, sql)
-    except (QueryError, ValueError) as exc:
+        if out is not None:
+            check_output_path(out, paths)
+        table = run_query(paths, sql, allow_external_access=allow_external_access)
+        text = format_table(table, format, out, inputs=paths)
+    except (QueryError, ValueError, OSError) as exc:
         _fail(str(exc))
-    text = format_table(table, format, out)
     if text:
         typer.echo(text)
+
+
+TrustRemoteCode = Annotated[
+    bool,
+    typer.Option(
+        help="Let a lerobot: checkpoint's processor import the module paths it names "
+        "(runs code from the checkpoint)."
+    ),
+]
+
+
+def _trust_remote_code(trust: bool) -> None:
+    """Pass --trust-remote-code to every process that builds the policy (workers too)."""
+    from evaluators.policies.registry import TRUST_REMOTE_CODE_ENV
+
+    if trust:
+        os.environ[TRUST_REMOTE_CODE_ENV] = "1"
+    else:
+        os.environ.pop(TRUST_REMOTE_CODE_ENV, None)
 
 
 eval_app = typer.Typer(
@@ -324,12 +458,7 @@ app.add_typer(eval_app, name="eval")
 
 @eval_app.command("sim")
 def eval_sim_cmd(
-    policy: Annotated[
-        str,
-        typer.Option(
-            help="expert, zero, random, replay:DATASET[:EP], lerobot:PATH, python:mod:factory"
-        ),
-    ],
+    policy: Annotated[str, typer.Option(help=f"Policy spec: {spec_usage()}.")],
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     env: Annotated[str, typer.Option(help="Simulation task; only 'door'.")] = "door",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes, one seed each.")] = 50,
@@ -340,6 +469,10 @@ def eval_sim_cmd(
     workers: Annotated[
         int, typer.Option(min=1, help="Worker processes; results do not depend on it.")
     ] = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
     success: Annotated[
         str, typer.Option(help="Success criterion: env, any-door or all-doors.")
     ] = "env",
@@ -353,10 +486,13 @@ def eval_sim_cmd(
     dataset: Annotated[
         Path | None, typer.Option(help="Training dataset: observations follow its info.json.")
     ] = None,
+    trust_remote_code: TrustRemoteCode = False,
 ) -> None:
     """Roll a policy out on seeded episodes; writes episodes.parquet and summary.json (success
     rate with a Wilson 95% interval), videos and a Rerun recording when asked."""
     from evaluators.policies.registry import PolicySpecError
+
+    _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
 
     cfg = SimEvalConfig(
@@ -372,6 +508,10 @@ def eval_sim_cmd(
         videos=videos,
         rrd=rrd,
         dataset=dataset,
+        executor=executor,
+        ray_address=ray_address,
+        resume=resume,
+        shard_size=shard_size,
     )
     try:
         summary = eval_sim_with_progress(cfg, eval_sim)
@@ -389,24 +529,26 @@ def eval_sim_with_progress(cfg, run):
         task = bar.add_task(f"eval {cfg.policy}", total=cfg.episodes, status="")
         wins = [0]
 
-        def tick(result) -> None:
-            wins[0] += int(result.success)
-            bar.update(task, advance=1, status=f"success {wins[0]}")
+        def tick(episodes: int, successes: int) -> None:
+            wins[0] += successes
+            bar.update(task, advance=episodes, status=f"success {wins[0]}")
 
-        return run(cfg, on_episode=tick)
+        return run(cfg, on_episodes=tick)
 
 
 @eval_app.command("offline")
 def eval_offline_cmd(
-    policy: Annotated[str, typer.Option(help="Policy spec, as for eval sim.")],
+    policy: Annotated[str, typer.Option(help=f"Policy spec: {spec_usage()}.")],
     dataset: Annotated[Path, typer.Option(help="Dataset with the held-out demonstrations.")],
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     episodes: Annotated[str | None, typer.Option(help="Episodes to score, e.g. 15-19.")] = None,
+    trust_remote_code: TrustRemoteCode = False,
 ) -> None:
     """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
     units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
     from evaluators.policies.registry import PolicySpecError
-    from pipelines.augment import parse_episode_spec
+
+    _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
 
     cfg = OfflineEvalConfig(
@@ -460,7 +602,6 @@ def train(
     """Train a LeRobot policy with lerobot-train itself, offline on the CPU (no hub, no
     wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model.
     lerobot-train's log is written to OUT/train_log.txt as it runs."""
-    from pipelines.augment import parse_episode_spec
     from pipelines.train import TrainConfig, TrainError, train_policy
 
     cfg = TrainConfig(
@@ -525,7 +666,6 @@ def idm_train_cmd(
     validation checkpoint of each member is kept. Writes model.safetensors, config.json,
     metrics.json and train_log.jsonl."""
     from labelers.idm import TrainSettings
-    from pipelines.augment import parse_episode_spec
     from pipelines.idm import IDMTrainConfig, train_on_dataset
 
     if threads:

@@ -7,7 +7,8 @@ simulation, ``videos/`` of the first K episodes and an optional ``eval.rrd``.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+import shutil
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -18,6 +19,12 @@ import pyarrow.parquet as pq
 from evaluators.criteria import get_criterion
 from evaluators.observations import ObservationError, ObservationSpec
 from evaluators.offline import OfflineScores, phases_of, score_actions
+from evaluators.policies.base import (
+    as_chunking,
+    declared_observation_spec,
+    lerobot_config,
+    needs_sim,
+)
 from evaluators.rollout import Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig
 from evaluators.stats import (
@@ -28,7 +35,8 @@ from evaluators.stats import (
 )
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
-from pipelines.parallel import map_ordered
+from pipelines.recordings import merge_recordings
+from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 
 class EvalError(ValueError):
@@ -49,6 +57,10 @@ class SimEvalConfig:
     videos: int = 0
     rrd: bool = False
     dataset: Path | None = None  # the dataset the policy was trained on (observation layout)
+    executor: str = "local"  # where shards run: local processes or ray
+    ray_address: str | None = None
+    resume: bool = False
+    shard_size: int | None = None
 
 
 @dataclass
@@ -68,10 +80,16 @@ def observation_spec(policy, dataset: Path | None) -> ObservationSpec:
     policy declares (LeRobot input features), else the 16-d state without cameras."""
     if dataset is not None:
         view = open_dataset(dataset)
-        return ObservationSpec.from_features(view.features, view.fps)
-    if hasattr(policy, "observation_spec"):
-        return policy.observation_spec()
-    return ObservationSpec(cameras=())
+        spec = ObservationSpec.from_features(view.features, view.fps)
+        declared = declared_observation_spec(policy, view.fps)
+        if declared is not None and declared.state_names != spec.state_names:
+            raise ObservationError(
+                f"{dataset}: observation.state names {list(spec.state_names)} differ from "
+                f"those the policy was trained on {list(declared.state_names)}"
+            )
+        return spec
+    declared = declared_observation_spec(policy)
+    return declared if declared is not None else ObservationSpec(cameras=())
 
 
 _WORKER: dict = {}
@@ -84,8 +102,8 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
     if key not in _WORKER:
         import torch
 
-        from evaluators.policies.registry import make_policy
         from evaluators.sim_env import make_door_env
+        from pipelines.policy_io import make_policy
 
         torch.set_num_threads(1)  # same numerics whatever the worker count
         policy = policy or make_policy(cfg.policy)
@@ -130,9 +148,25 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
     return result, (rollout if keep else None)
 
 
-def iter_sim_episodes(cfg: SimEvalConfig) -> Iterator[tuple[EpisodeResult, Rollout | None]]:
-    jobs = [(cfg, i) for i in range(cfg.episodes)]
-    yield from map_ordered(_eval_one, jobs, cfg.workers)
+def eval_shard(cfg: SimEvalConfig, shard: Shard, shard_dir: Path) -> dict:
+    """Worker: the episodes of one shard of seeds; rows, videos and rollouts of its own."""
+    rows, kept = [], []
+    _, _, _, spec = _worker_state(cfg)
+    for episode in shard.items:
+        result, rollout = _eval_one((cfg, episode))
+        rows.append(asdict(result))
+        if rollout is None:
+            continue
+        if episode < cfg.videos:
+            for cam, frames in rollout.images.items():
+                path = shard_dir / "videos" / f"episode_{episode:03d}_{cam}.mp4"
+                write_video(frames, path, spec.fps)
+        if cfg.rrd:
+            kept.append((result, rollout))
+    pq.write_table(pa.Table.from_pylist(rows), shard_dir / "episodes.parquet")
+    if kept:
+        _log_rollouts(shard_dir / "eval.rrd", kept, recording=Path(cfg.out).name)
+    return {"episodes": len(rows), "successes": int(sum(r["success"] for r in rows))}
 
 
 def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
@@ -152,10 +186,12 @@ def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
         container.mux(stream.encode())
 
 
-def _log_rollouts(path: Path, rollouts: list[tuple[EpisodeResult, Rollout]]) -> None:
+def _log_rollouts(
+    path: Path, rollouts: list[tuple[EpisodeResult, Rollout]], recording: str
+) -> None:
     import rerun as rr
 
-    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{path.parent.name}")
+    rec = rr.RecordingStream(application_id="demoforge", recording_id=f"eval/{recording}")
     rec.save(path)
     for result, rollout in rollouts:
         base = f"episodes/{result.episode:03d}"
@@ -175,20 +211,21 @@ def _log_rollouts(path: Path, rollouts: list[tuple[EpisodeResult, Rollout]]) -> 
 
 
 def _validate_sim(cfg: SimEvalConfig):
-    from evaluators.policies.registry import make_policy
+    from pipelines.policy_io import make_policy
 
     if cfg.env not in SUPPORTED_ENVS:
         raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
     get_criterion(cfg.success)
     policy = make_policy(cfg.policy)  # fail here, before any output, on a bad policy
     spec = observation_spec(policy, cfg.dataset)
-    if hasattr(policy, "config"):  # a LeRobot policy: its inputs must be in the spec
+    config = lerobot_config(policy)
+    if config is not None:  # a LeRobot policy: its inputs must be in the spec
         provided = {
             "observation.state",
             *spec.handle_keys,
             *(f"observation.images.{c}" for c in spec.cameras),
         }
-        missing = sorted(set(policy.config.input_features) - provided)
+        missing = sorted(set(config.input_features) - provided)
         if missing:
             raise ObservationError(
                 f"the env cannot provide the policy's input features: {', '.join(missing)}"
@@ -196,35 +233,58 @@ def _validate_sim(cfg: SimEvalConfig):
     return policy, spec
 
 
-def eval_sim(cfg: SimEvalConfig, on_episode: Callable[[EpisodeResult], None] | None = None) -> dict:
-    """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds and write the run folder."""
+def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None = None) -> dict:
+    """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds, as shards of seeds (see
+    ``pipelines.shards``), and write the run folder. ``on_episodes(n, successes)`` is called
+    as each shard finishes."""
     policy, spec = _validate_sim(cfg)
-    if cfg.workers <= 1:  # episodes run in this process: use the policy just loaded
+    if cfg.workers <= 1 and cfg.executor == "local":  # shards run here: reuse the policy
         _WORKER.clear()
         _worker_state(cfg, policy)
-    results: list[EpisodeResult] = []
-    kept: list[tuple[EpisodeResult, Rollout]] = []
-    with atomic_output_dir(Path(cfg.out)) as tmp:
-        tmp.mkdir(parents=True)
-        for result, rollout in iter_sim_episodes(cfg):
-            results.append(result)
-            if rollout is not None:
-                kept.append((result, rollout))
-                if result.episode < cfg.videos:
-                    for cam, frames in rollout.images.items():
-                        write_video(
-                            frames,
-                            tmp / "videos" / f"episode_{result.episode:03d}_{cam}.mp4",
-                            spec.fps,
-                        )
-            if on_episode:
-                on_episode(result)
-        pq.write_table(pa.Table.from_pylist([asdict(r) for r in results]), tmp / "episodes.parquet")
-        if cfg.rrd:
-            _log_rollouts(tmp / "eval.rrd", kept)
-        summary = sim_summary(cfg, results, spec)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    episodes = list(range(cfg.episodes))
+    shard_size = cfg.shard_size or default_shard_size(len(episodes), max_size=25)
+    fingerprint = {
+        "step": "eval sim",
+        **{k: v for k, v in asdict(cfg).items() if k not in _NOT_IN_FINGERPRINT},
+        "shard_size": shard_size,
+    }
+    run_sharded(
+        Path(cfg.out),
+        fingerprint,
+        plan_shards(episodes, shard_size),
+        eval_shard,
+        cfg,
+        lambda done, tmp: _merge_sim(cfg, spec, done, tmp),
+        executor=ExecutorConfig(cfg.executor, cfg.workers, cfg.ray_address),
+        resume=cfg.resume,
+        on_shard=(lambda _s, summary, _r: on_episodes(summary["episodes"], summary["successes"]))
+        if on_episodes
+        else None,
+        noun="episodes",
+        inputs=[p for p in (cfg.dataset,) if p is not None],
+    )
+    return json.loads((Path(cfg.out) / "summary.json").read_text())
+
+
+_NOT_IN_FINGERPRINT = ("out", "workers", "executor", "ray_address", "resume")
+
+
+def _merge_sim(cfg: SimEvalConfig, spec: ObservationSpec, done: list, tmp: Path) -> None:
+    """Shard rows concatenated in seed order, videos and recordings moved, summary recomputed."""
+    tmp.mkdir(parents=True)
+    tables = [pq.read_table(d / "episodes.parquet") for _, d, _ in done]
+    table = pa.concat_tables(tables)
+    pq.write_table(table, tmp / "episodes.parquet")
+    for _, shard_dir, _ in done:
+        for video in sorted((shard_dir / "videos").glob("*.mp4")):
+            (tmp / "videos").mkdir(exist_ok=True)
+            shutil.move(video, tmp / "videos" / video.name)
+    parts = [d / "eval.rrd" for _, d, _ in done if (d / "eval.rrd").exists()]
+    if parts:
+        merge_recordings(parts, tmp / "eval.rrd")
+    results = [EpisodeResult(**row) for row in table.to_pylist()]
+    summary = sim_summary(cfg, results, spec)
+    (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
 def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: ObservationSpec) -> dict:
@@ -312,7 +372,7 @@ def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> Offli
     phases = phases_of(openness, recorded[:, -1])
     predicted = np.empty_like(recorded)
     chunks: list[np.ndarray] = []
-    if getattr(policy, "needs_sim", False):
+    if needs_sim(policy):
         from extractors.scene import read_model_xml
 
         extras = view.extras(episode)
@@ -323,19 +383,16 @@ def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> Offli
             env.sim.forward()
             predicted[t] = policy.act({})
     else:
-        spec = (
-            policy.observation_spec(view.fps)
-            if hasattr(policy, "observation_spec")
-            else ObservationSpec(cameras=())
-        )
+        spec = declared_observation_spec(policy, view.fps) or ObservationSpec(cameras=())
         observations = _dataset_observations(view, episode, spec)
         policy.reset(None)
         for t, obs in enumerate(observations):
             predicted[t] = policy.act(obs)
-        if hasattr(policy, "predict_chunk"):
-            step = policy.chunk_stride
+        chunker = as_chunking(policy)
+        if chunker is not None:
+            step = chunker.chunk_stride
             for t in range(0, len(recorded), step):
-                chunk = policy.predict_chunk(observations[t])
+                chunk = chunker.predict_chunk(observations[t])
                 horizon = min(len(chunk), len(recorded) - t)
                 chunks.append(((chunk[:horizon] - recorded[t : t + horizon]) ** 2).mean(axis=1))
     return OfflineEpisode(episode, predicted, recorded, phases, chunks)
@@ -343,7 +400,7 @@ def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> Offli
 
 def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
     """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
-    from evaluators.policies.registry import make_policy
+    from pipelines.policy_io import make_policy
 
     view = open_dataset(cfg.dataset)
     episodes = cfg.episodes or [e.index for e in view.episodes]
@@ -351,7 +408,7 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
         view.episode(ep)  # raises for episodes that do not exist
     policy = make_policy(cfg.policy)
     env = None
-    if getattr(policy, "needs_sim", False):
+    if needs_sim(policy):
         from evaluators.sim_env import make_door_env
 
         env = make_door_env(DoorEnvConfig(cameras=()))

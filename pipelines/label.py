@@ -279,11 +279,59 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
     write_card(root, meta)
 
 
+def _rows_in_file_order(root: Path, episodes: list[int], lengths: list[int]) -> np.ndarray:
+    """For every data row of the dataset at ``root``, in file order, its position in the
+    concatenation of ``episodes`` (with ``lengths`` frames each) in that order."""
+    offsets = dict(zip(episodes, np.cumsum([0, *lengths[:-1]]), strict=True))
+    order = []
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(path, columns=["episode_index", "frame_index"])
+        start = np.array([offsets[e] for e in table["episode_index"].to_pylist()], dtype=np.int64)
+        order.append(start + table["frame_index"].to_numpy())
+    return np.concatenate(order)
+
+
+def _write_stats(
+    root: Path, arrays: dict[str, np.ndarray], episode_index: np.ndarray, features: dict
+) -> None:
+    """Stats of ``arrays`` (N, d) (rows in file order, ``episode_index`` (N,)) computed with
+    lerobot's own functions: per episode into the ``stats/KEY/STAT`` columns of
+    meta/episodes, aggregated into meta/stats.json."""
+    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
+
+    specs = {k: features[k] for k in arrays}
+    all_episode_stats = []
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        per_episode = [
+            compute_episode_stats({k: v[episode_index == ep] for k, v in arrays.items()}, specs)
+            for ep in table["episode_index"].to_pylist()
+        ]
+        all_episode_stats += per_episode
+        for key in arrays:
+            for stat in per_episode[0][key]:
+                name = f"stats/{key}/{stat}"
+                column = pa.array(
+                    [
+                        np.asarray(s[key][stat], dtype=np.float64).reshape(-1).tolist()
+                        for s in per_episode
+                    ]
+                )
+                if name in table.column_names:
+                    table = table.set_column(table.column_names.index(name), name, column)
+                else:
+                    table = table.append_column(name, column)
+        pq.write_table(table, path)
+    stats_path = root / "meta" / "stats.json"
+    global_stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    for key, value in aggregate_stats(all_episode_stats).items():
+        global_stats[key] = {s: np.asarray(v).tolist() for s, v in value.items()}
+    stats_path.write_text(json.dumps(global_stats, indent=4))
+
+
 def _merge_dataset(cfg: LabelConfig, loaded, done, tmp: Path) -> None:
     """The source dataset plus ``action`` (and ``action.std``), with stats, extras and card."""
     from lerobot.datasets.dataset_tools import add_features
-
-    from pipelines.augment import _rows_in_file_order, _write_stats
 
     preds = _predictions(done)
     episodes = sorted(preds)
@@ -732,7 +780,8 @@ def label_stage(cfg: LabelStageConfig) -> dict:
         held, raw = out / f"held_{shift}", out / f".held_{shift}.with-actions"
         env = DoorEnvConfig(image_size=size, visual_shift=shift)
         try:
-            collect(CollectConfig(raw, cfg.held_episodes, cfg.seed, workers=cfg.workers, env=env))
+            executor = ExecutorConfig(workers=cfg.workers)
+            collect(CollectConfig(raw, cfg.held_episodes, cfg.seed, env=env, executor=executor))
             make_action_free(raw, held)
         finally:
             shutil.rmtree(raw, ignore_errors=True)
