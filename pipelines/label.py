@@ -600,7 +600,7 @@ def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[
     """Per episode with saved states: labeled, true and zero actions executed open-loop from
     the initial state; success and mean / final eef distance (m) to the original episode."""
     from extractors.scene import read_model_xml
-    from pipelines.parallel import map_ordered
+    from pipelines.shards import LocalExecutor
 
     if not view.extras_dir.is_dir():
         raise LabelError(f"{view.extras_dir}: --sim needs extras/ with the saved initial states")
@@ -617,7 +617,13 @@ def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[
         ):
             jobs.append((env_cfg, xml, extras.states[0], np.asarray(actions, dtype=np.float64)))
             keys.append((e, kind))
-    results = dict(zip(keys, map_ordered(reexecute, jobs, workers), strict=True))
+    results = {}
+    for i, result in LocalExecutor(workers).imap_unordered(reexecute, jobs):
+        if isinstance(result, BaseException):
+            raise LabelError(
+                f"{view.root}: episode {keys[i][0]}: re-executing {keys[i][1]} actions failed: {result}"
+            )
+        results[keys[i]] = result
     has_eef = (
         "observation.state" in view.features
         and (view.features["observation.state"].get("names") or [""])[0] == "eef_pos_x"
