@@ -126,14 +126,19 @@ def main() -> None:
         for i, v in enumerate(videos)
     ]
     windows = _Windows(episodes, train_cfg, device)
-    settings = TrainSettings(steps=args.train_steps, val_every=10**9, batch=32, device=str(device))
-    train_member(train_cfg, windows, episodes[:1], settings, seed=0)  # warm-up + validation once
-    start = time.perf_counter()
-    train_member(train_cfg, windows, episodes[:1], settings, seed=1)
-    elapsed = time.perf_counter() - start
+
+    def train_time(steps: int) -> float:
+        settings = TrainSettings(steps=steps, val_every=10**9, batch=32, device=str(device))
+        start = time.perf_counter()
+        train_member(train_cfg, windows, episodes[:1], settings, seed=1)
+        return time.perf_counter() - start
+
+    train_time(5)  # warm-up
+    # N and 2N steps: the difference leaves out the one validation pass at the end
+    elapsed = train_time(2 * args.train_steps) - train_time(args.train_steps)
     print(
-        f"training:             {args.train_steps / elapsed:10.1f} steps/s (batch 32, incl. one "
-        f"validation pass over {args.frames} frames)"
+        f"training:             {args.train_steps / elapsed:10.1f} steps/s (batch 32, "
+        f"{args.image_size}px, {args.channels} channels)"
     )
 
 
