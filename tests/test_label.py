@@ -243,3 +243,22 @@ def test_cli_idm_train_and_its_bad_input(door_dataset, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["settings"]["steps"] == 20 and metrics["val_episodes"] == [2]
     assert "validation R²" in result.output
+
+
+def test_label_refuses_a_dataset_with_actions(door_dataset, idm_model, tmp_path):
+    with pytest.raises(LabelError, match="has an action column already"):
+        label(LabelConfig(source=door_dataset, out=tmp_path / "out", idm=idm_model[0]))
+    assert not (tmp_path / "out").exists()
+
+
+def test_score_refuses_ground_truth_of_another_action_dimension(labeled, action_free, tmp_path):
+    import pyarrow as pa
+
+    table = pq.read_table(action_free / GROUND_TRUTH)
+    short = pa.array([row[:3] for row in table["action"].to_pylist()])
+    table = table.set_column(table.column_names.index("action"), "action", short)
+    path = tmp_path / "actions.parquet"
+    pq.write_table(table.replace_schema_metadata({"action_names": '["a", "b", "c"]'}), path)
+    with pytest.raises(LabelError, match=r"action names .* differ from the ground truth's"):
+        score_labels(ScoreConfig(labeled, path, tmp_path / "score"))
+    assert not (tmp_path / "score").exists()
