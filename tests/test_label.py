@@ -262,3 +262,19 @@ def test_score_refuses_ground_truth_of_another_action_dimension(labeled, action_
     with pytest.raises(LabelError, match=r"action names .* differ from the ground truth's"):
         score_labels(ScoreConfig(labeled, path, tmp_path / "score"))
     assert not (tmp_path / "score").exists()
+
+
+def test_two_workers_label_exactly_as_one(labeled, action_free, idm_model, tmp_path):
+    from pipelines.shards import ExecutorConfig
+
+    out = tmp_path / "w2"
+    executor = ExecutorConfig(workers=2)
+    label(LabelConfig(action_free, out, idm_model[0], shard_size=2, executor=executor, threads=1))
+    one, two = open_dataset(labeled), open_dataset(out)
+    for ep in one.episodes:
+        np.testing.assert_array_equal(
+            one.column(ep.index, "action"), two.column(ep.index, "action")
+        )
+        np.testing.assert_array_equal(
+            one.column(ep.index, "action.std"), two.column(ep.index, "action.std")
+        )
