@@ -779,6 +779,7 @@ def label_cmd(
                 on_shard=lambda shard, s, resumed: bar.update(
                     task, advance=1, status=f"{shard.id}{' (resumed)' if resumed else ''}"
                 ),
+                on_plan=lambda n: bar.update(task, total=n),
             )
     except (ValueError, FileExistsError, IDMLoadError, ShardError, ResumeError) as exc:
         _fail(str(exc))

@@ -439,10 +439,13 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
 
 
 def label(
-    cfg: LabelConfig, on_shard: Callable[[Shard, dict, bool], None] | None = None
+    cfg: LabelConfig,
+    on_shard: Callable[[Shard, dict, bool], None] | None = None,
+    on_plan: Callable[[int], None] | None = None,
 ) -> list[dict]:
     """Label every episode (or mp4 file) of ``cfg.source`` into the dataset ``cfg.out``,
-    sharded by episode on ``cfg.executor``; returns the shard summaries."""
+    sharded by episode on ``cfg.executor``; returns the shard summaries. ``on_plan`` gets the
+    number of shards before any runs."""
     from labelers.idm import load_idm
     from labelers.idm.model import resolve_device
 
@@ -451,6 +454,8 @@ def label(
     loaded = load_idm(Path(cfg.idm))  # validates the folder before any shard runs
     job, items, source_fp = _plan_source(cfg, loaded)
     shards = plan_shards(items, cfg.shard_size)
+    if on_plan:
+        on_plan(len(shards))
     fp = {"source": source_fp, "idm": _model_digest(cfg.idm), "camera": job.camera, "kind": "label"}
 
     def merge(done, tmp: Path) -> None:
