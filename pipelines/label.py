@@ -191,6 +191,24 @@ def _item_frames(job: LabelJob, item: int) -> np.ndarray:
     return episode_frames(view, item, job.camera, _model(job).cfg.image_size)
 
 
+def _item_states(job: LabelJob, item: int) -> np.ndarray | None:
+    """``observation.state`` (T, S) of an episode for a ``--with-state`` model, else None."""
+    cfg = _model(job).cfg
+    if not cfg.state_dim:
+        return None
+    from pipelines.idm import feature_names
+
+    view = None if job.videos else open_dataset(job.source)
+    if view is None or "observation.state" not in view.features:
+        raise LabelError(f"{job.source}: the model {job.idm} needs observation.state; none here")
+    names = feature_names(view, "observation.state")
+    if names != cfg.state_names:
+        raise LabelError(
+            f"{job.source}: observation.state names {names} differ from the model's {cfg.state_names}"
+        )
+    return view.column(item, "observation.state")
+
+
 def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
     """Label every episode (or video) of ``shard``: ``item_XXXXXX.npz`` with ``action`` and
     ``std`` (T, A) float32 in action units."""
@@ -206,7 +224,10 @@ def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
         frames = _item_frames(job, item)
         what = job.videos[item] if job.videos else f"episode {item}"
         try:
-            mean, std = label_video(loaded.models, loaded.cfg, frames, None, job.device, job.batch)
+            states = _item_states(job, item)
+            mean, std = label_video(
+                loaded.models, loaded.cfg, frames, states, job.device, job.batch
+            )
         except VideoTooShortError as exc:
             raise LabelError(f"{job.source}: {what}: {exc}") from exc
         np.savez(shard_dir / f"item_{item:06d}.npz", action=mean, std=std)

@@ -232,17 +232,34 @@ def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path
     assert "/observation.images.agentview" in chunks
 
 
+SMALL_TRAIN = ["--steps", "20", "--val-every", "10", "--image-size", "16", "--channels", "8"]
+
+
+def _cli_train(dataset, out, *extra: str):
+    args = ["idm", "train", str(dataset), str(out), "--val-episodes", "2", *extra]
+    return runner.invoke(app, args)
+
+
 def test_cli_idm_train_and_its_bad_input(door_dataset, tmp_path):
     out = tmp_path / "m"
-    base = ["idm", "train", str(door_dataset), str(out), "--val-episodes", "2"]
-    bad = runner.invoke(app, [*base, "--camera", "nope", "--steps", "5"])
+    bad = _cli_train(door_dataset, out, "--camera", "nope", "--steps", "5")
     assert bad.exit_code == 2 and "no camera 'nope'" in bad.output and not out.exists()
-    small = ["--steps", "20", "--val-every", "10", "--image-size", "16", "--channels", "8"]
-    result = runner.invoke(app, [*base, *small, "--device", "cpu", "--threads", "1"])
+    result = _cli_train(door_dataset, out, *SMALL_TRAIN, "--device", "cpu", "--threads", "1")
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["settings"]["steps"] == 20 and metrics["val_episodes"] == [2]
     assert "validation R²" in result.output
+
+
+def test_a_with_state_model_labels_from_the_source_state(action_free, door_dataset, tmp_path):
+    model = tmp_path / "ms"
+    result = _cli_train(door_dataset, model, *SMALL_TRAIN, "--with-state", "--device", "cpu")
+    assert result.exit_code == 0, result.output
+    state_names = open_dataset(door_dataset).features["observation.state"]["names"]
+    assert load_idm(model).cfg.state_names == state_names
+    out = tmp_path / "labeled_state"
+    label(LabelConfig(source=action_free, out=out, idm=model))
+    assert load_lerobot(out).meta.total_frames == open_dataset(action_free).info["total_frames"]
 
 
 def test_label_refuses_a_dataset_with_actions(door_dataset, idm_model, tmp_path):
