@@ -249,7 +249,7 @@ def collect(
 
 def _merge(cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path) -> None:
     """Shard datasets -> one dataset (videos concatenated by stream copy), extras renumbered."""
-    merge_frame_shards([d / "dataset" for _, d, _ in done], tmp, concatenate_videos=True)
+    merge_frame_shards([d / "dataset" for _, d, _ in done], tmp)
     extras, offset = tmp / "extras", 0
     for _, shard_dir, summary in done:
         for local in range(summary["episodes"]):

@@ -77,6 +77,8 @@ class DatasetView:
         self.version: str = self.info.get("codebase_version", "")
         if not (self.version.startswith("v3") or self.version.startswith("v2")):
             raise DatasetError(f"{info_path}: unsupported codebase_version {self.version!r}")
+        if not isinstance(self.info.get("features"), dict):
+            raise DatasetError(f"{info_path}: no 'features' mapping: not a LeRobot info.json")
         self._tables: dict[Path, tuple[pa.Table, dict[int, tuple[int, int]]]] = {}
 
     # --- metadata ---------------------------------------------------------------------
@@ -272,9 +274,9 @@ def read_info(root: Path) -> dict:
     try:
         info = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: not valid JSON: {exc}") from exc
-    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
-        raise DatasetError(f"{path}: no 'features' mapping: not a LeRobot info.json")
+        raise DatasetError(f"{path}: invalid JSON: {exc}") from exc
+    if not isinstance(info, dict):
+        raise DatasetError(f"{path}: not a JSON object: not a LeRobot info.json")
     return info
 
 

@@ -12,7 +12,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipelines.dataset_io import (
+    EPISODES_DIR,
+    TASKS_PATH,
+    VIDEOS_DIR,
     DatasetView,
+    data_files,
     episode_meta_files,
     read_info,
     read_stats,
@@ -22,23 +26,184 @@ from pipelines.dataset_io import (
 from pipelines.extras import episode_dir
 
 
-def merge_frame_shards(
-    shard_roots: list[Path], out: Path, concatenate_videos: bool = False
-) -> None:
-    """Aggregate the shard datasets at ``shard_roots`` (in order) into ``out`` with
-    ``lerobot.datasets.aggregate.aggregate_datasets``: episodes renumbered in shard order,
-    one data file per shard (no file is rewritten, so the merge is linear), videos (when the
-    shards have them) concatenated by stream copy, stats combined with ``aggregate_stats``."""
-    from lerobot.datasets.aggregate import aggregate_datasets
+def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
+    """Merge the v3.0 shard datasets at ``shard_roots`` (in order) into ``out``, as
+    lerobot's ``aggregate_datasets(..., concatenate_data=False, concatenate_videos=False)``
+    does: episodes, frame indices and tasks renumbered in shard order, each shard's data and
+    video files moved into place (none rewritten beyond the index columns), per-episode
+    metadata offset, stats combined with lerobot's ``aggregate_stats``.
 
-    aggregate_datasets(
-        repo_ids=[f"local/{Path(r).name}" for r in shard_roots],
-        aggr_repo_id=f"local/{Path(out).name}",
-        roots=[Path(r) for r in shard_roots],
-        aggr_root=Path(out),
-        concatenate_data=False,
-        concatenate_videos=concatenate_videos,
+    Done here with pyarrow rather than by ``aggregate_datasets`` itself, which loads every
+    shard's metadata through HF ``datasets`` (about 1.5 s per shard, measured): with 64
+    shards that is most of a 100k-frame run."""
+    from lerobot.datasets.compute_stats import aggregate_stats
+    from lerobot.datasets.io_utils import write_stats, write_table_one_row_group_per_episode
+
+    infos = [read_info(r) for r in shard_roots]
+    tasks = _merged_tasks(shard_roots)
+    episodes_tables = []
+    state = {"episodes": 0, "frames": 0, "data_file": 0, "video_file": {}}
+    for root, info in zip(shard_roots, infos, strict=True):
+        task_map = _task_map(root, tasks)
+        meta = pa.concat_tables([pq.read_table(p) for p in episode_meta_files(root)])
+        data_map = {}
+        for path in data_files(root):
+            table = pq.read_table(path)
+            table = _offset_columns(table, state, task_map)
+            chunk, file = divmod(state["data_file"], info.get("chunks_size", 1000))
+            target = Path(out) / info["data_path"].format(chunk_index=chunk, file_index=file)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_table_one_row_group_per_episode(table, target)
+            data_map[_chunk_file(path)] = (chunk, file)
+            state["data_file"] += 1
+        video_map = _move_videos(root, info, Path(out), state)
+        episodes_tables.append(_offset_episodes(meta, state, task_map, tasks, data_map, video_map))
+        state["episodes"] += info["total_episodes"]
+        state["frames"] += info["total_frames"]
+    episodes = _write_merged_meta(Path(out), infos[0], tasks, episodes_tables, state)
+    write_stats(aggregate_stats(episode_stats(episodes)), Path(out))
+
+
+def _chunk_file(path: Path) -> tuple[int, int]:
+    return int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1])
+
+
+def _merged_tasks(shard_roots: list[Path]) -> list[str]:
+    """Every task string of the shards, in order of first appearance."""
+    seen: dict[str, None] = {}
+    for root in shard_roots:
+        for task in _tasks_of(root):
+            seen.setdefault(task, None)
+    return list(seen)
+
+
+def _tasks_of(root: Path) -> list[str]:
+    """A shard's task strings by task_index."""
+    table = pq.read_table(Path(root) / TASKS_PATH).to_pandas()
+    if "task" not in table.columns:
+        table = table.reset_index().rename(columns={"index": "task"})
+    return [str(t) for _, t in sorted(zip(table["task_index"], table["task"], strict=True))]
+
+
+def _task_map(root: Path, tasks: list[str]) -> np.ndarray:
+    """shard task_index -> merged task_index."""
+    return np.array([tasks.index(t) for t in _tasks_of(root)], dtype=np.int64)
+
+
+def _offset_columns(table: pa.Table, state: dict, task_map: np.ndarray) -> pa.Table:
+    """Data rows renumbered: episode_index and index offset, task_index remapped."""
+    updates = {
+        "episode_index": table["episode_index"].to_numpy() + state["episodes"],
+        "index": table["index"].to_numpy() + state["frames"],
+        "task_index": task_map[table["task_index"].to_numpy()],
+    }
+    for name, values in updates.items():
+        table = table.set_column(table.column_names.index(name), name, pa.array(values, pa.int64()))
+    return table
+
+
+def _move_videos(root: Path, info: dict, out: Path, state: dict) -> dict:
+    """Move a shard's video files into ``out`` under new file indices; returns
+    ``{(key, chunk, file): (new_chunk, new_file)}``."""
+    mapping = {}
+    videos = Path(root) / VIDEOS_DIR
+    if not videos.is_dir():
+        return mapping
+    for key_dir in sorted(p for p in videos.iterdir() if p.is_dir()):
+        key = key_dir.name
+        for path in sorted(key_dir.glob("chunk-*/file-*.mp4")):
+            index = state["video_file"].get(key, 0)
+            chunk, file = divmod(index, info.get("chunks_size", 1000))
+            target = out / info["video_path"].format(
+                video_key=key, chunk_index=chunk, file_index=file
+            )
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(path, target)
+            mapping[(key, *_chunk_file(path))] = (chunk, file)
+            state["video_file"][key] = index + 1
+    return mapping
+
+
+def _offset_episodes(
+    meta: pa.Table,
+    state: dict,
+    task_map: np.ndarray,
+    tasks: list[str],
+    data_map: dict,
+    video_map: dict,
+) -> pa.Table:
+    """A shard's episode rows renumbered for the merged dataset (see ``merge_frame_shards``)."""
+    rows = meta.to_pylist()
+    for row in rows:
+        row["episode_index"] += state["episodes"]
+        row["dataset_from_index"] += state["frames"]
+        row["dataset_to_index"] += state["frames"]
+        row["data/chunk_index"], row["data/file_index"] = data_map[
+            (row["data/chunk_index"], row["data/file_index"])
+        ]
+        row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
+        for key, chunk, file in video_map:
+            if (
+                row.get(f"videos/{key}/chunk_index") == chunk
+                and row.get(f"videos/{key}/file_index") == file
+            ):
+                new = video_map[(key, chunk, file)]
+                row[f"videos/{key}/chunk_index"], row[f"videos/{key}/file_index"] = new
+        for name, offset in (("episode_index", state["episodes"]), ("index", state["frames"])):
+            for stat in ("min", "max", "mean", "q01", "q10", "q50", "q90", "q99"):
+                column = f"stats/{name}/{stat}"
+                if column in row:
+                    row[column] = (np.asarray(row[column]) + offset).tolist()
+        task_ids = np.array([tasks.index(t) for t in row["tasks"]], dtype=np.float64)
+        for stat in ("min", "max", "mean", "std", "q01", "q10", "q50", "q90", "q99"):
+            column = f"stats/task_index/{stat}"
+            if column in row:
+                row[column] = [float(_task_stat(task_ids, stat))]
+    return pa.Table.from_pylist(rows, schema=meta.schema)
+
+
+def _task_stat(ids: np.ndarray, stat: str) -> float:
+    if stat == "std":
+        return ids.std()
+    if stat.startswith("q"):
+        return np.quantile(ids, int(stat[1:]) / 100)
+    return getattr(ids, stat)()
+
+
+def _write_merged_meta(
+    out: Path, info: dict, tasks: list[str], episodes: list[pa.Table], state: dict
+) -> pa.Table:
+    import pandas as pd
+    from lerobot.datasets.io_utils import write_tasks
+
+    table = pa.concat_tables(episodes, promote_options="permissive")
+    path = out / EPISODES_DIR / "chunk-000" / "file-000.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+    write_tasks(
+        pd.DataFrame({"task_index": range(len(tasks))}, index=pd.Index(tasks, name="task")), out
     )
+    merged = {**info, "total_episodes": state["episodes"], "total_frames": state["frames"]}
+    merged.update(total_tasks=len(tasks), splits={"train": f"0:{state['episodes']}"})
+    write_info(out, merged)
+    return table
+
+
+def episode_stats(episodes: pa.Table) -> list[dict[str, dict[str, np.ndarray]]]:
+    """Per-episode ``{feature: {stat: array}}`` from the ``stats/FEATURE/STAT`` columns of an
+    episode metadata table, as lerobot's ``aggregate_stats`` takes them."""
+    columns = [c for c in episodes.column_names if c.startswith("stats/")]
+    values = {c: episodes[c].to_pylist() for c in columns}
+    out = []
+    for i in range(episodes.num_rows):
+        stats: dict[str, dict[str, np.ndarray]] = {}
+        for column in columns:
+            if values[column][i] is None:
+                continue
+            feature, _, stat = column.removeprefix("stats/").rpartition("/")
+            stats.setdefault(feature, {})[stat] = np.asarray(values[column][i])
+        out.append(stats)
+    return out
 
 
 def _source_video_rows(view: DatasetView, out: Path, episodes: list[int]) -> list[dict]:
