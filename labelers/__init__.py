@@ -1,0 +1,1 @@
+"""Point trackers, clip cutting and query grids, the inverse-dynamics model."""

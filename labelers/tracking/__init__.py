@@ -1,0 +1,1 @@
+"""Point tracking: clips and query grids, tracker backends behind a registry."""
