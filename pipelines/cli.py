@@ -447,6 +447,97 @@ def train(
 
 
 @app.command()
+def track(
+    source: Annotated[
+        Path,
+        typer.Argument(help="LeRobot dataset (v3.0 or v2.1) or a folder of mp4/mkv/webm files."),
+    ],
+    out: Annotated[Path, typer.Argument(help="Output folder (must not exist).")],
+    camera: Annotated[
+        str | None, typer.Option(help="Camera stream, e.g. agentview (default: the first).")
+    ] = None,
+    clip_seconds: Annotated[float, typer.Option(help="Clip length in seconds.")] = 4.5,
+    stride_seconds: Annotated[
+        float | None, typer.Option(help="Seconds between clip starts (default: clip length).")
+    ] = None,
+    min_seconds: Annotated[
+        float, typer.Option(help="Videos shorter than this give no clip (they are counted).")
+    ] = 4.0,
+    grid: Annotated[int, typer.Option(help="Queries: a grid x grid lattice on frame 0.")] = 20,
+    margin: Annotated[
+        float | None, typer.Option(help="Grid margin in pixels (default 5% of the short side).")
+    ] = None,
+    jitter: Annotated[
+        float, typer.Option(help="Jitter grid points by this fraction of a cell.")
+    ] = 0.0,
+    backend: Annotated[str, typer.Option(help="Tracker backend(s), comma-separated.")] = "lk",
+    ground_truth: Annotated[
+        str, typer.Option(help="auto (when extras/ holds simulator states), on or off.")
+    ] = "auto",
+    episodes: Annotated[
+        str | None, typer.Option(help="Episodes (or video numbers), e.g. 0,3,5-9.")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes (or Ray CPUs).")] = 1,
+    executor: Annotated[str, typer.Option(help="local or ray.")] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster address.")] = None,
+    shard_size: Annotated[int, typer.Option(min=1, help="Videos per shard.")] = 2,
+    resume: Annotated[bool, typer.Option(help="Skip finished shards of the same run.")] = False,
+) -> None:
+    """Cut videos into clips, track a grid of points on each clip's first frame through it
+    (Track2Act style), keep first/last frames, and score each tracker against simulator
+    ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
+    corner of the top-left pixel."""
+    from labelers.tracking.registry import describe_backends
+    from pipelines.augment import parse_episode_spec
+    from pipelines.shards import ExecutorConfig, ResumeError, ShardError
+    from pipelines.track import ClipSpec, TrackConfig
+    from pipelines.track import track as run_track
+
+    try:
+        cfg = TrackConfig(
+            source=source,
+            out=out,
+            camera=camera,
+            clips=ClipSpec(clip_seconds, stride_seconds, min_seconds),
+            grid=grid,
+            margin=margin,
+            jitter=jitter,
+            backends=tuple(b.strip() for b in backend.split(",") if b.strip()),
+            ground_truth=ground_truth,
+            episodes=parse_episode_spec(episodes),
+            shard_size=shard_size,
+            executor=ExecutorConfig(executor, workers, ray_address),
+            resume=resume,
+        )
+        with progress_bar() as bar:
+            task = bar.add_task("track", total=None, status="")
+            report = run_track(
+                cfg,
+                on_shard=lambda shard, summary, resumed: bar.update(
+                    task, advance=len(shard.items), status=f"{summary['clips']} clips"
+                ),
+            )
+    except (ValueError, FileExistsError, ResumeError, ShardError) as exc:
+        message = str(exc)
+        if "backend" in message:
+            message += f" ({describe_backends()})"
+        _fail(message)
+    if report.skipped:
+        console.print(f"{out} is complete already (--resume): nothing to do")
+        return
+    console.print(
+        f"wrote {report.out}: {report.clips} clips from {report.videos} videos "
+        f"({len(report.videos_without_clip)} too short for a clip)"
+    )
+    for name, m in report.metrics.items():
+        if "average_jaccard" in m:
+            console.print(
+                f"  {name}: AJ {m['average_jaccard']:.3f}  δ_avg {m['delta_avg']:.3f}  "
+                f"OA {m['occlusion_accuracy']:.3f}  ({m['frames_per_second']:.0f} frames/s)"
+            )
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
         "runs/demo"

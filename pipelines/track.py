@@ -1,0 +1,564 @@
+"""``demoforge track``: label video clips with point tracks (Track2Act style) and, where the
+source has saved simulator states, score each tracker against simulator ground truth.
+
+SOURCE is a LeRobot dataset (v3.0 or v2.1; one camera stream) or a folder of video files.
+Each video is cut into clips by time; a ``grid x grid`` lattice of queries on each clip's
+first frame is tracked through the clip by every chosen backend. Output folder::
+
+    clips.parquet        clip_id, source, episode, camera, start/end frame and time, fps, size
+    tracks/shard-*.parquet   clip_id, backend, point_id, frame (in the clip), x, y, visible,
+                         gt_x, gt_y, gt_visible (null without ground truth)
+    images/<clip_id>/initial.png, goal.png   the clip's first and last frame
+    metrics.parquet      TAP-Vid metrics per clip and backend (with ground truth)
+    summary.json         counts and metrics per backend; README.md: the card
+
+Pixel convention everywhere: ``(x, y)``, ``(0, 0)`` the top-left corner of the top-left
+pixel, at the clip's native resolution. Runs as shards of videos (``pipelines.shards``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from data_cards.card import command_line, fingerprint, tool_versions
+from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
+from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
+from labelers.tracking.registry import BACKENDS, make_tracker
+from pipelines.dataset_io import DatasetError, open_dataset, read_video_frames
+from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
+
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
+IMAGE_PREFIX = "observation.images."
+GROUND_TRUTH_MODES = ("auto", "on", "off")
+
+
+class TrackError(ValueError):
+    """Bad track input or settings; the message names the file and episode."""
+
+
+@dataclass
+class TrackConfig:
+    source: Path
+    out: Path
+    camera: str | None = None
+    clips: ClipSpec = field(default_factory=ClipSpec)
+    grid: int = 20
+    margin: float | None = None
+    jitter: float = 0.0
+    backends: tuple[str, ...] = ("lk",)
+    ground_truth: str = "auto"
+    episodes: list[int] | None = None
+    shard_size: int = 2
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    resume: bool = False
+
+
+@dataclass(frozen=True)
+class VideoItem:
+    """One video to cut: an episode's camera stream (frames ``from_s <= t < to_s`` of
+    ``path``) or a whole video file (``episode`` is then its number in the folder)."""
+
+    episode: int
+    path: str
+    from_s: float
+    to_s: float
+    frames: int
+    fps: float
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class TrackJob:
+    """What every shard needs (picklable): the source, the videos and the settings."""
+
+    source: str
+    camera: str
+    videos: dict[int, VideoItem]
+    clips: ClipSpec
+    grid: int
+    margin: float | None
+    jitter: float
+    backends: tuple[str, ...]
+    ground_truth: bool
+
+
+@dataclass
+class TrackReport:
+    out: Path
+    videos: int
+    clips: int
+    videos_without_clip: list[int]
+    metrics: dict[str, dict]
+    skipped: bool = False
+
+
+# --- planning: everything checked before anything is written ---------------------------
+
+
+def _probe(path: Path) -> tuple[float, int, int, int]:
+    """fps, frame count (0 if the container does not say), width, height of a video file."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            fps = float(stream.average_rate or 0)
+            frames = int(stream.frames or 0)
+            if not frames:  # Matroska/WebM do not store a count: count packets (no decoding)
+                frames = sum(1 for packet in container.demux(stream) if packet.size)
+            return fps, frames, stream.codec_context.width, stream.codec_context.height
+    except (av.FFmpegError, IndexError, OSError) as exc:
+        raise TrackError(f"{path}: cannot read video: {exc}") from exc
+
+
+def camera_key(features: dict, camera: str | None, where: Path) -> str:
+    """The video feature key of ``camera`` (``agentview`` or the full key); default the first."""
+    keys = [k for k, v in features.items() if v.get("dtype") == "video"]
+    if not keys:
+        raise TrackError(f"{where}: the dataset has no video streams")
+    if camera is None:
+        return keys[0]
+    for key in (camera, IMAGE_PREFIX + camera):
+        if key in keys:
+            return key
+    names = ", ".join(k.removeprefix(IMAGE_PREFIX) for k in keys)
+    raise TrackError(f"{where}: camera {camera!r} is not in the dataset; it has {names}")
+
+
+def _dataset_videos(cfg: TrackConfig) -> tuple[str, dict[int, VideoItem], bool]:
+    view = open_dataset(cfg.source)
+    key = camera_key(view.features, cfg.camera, cfg.source)
+    all_eps = [e.index for e in view.episodes]
+    episodes = sorted(set(cfg.episodes)) if cfg.episodes else all_eps
+    missing = sorted(set(episodes) - set(all_eps))
+    if missing:
+        raise TrackError(f"{cfg.source}: episodes {missing} do not exist ({len(all_eps)} episodes)")
+    probes: dict[Path, tuple] = {}
+    videos = {}
+    for ep in episodes:
+        path, from_s, to_s = view.episode(ep).videos[key]
+        if path not in probes:
+            try:
+                probes[path] = _probe(path)
+            except TrackError as exc:
+                raise TrackError(f"episode {ep}: {exc}") from exc
+        _, _, width, height = probes[path]
+        length = view.episode(ep).length
+        videos[ep] = VideoItem(ep, str(path), from_s, to_s, length, view.fps, width, height)
+    has_extras = view.extras_dir.is_dir()
+    return key.removeprefix(IMAGE_PREFIX), videos, has_extras
+
+
+def _folder_videos(cfg: TrackConfig) -> tuple[str, dict[int, VideoItem], bool]:
+    files = sorted(p for p in cfg.source.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
+    if not files:
+        raise TrackError(f"{cfg.source}: no video files ({', '.join(VIDEO_SUFFIXES)})")
+    selected = set(cfg.episodes) if cfg.episodes else set(range(len(files)))
+    videos = {}
+    for number, path in enumerate(files):
+        if number in selected:
+            fps, frames, width, height = _probe(path)
+            if fps <= 0 or frames <= 0:
+                raise TrackError(f"{path}: video {number}: no frame rate or frame count")
+            videos[number] = VideoItem(number, str(path), 0.0, np.inf, frames, fps, width, height)
+    return cfg.camera or "video", videos, False
+
+
+def _check_clips(cfg: TrackConfig, videos: dict[int, VideoItem]) -> None:
+    for v in videos.values():
+        try:
+            query_grid(v.width, v.height, cfg.grid, cfg.margin, cfg.jitter)
+        except ClipError as exc:
+            raise TrackError(f"{v.path}: episode {v.episode}: {exc}") from exc
+    windows = {ep: cut_clips(v.frames, v.fps, cfg.clips) for ep, v in videos.items()}
+    if not any(windows.values()):
+        longest = max(videos.values(), key=lambda v: v.frames / v.fps)
+        raise TrackError(
+            f"{cfg.source}: no video is at least --min-seconds {cfg.clips.min_seconds} s long: "
+            f"the longest is {longest.frames / longest.fps:.2f} s ({longest.path}, episode "
+            f"{longest.episode}); lower --min-seconds / --clip-seconds"
+        )
+
+
+def plan_track(cfg: TrackConfig) -> TrackJob:
+    """Check the source and settings and describe the work; raises ``TrackError``."""
+    for name in cfg.backends:
+        if name not in BACKENDS:
+            raise TrackError(f"unknown tracker backend {name!r}; available: {', '.join(BACKENDS)}")
+    if cfg.ground_truth not in GROUND_TRUTH_MODES:
+        raise TrackError(f"--ground-truth must be one of {', '.join(GROUND_TRUTH_MODES)}")
+    source = Path(cfg.source)
+    if not source.is_dir():
+        raise TrackError(f"{source}: no such folder")
+    try:
+        is_dataset = (source / "meta" / "info.json").exists()
+        camera, videos, has_extras = (_dataset_videos if is_dataset else _folder_videos)(cfg)
+    except DatasetError as exc:
+        raise TrackError(str(exc)) from exc
+    if cfg.ground_truth == "on" and not has_extras:
+        raise TrackError(f"{source}: --ground-truth on needs saved simulator states in extras/")
+    _check_clips(cfg, videos)
+    gt = cfg.ground_truth == "on" or (cfg.ground_truth == "auto" and has_extras)
+    return TrackJob(
+        str(source), camera, videos, cfg.clips, cfg.grid, cfg.margin, cfg.jitter,
+        tuple(cfg.backends), gt,
+    )  # fmt: skip
+
+
+def source_fingerprint(source: Path) -> str:
+    """The dataset fingerprint, or for a video folder a hash of file names and sizes."""
+    if (source / "meta" / "info.json").exists():
+        return fingerprint(source)
+    digest = hashlib.sha256()
+    for path in sorted(source.iterdir()):
+        if path.suffix.lower() in VIDEO_SUFFIXES:
+            digest.update(f"{path.name}:{path.stat().st_size}".encode())
+    return f"{source.name}@sha256:{digest.hexdigest()[:16]}"
+
+
+def job_fingerprint(cfg: TrackConfig, job: TrackJob) -> dict:
+    return {
+        "source": source_fingerprint(Path(cfg.source)),
+        "camera": job.camera,
+        "episodes": sorted(job.videos),
+        "clips": asdict(cfg.clips),
+        "grid": cfg.grid,
+        "margin": cfg.margin,
+        "jitter": cfg.jitter,
+        "backends": {b: make_tracker(b).options() for b in cfg.backends},
+        "ground_truth": job.ground_truth,
+        "shard_size": cfg.shard_size,
+    }
+
+
+# --- one shard: decode, cut, track, ground truth ----------------------------------------
+
+
+def clip_id(episode: int, window: ClipWindow) -> str:
+    return f"ep{episode:06d}_f{window.start:06d}"
+
+
+def _read_video(job: TrackJob, video: VideoItem) -> np.ndarray:
+    """All frames (T, H, W, 3) uint8 of one video; errors name the file and the episode."""
+    try:
+        frames = read_video_frames(Path(video.path), video.from_s, video.to_s)
+    except Exception as exc:  # PyAV raises many types for broken files
+        raise TrackError(f"{video.path}: episode {video.episode}: cannot decode: {exc}") from exc
+    if np.isfinite(video.to_s) and len(frames) != video.frames:
+        raise TrackError(
+            f"{video.path}: episode {video.episode}: decoded {len(frames)} frames, "
+            f"the dataset says {video.frames}"
+        )
+    return frames
+
+
+class _GroundTruth:
+    """Renders ground truth for the clips of one episode (model loaded once)."""
+
+    def __init__(self, job: TrackJob, episode: int, width: int, height: int):
+        from extractors.gt_tracks import SceneRenderer, focal_length
+        from extractors.replay import check_states, qpos_of
+        from extractors.scene import load_model
+
+        extras = open_dataset(job.source).extras(episode)
+        model = load_model(extras.model_path, kinematic=False)  # meshes: occlusion needs them
+        check_states(extras.states, model, f"{extras.model_path.parent} (episode {episode})")
+        self.qpos = qpos_of(extras.states, model)
+        try:
+            self.renderer = SceneRenderer(model, job.camera, width, height)
+        except ValueError as exc:
+            raise TrackError(f"{extras.model_path}: episode {episode}: {exc}") from exc
+        self.focal = focal_length(model, self.renderer.camera, height)
+
+    def clip(self, window: ClipWindow, queries: np.ndarray):
+        from extractors.gt_tracks import ground_truth_tracks
+
+        frames = self.renderer.render(self.qpos[window.start : window.stop])
+        return ground_truth_tracks(frames, queries, self.focal, self.renderer.near)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def _track_rows(cid: str, backend: str, tracks: np.ndarray, visible: np.ndarray, gt) -> pa.Table:
+    """Long table of one clip and backend: one row per point and frame."""
+    n, t = visible.shape
+    columns = {
+        "clip_id": pa.array([cid] * (n * t)),
+        "backend": pa.array([backend] * (n * t)),
+        "point_id": pa.array(np.repeat(np.arange(n, dtype=np.int32), t)),
+        "frame": pa.array(np.tile(np.arange(t, dtype=np.int32), n)),
+        "x": pa.array(tracks[..., 0].ravel()),
+        "y": pa.array(tracks[..., 1].ravel()),
+        "visible": pa.array(visible.ravel()),
+    }
+    if gt is None:
+        null_f, null_b = pa.nulls(n * t, pa.float32()), pa.nulls(n * t, pa.bool_())
+        columns.update(gt_x=null_f, gt_y=null_f, gt_visible=null_b)
+    else:
+        mask = np.repeat(~gt.query_valid, t)
+        columns["gt_x"] = pa.array(
+            gt.tracks[..., 0].ravel(), mask=mask | np.isnan(gt.tracks[..., 0].ravel())
+        )
+        columns["gt_y"] = pa.array(
+            gt.tracks[..., 1].ravel(), mask=mask | np.isnan(gt.tracks[..., 1].ravel())
+        )
+        columns["gt_visible"] = pa.array(gt.visible.ravel(), mask=mask)
+    return pa.table(columns)
+
+
+def _save_images(shard_dir: Path, cid: str, clip: np.ndarray) -> None:
+    import cv2
+
+    folder = shard_dir / "images" / cid
+    folder.mkdir(parents=True)
+    cv2.imwrite(str(folder / "initial.png"), cv2.cvtColor(clip[0], cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(folder / "goal.png"), cv2.cvtColor(clip[-1], cv2.COLOR_RGB2BGR))
+
+
+def _clip_row(job: TrackJob, video: VideoItem, cid: str, window: ClipWindow) -> dict:
+    return {
+        "clip_id": cid,
+        "source": job.source if np.isfinite(video.to_s) else Path(video.path).name,
+        "episode": video.episode,
+        "camera": job.camera,
+        "start_frame": window.start,
+        "end_frame": window.stop - 1,
+        "start_time": window.start / video.fps,
+        "end_time": (window.stop - 1) / video.fps,
+        "frames": window.frames,
+        "fps": video.fps,
+        "width": video.width,
+        "height": video.height,
+    }
+
+
+def _track_clip(job, trackers, video, window, frames, gt_source, shard_dir) -> tuple:
+    """Track one clip with every backend; returns its clip row, track tables, metric rows."""
+    cid = clip_id(video.episode, window)
+    clip = frames[window.start : window.stop]
+    seed = int(hashlib.sha256(cid.encode()).hexdigest()[:8], 16)
+    queries = query_grid(video.width, video.height, job.grid, job.margin, job.jitter, seed)
+    gt = gt_source.clip(window, queries) if gt_source else None
+    tables, metric_rows = [], []
+    for tracker in trackers:
+        start = time.perf_counter()
+        tracks, visible = tracker.track(clip, queries)
+        seconds = time.perf_counter() - start
+        tables.append(_track_rows(cid, tracker.name, tracks, visible, gt))
+        row = {"clip_id": cid, "backend": tracker.name, "seconds": seconds}
+        row["frames_per_second"] = window.frames / max(seconds, 1e-9)
+        if gt is not None:
+            metrics = tapvid_metrics(
+                tracks, visible, gt.tracks, gt.visible, video.width, video.height, gt.query_valid
+            )
+            row |= metrics.to_row()
+            row["gt_visible_fraction"] = float(gt.visible[gt.query_valid, 1:].mean())
+        metric_rows.append(row)
+    _save_images(shard_dir, cid, clip)
+    return _clip_row(job, video, cid, window), tables, metric_rows
+
+
+def run_track_shard(job: TrackJob, shard: Shard, shard_dir: Path) -> dict:
+    """Shard worker: every clip of the shard's videos, written into ``shard_dir``."""
+    trackers = [make_tracker(name) for name in job.backends]
+    clip_rows, tables, metric_rows, without_clip = [], [], [], []
+    for episode in shard.items:
+        video = job.videos[episode]
+        windows = cut_clips(video.frames, video.fps, job.clips)
+        if not windows:
+            without_clip.append(episode)
+            continue
+        frames = _read_video(job, video)
+        gt_source = (
+            _GroundTruth(job, episode, video.width, video.height) if job.ground_truth else None
+        )
+        try:
+            for window in windows:
+                row, clip_tables, rows = _track_clip(
+                    job, trackers, video, window, frames, gt_source, shard_dir
+                )
+                clip_rows.append(row)
+                tables += clip_tables
+                metric_rows += rows
+        finally:
+            if gt_source:
+                gt_source.close()
+    if clip_rows:
+        pq.write_table(pa.Table.from_pylist(clip_rows), shard_dir / "clips.parquet")
+        pq.write_table(pa.concat_tables(tables), shard_dir / "tracks.parquet")
+        pq.write_table(pa.Table.from_pylist(metric_rows), shard_dir / "metrics.parquet")
+    return {"clips": len(clip_rows), "videos_without_clip": without_clip}
+
+
+# --- merge and card ---------------------------------------------------------------------
+
+
+def _concat(paths: list[Path]) -> pa.Table | None:
+    tables = [pq.read_table(p) for p in paths if p.exists()]
+    return pa.concat_tables(tables, promote_options="default") if tables else None
+
+
+def summarize(metrics: pa.Table | None) -> dict[str, dict]:
+    """Per backend: TAP-Vid metrics averaged over clips (with ground truth) and speed."""
+    if metrics is None:
+        return {}
+    rows = metrics.to_pylist()
+    out = {}
+    for backend in dict.fromkeys(r["backend"] for r in rows):
+        mine = [r for r in rows if r["backend"] == backend]
+        entry = {
+            "clips": len(mine),
+            "frames_per_second": sum(r["frames_per_second"] for r in mine) / len(mine),
+        }
+        if mine[0].get("average_jaccard") is not None:
+            per_clip = [
+                TrackMetrics(
+                    r["average_jaccard"],
+                    r["delta_avg"],
+                    r["occlusion_accuracy"],
+                    {d: r[f"jaccard_{d}"] for d in (1, 2, 4, 8, 16)},
+                    {d: r[f"delta_{d}"] for d in (1, 2, 4, 8, 16)},
+                    r["evaluated_points"],
+                    r["visible_points"],
+                )  # fmt: skip
+                for r in mine
+            ]
+            entry |= mean_metrics(per_clip).to_row()
+        out[backend] = entry
+    return out
+
+
+class _Merge:
+    """Picklable merge step holding what the card needs."""
+
+    def __init__(self, cfg: TrackConfig, job: TrackJob, fingerprint_: dict):
+        self.cfg, self.job, self.fingerprint = cfg, job, fingerprint_
+
+    def __call__(self, done: list[tuple[Shard, Path, dict]], tmp: Path) -> None:
+        tmp.mkdir(parents=True)
+        (tmp / "tracks").mkdir()
+        (tmp / "images").mkdir()
+        for shard, shard_dir, _ in done:
+            if (shard_dir / "tracks.parquet").exists():
+                shutil.copyfile(
+                    shard_dir / "tracks.parquet", tmp / "tracks" / f"{shard.id}.parquet"
+                )
+            if (shard_dir / "images").is_dir():
+                shutil.copytree(shard_dir / "images", tmp / "images", dirs_exist_ok=True)
+        clips = _concat([d / "clips.parquet" for _, d, _ in done])
+        metrics = _concat([d / "metrics.parquet" for _, d, _ in done])
+        pq.write_table(clips, tmp / "clips.parquet")
+        pq.write_table(metrics, tmp / "metrics.parquet")
+        summary = {
+            "videos": len(self.job.videos),
+            "clips": clips.num_rows,
+            "videos_without_clip": sorted(e for _, _, s in done for e in s["videos_without_clip"]),
+            "ground_truth": self.job.ground_truth,
+            "metrics": summarize(metrics),
+        }
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+        (tmp / "README.md").write_text(track_card(self.cfg, self.job, summary, self.fingerprint))
+
+
+def _metrics_table(metrics: dict[str, dict]) -> list[str]:
+    lines = [
+        "| backend | clips | AJ | δ_avg | OA | J@1 | J@4 | J@16 | frames/s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in metrics.items():
+        if "average_jaccard" not in m:
+            lines.append(
+                f"| {name} | {m['clips']} | – | – | – | – | – | – | {m['frames_per_second']:.0f} |"
+            )
+            continue
+        lines.append(
+            f"| {name} | {m['clips']} | {m['average_jaccard']:.3f} | {m['delta_avg']:.3f} | "
+            f"{m['occlusion_accuracy']:.3f} | {m['jaccard_1']:.3f} | {m['jaccard_4']:.3f} | "
+            f"{m['jaccard_16']:.3f} | {m['frames_per_second']:.0f} |"
+        )
+    return lines
+
+
+def track_card(cfg: TrackConfig, job: TrackJob, summary: dict, fingerprint_: dict) -> str:
+    """The output folder's card: what it holds, the metrics table, conventions, provenance."""
+    without = summary["videos_without_clip"]
+    lines = [
+        f"# Point tracks of {Path(job.source).name} ({job.camera})",
+        "",
+        f"{summary['clips']} clips from {summary['videos']} videos "
+        f"({cfg.clips.clip_seconds} s clips, stride {cfg.clips.stride_seconds or cfg.clips.clip_seconds} s, "
+        f"min {cfg.clips.min_seconds} s); {len(without)} videos shorter than --min-seconds gave no clip"
+        + (f" (episodes {without})." if without else "."),
+        f"Queries: a {job.grid}x{job.grid} grid on each clip's first frame"
+        + (f", jittered by {job.jitter} of a cell." if job.jitter else "."),
+        "",
+        "## Accuracy against simulator ground truth (TAP-Vid, query-first, mean over clips)"
+        if job.ground_truth
+        else "## Trackers (no ground truth: the source has no saved simulator states)",
+        "",
+        *_metrics_table(summary["metrics"]),
+        "",
+        "## Conventions",
+        "",
+        "- Pixels: (x, y), x right, y down, (0, 0) the top-left corner of the top-left pixel, "
+        "at the clip's native resolution; `frame` counts from the clip's first frame "
+        "(`clips.start_frame` + frame is the frame of the video).",
+        "- TAP-Vid metrics at 256x256 (coordinates scaled), thresholds 1, 2, 4, 8, 16 px; "
+        "queries on frame 0, evaluated on frames 1..T-1.",
+        "- Ground truth: each query pixel back-projected with the rendered depth, attached to the "
+        "body under it, projected on every frame; occluded when behind the camera, outside "
+        "the image, rendered depth (max of the 4 surrounding pixels) < 0.99 x the point's depth, "
+        "or none of those pixels shows its body.",
+        "- `images/<clip_id>/initial.png` and `goal.png`: the clip's first and last frame.",
+        "",
+        "## Provenance",
+        "",
+        f"- command: `{command_line()}`",
+        f"- input: {fingerprint_['source']}",
+        f"- parameters: `{json.dumps({k: v for k, v in fingerprint_.items() if k != 'source'}, default=str)}`",
+        f"- versions: {json.dumps(tool_versions())}",
+        f"- written: {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def track(
+    cfg: TrackConfig, on_shard: Callable[[Shard, dict, bool], None] | None = None
+) -> TrackReport:
+    """Plan, run every shard and merge into ``cfg.out`` (see the module docstring)."""
+    job = plan_track(cfg)
+    fingerprint_ = job_fingerprint(cfg, job)
+    shards = plan_shards(sorted(job.videos), cfg.shard_size)
+    summaries = run_sharded(
+        Path(cfg.out),
+        fingerprint_,
+        shards,
+        run_track_shard,
+        job,
+        _Merge(cfg, job, fingerprint_),
+        executor=cfg.executor,
+        resume=cfg.resume,
+        on_shard=on_shard,
+        noun="episodes",
+    )
+    summary = json.loads((Path(cfg.out) / "summary.json").read_text(encoding="utf-8"))
+    return TrackReport(
+        out=Path(cfg.out),
+        videos=summary["videos"],
+        clips=summary["clips"],
+        videos_without_clip=summary["videos_without_clip"],
+        metrics=summary["metrics"],
+        skipped=not summaries,
+    )

@@ -1,0 +1,155 @@
+"""``demoforge track`` end to end: the collected Door dataset (real rendering, real OpenCV,
+simulator ground truth) and a folder of video files; bad input leaves nothing behind."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from labelers.tracking.clips import ClipSpec
+from pipelines.cli import app
+from pipelines.dataset_io import open_dataset, read_video_frames
+from pipelines.track import TrackConfig, TrackError, track
+from tests.test_tracking import texture_video
+
+SHORT = ClipSpec(clip_seconds=2.0, min_seconds=1.0)  # the fixture's episodes last about 3 s
+AJ_FLOOR = 0.3  # measured at 48 px, 2 s clips: lk 0.42, lk-anchored 0.50, dis 0.50
+
+
+def write_video(path: Path, frames: np.ndarray, fps: int = 10) -> None:
+    """Encode (T, H, W, 3) uint8 RGB frames losslessly (FFV1 in Matroska)."""
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("ffv1", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "bgr0"
+        for frame in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        container.mux(stream.encode())
+
+
+def _nothing_written(out: Path) -> bool:
+    return not any(p.name.startswith((out.name, f".{out.name}")) for p in out.parent.iterdir())
+
+
+@pytest.fixture(scope="module")
+def tracked(door_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("track") / "tracks"
+    cfg = TrackConfig(door_dataset, out, clips=SHORT, grid=6, backends=("lk", "lk-anchored", "dis"))
+    return cfg, track(cfg)
+
+
+def test_dataset_clips_tracks_images_and_metrics(tracked, door_dataset):
+    cfg, report = tracked
+    out = cfg.out
+    clips = pq.read_table(out / "clips.parquet").to_pylist()
+    view = open_dataset(door_dataset)
+    assert report.clips == len(clips) == 3 and report.videos_without_clip == []
+    first = clips[0]
+    assert first["camera"] == "agentview" and (first["width"], first["height"]) == (48, 48)
+    assert first["start_frame"] == 0 and first["end_frame"] == 39 and first["fps"] == view.fps
+    assert first["end_time"] == pytest.approx(39 / view.fps)
+    tracks = pq.read_table(out / "tracks").to_pandas()
+    assert len(tracks) == 3 * 3 * 36 * 40  # clips x backends x points x frames
+    assert set(tracks.columns) >= {
+        "clip_id",
+        "point_id",
+        "frame",
+        "x",
+        "y",
+        "visible",
+        "gt_x",
+        "gt_y",
+        "gt_visible",
+    }
+    # frame 0 is the query grid, and ground truth reprojects onto it
+    frame0 = tracks[tracks.frame == 0]
+    assert np.allclose(
+        frame0[["x", "y"]].to_numpy(), frame0[["gt_x", "gt_y"]].to_numpy(), atol=1e-3
+    )
+    path, start, stop = view.episode(0).videos["observation.images.agentview"]
+    video = read_video_frames(path, start, stop)
+    initial = cv2.imread(str(out / "images" / first["clip_id"] / "initial.png"))[..., ::-1]
+    goal = cv2.imread(str(out / "images" / first["clip_id"] / "goal.png"))[..., ::-1]
+    assert np.array_equal(initial, video[0]) and np.array_equal(goal, video[39])
+    metrics = pq.read_table(out / "metrics.parquet").to_pandas()
+    assert len(metrics) == 9 and set(metrics.backend) == {"lk", "lk-anchored", "dis"}
+    for name, m in report.metrics.items():
+        assert m["average_jaccard"] > AJ_FLOOR, name
+        assert 0 < m["occlusion_accuracy"] <= 1 and 0 < m["delta_avg"] <= 1
+    card = (out / "README.md").read_text()
+    assert "| lk-anchored | 3 |" in card and "top-left corner" in card
+
+
+def test_resume_of_a_finished_output_does_nothing(tracked):
+    cfg, _ = tracked
+    cfg.resume = True
+    assert track(cfg).skipped
+    cfg.resume = False
+
+
+def test_video_folder_without_ground_truth(tmp_path):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    write_video(videos / "a_long.mkv", texture_video((0.4, 0.2), frames=25))
+    write_video(videos / "b_short.mkv", texture_video((0.0, 0.0), frames=8))
+    result = CliRunner().invoke(
+        app,
+        [
+            "track", str(videos), str(tmp_path / "out"), "--clip-seconds", "1.0",
+            "--min-seconds", "1.0", "--grid", "4", "--margin", "16",
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "2 clips from 2 videos (1 too short for a clip)" in " ".join(result.output.split())
+    clips = pq.read_table(tmp_path / "out" / "clips.parquet").to_pylist()
+    assert [c["source"] for c in clips] == ["a_long.mkv", "a_long.mkv"]
+    assert [c["start_frame"] for c in clips] == [0, 10]
+    tracks = pq.read_table(tmp_path / "out" / "tracks").to_pandas()
+    assert tracks.gt_x.isna().all() and tracks.gt_visible.isna().all()
+    clip1 = tracks[(tracks.clip_id == clips[1]["clip_id"])].sort_values(["point_id", "frame"])
+    motion = clip1.groupby("point_id")[["x", "y"]].agg(lambda v: v.iloc[-1] - v.iloc[0])
+    assert np.allclose(motion.to_numpy(), [3.6, 1.8], atol=0.1)  # 9 frames x (0.4, 0.2) px
+
+
+def test_bad_input_is_named_and_nothing_is_written(door_dataset, tmp_path):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "clip.mp4").write_bytes(b"not a video at all")
+    no_extras = tmp_path / "no_extras"
+    shutil.copytree(door_dataset, no_extras, ignore=shutil.ignore_patterns("extras"))
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(door_dataset, corrupt, ignore=shutil.ignore_patterns("extras"))
+    for video in corrupt.glob("videos/*/*/*.mp4"):
+        video.write_bytes(b"\x00" * 64)
+    out = tmp_path / "out"
+    cases = [
+        (TrackConfig(corrupt, out, clips=SHORT), r"episode 0: .*file-000\.mp4: cannot read video"),
+        (TrackConfig(broken, out, clips=SHORT), r"clip\.mp4: cannot read video"),
+        (
+            TrackConfig(door_dataset, out, camera="frontview", clips=SHORT),
+            "camera 'frontview'.*agentview",
+        ),
+        (
+            TrackConfig(door_dataset, out, clips=ClipSpec(60.0, None, 30.0)),
+            r"no video is at least.*episode",
+        ),
+        (TrackConfig(door_dataset, out, clips=SHORT, grid=0), r"file-000\.mp4: episode 0: --grid"),
+        (TrackConfig(door_dataset, out, clips=SHORT, backends=("nope",)), "available: lk"),
+        (
+            TrackConfig(no_extras, out, clips=SHORT, ground_truth="on"),
+            "needs saved simulator states",
+        ),
+    ]
+    for cfg, message in cases:
+        with pytest.raises(TrackError, match=message):
+            track(cfg)
+        assert _nothing_written(out)
+    result = CliRunner().invoke(app, ["track", str(door_dataset), str(out), "--grid", "0"])
+    assert result.exit_code == 2 and "--grid must be" in " ".join(result.output.split())
+    assert _nothing_written(out)
