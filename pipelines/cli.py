@@ -221,18 +221,28 @@ def view(
     serve: Annotated[
         int | None, typer.Option(help="Serve the recording over gRPC on this port.")
     ] = None,
+    clip: Annotated[
+        str | None, typer.Option(help="Clip id to show (track outputs; default the first).")
+    ] = None,
+    backend: Annotated[
+        str | None, typer.Option(help="Tracker backend to show (track outputs).")
+    ] = None,
 ) -> None:
     """Show a dataset episode in Rerun: camera frames, named state/action series on the
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
-    run folder: per-episode success and door openness, and the run summary."""
+    run folder: per-episode success and door openness, and the run summary. For a track
+    output: a clip with its tracks (visible green, occluded red, short tails) beside the
+    simulator ground truth."""
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import Sink, view_dataset, view_eval_run
+    from pipelines.view import Sink, view_dataset, view_eval_run, view_track_clip
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     try:
-        if (path / "episodes.parquet").exists() and (path / "summary.json").exists():
+        if (path / "clips.parquet").exists():
+            rows = view_track_clip(path, clip, backend, Sink(rrd, spawn, serve))
+        elif (path / "episodes.parquet").exists() and (path / "summary.json").exists():
             rows = view_eval_run(path, Sink(rrd, spawn, serve))
         else:
             rows = view_dataset(path, episode, Sink(rrd, spawn, serve))

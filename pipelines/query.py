@@ -8,7 +8,9 @@ Views, each with a ``dataset`` column naming the folder it came from:
 - ``episodes``: one row per episode (``episode_index``, ``length``, ``tasks``), joined with
   ``extras/episode_*/ep_meta.json`` when present (``success``, ``seed``, door openness...);
 - ``tasks``: ``task_index``, ``task``;
-- ``evals``: one row per evaluated episode of ``eval`` run folders (``episodes.parquet``).
+- ``evals``: one row per evaluated episode of ``eval`` run folders (``episodes.parquet``);
+- ``clips``, ``tracks``, ``track_metrics``: ``demoforge track`` output folders
+  (``clips.parquet``, ``tracks/*.parquet``, ``metrics.parquet``), with a ``run`` column.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ class QueryError(ValueError):
 
 @dataclass(frozen=True)
 class Source:
-    kind: str  # "dataset" | "eval"
+    kind: str  # "dataset" | "eval" | "track"
     path: Path
 
 
@@ -39,6 +41,8 @@ def classify(path: Path) -> Source:
         return Source("dataset", path)
     if (path / "episodes.parquet").exists():
         return Source("eval", path)
+    if (path / "clips.parquet").exists() and (path / "tracks").is_dir():
+        return Source("track", path)
     raise QueryError(
         f"{path}: neither a LeRobot dataset (meta/info.json) nor an eval run (episodes.parquet)"
     )
@@ -100,6 +104,21 @@ def _evals_sql(path: Path) -> str:
     return f"SELECT {_sql_str(path.name)} AS run, {policy} AS policy, * FROM read_parquet({_sql_str(path / 'episodes.parquet')})"
 
 
+def _track_sql(path: Path) -> dict[str, str]:
+    """The ``clips``, ``tracks`` and ``track_metrics`` selects of a track output folder."""
+    run = _sql_str(path.name)
+    files = {
+        "clips": path / "clips.parquet",
+        "tracks": path / "tracks" / "*.parquet",
+        "track_metrics": path / "metrics.parquet",
+    }
+    return {
+        name: f"SELECT {run} AS run, * FROM read_parquet({_sql_str(file)})"
+        for name, file in files.items()
+        if name == "tracks" or file.exists()
+    }
+
+
 def connect(paths: list[Path | str]) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB connection with the views above over ``paths``."""
     sources = [classify(Path(p)) for p in paths]
@@ -107,12 +126,16 @@ def connect(paths: list[Path | str]) -> duckdb.DuckDBPyConnection:
         raise QueryError("no dataset or eval run given")
     con = duckdb.connect()
     parts: dict[str, list[str]] = {"frames": [], "episodes": [], "tasks": [], "evals": []}
+    parts |= {"clips": [], "tracks": [], "track_metrics": []}
     for source in sources:
         if source.kind == "dataset":
             view = DatasetView(source.path)
             parts["frames"].append(_frames_sql(view))
             parts["episodes"].append(_episodes_sql(view))
             parts["tasks"].append(_tasks_sql(view))
+        elif source.kind == "track":
+            for name, select in _track_sql(source.path).items():
+                parts[name].append(select)
         else:
             parts["evals"].append(_evals_sql(source.path))
     for name, selects in parts.items():

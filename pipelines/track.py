@@ -462,6 +462,8 @@ class _Merge:
         pq.write_table(clips, tmp / "clips.parquet")
         pq.write_table(metrics, tmp / "metrics.parquet")
         summary = {
+            "source": self.job.source,
+            "camera": self.job.camera,
             "videos": len(self.job.videos),
             "clips": clips.num_rows,
             "videos_without_clip": sorted(e for _, _, s in done for e in s["videos_without_clip"]),

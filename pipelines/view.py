@@ -188,3 +188,93 @@ def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
                 rec.log(f"episodes/{name}", rr.Scalars(float(row[name])))
                 counts[name] += 1
     return {f"episodes/{k}": v for k, v in counts.items()}
+
+
+TRACK_TAIL = 5  # frames of past positions drawn behind each point
+VISIBLE_RGB, OCCLUDED_RGB = (40, 220, 60), (230, 40, 40)
+
+
+def _clip_frames(track_dir: Path, clip: dict) -> np.ndarray:
+    """The clip's frames (T, H, W, 3) uint8, decoded from the source the clips came from."""
+    import json
+
+    source = Path(json.loads((track_dir / "summary.json").read_text())["source"])
+    if (source / "meta" / "info.json").exists():
+        view = open_dataset(source)
+        path, start, _ = view.episode(clip["episode"]).videos[
+            f"observation.images.{clip['camera']}"
+        ]
+        frames = read_video_frames(
+            path, start + clip["start_time"], start + clip["end_time"] + 0.5 / clip["fps"]
+        )
+    else:
+        frames = read_video_frames(
+            source / clip["source"], clip["start_time"], clip["end_time"] + 0.5 / clip["fps"]
+        )
+    return frames[: clip["frames"]]
+
+
+def _log_points(rec, path: str, xy: np.ndarray, visible: np.ndarray, t: int) -> None:
+    """Points of frame ``t`` (visible green, occluded red) and their tails; ``xy`` (N, T, 2)
+    pixel (x, y) with (0, 0) the top-left corner of the top-left pixel, as Rerun draws."""
+    now, seen = xy[:, t], visible[:, t]
+    rec.log(f"{path}/visible", rr.Points2D(now[seen], colors=VISIBLE_RGB, radii=0.8))
+    rec.log(f"{path}/occluded", rr.Points2D(now[~seen], colors=OCCLUDED_RGB, radii=0.8))
+    tails = xy[:, max(t - TRACK_TAIL, 0) : t + 1]
+    rec.log(f"{path}/tails", rr.LineStrips2D(list(tails), colors=(250, 220, 40), radii=0.3))
+
+
+def view_track_clip(
+    track_dir: Path, clip_id: str | None = None, backend: str | None = None, sink: Sink = Sink()
+) -> dict[str, int]:
+    """A clip of a ``demoforge track`` output in Rerun: its frames with the predicted tracks
+    of ``backend`` (default: the first) and, beside them, the ground truth when present.
+    Returns frames logged per view."""
+    import pyarrow.compute as pc
+    import pyarrow.dataset as ds
+    import pyarrow.parquet as pq
+
+    track_dir = Path(track_dir)
+    clips = pq.read_table(track_dir / "clips.parquet").to_pylist()
+    clip = next((c for c in clips if clip_id in (None, c["clip_id"])), None)
+    if clip is None:
+        raise ValueError(
+            f"{track_dir}: no clip {clip_id!r}; it has {[c['clip_id'] for c in clips][:10]}"
+        )
+    rows = ds.dataset(track_dir / "tracks").to_table(filter=pc.field("clip_id") == clip["clip_id"])
+    backends = list(dict.fromkeys(rows["backend"].to_pylist()))
+    backend = backend or backends[0]
+    if backend not in backends:
+        raise ValueError(f"{track_dir}: no tracks of backend {backend!r}; it has {backends}")
+    table = rows.filter(pc.field("backend") == backend).sort_by(
+        [("point_id", "ascending"), ("frame", "ascending")]
+    )
+    n, t_count = len(set(table["point_id"].to_pylist())), clip["frames"]
+
+    def grid(name: str, dtype) -> np.ndarray:
+        return np.asarray(table[name].to_numpy(zero_copy_only=False), dtype=dtype).reshape(
+            n, t_count
+        )
+
+    pred = np.stack([grid("x", np.float32), grid("y", np.float32)], -1)
+    has_gt = table["gt_visible"].null_count < len(table)
+    views = [rrb.Spatial2DView(origin="prediction", name=f"{backend}")]
+    if has_gt:
+        gt = np.stack([grid("gt_x", np.float32), grid("gt_y", np.float32)], -1)
+        gt_visible = np.nan_to_num(grid("gt_visible", np.float32)).astype(bool)
+        views.append(rrb.Spatial2DView(origin="ground_truth", name="simulator ground truth"))
+    pred_visible = grid("visible", bool)
+    frames = _clip_frames(track_dir, clip)
+    counts: dict[str, int] = {}
+    with recording(
+        f"{track_dir.name}/{clip['clip_id']}", sink, rrb.Blueprint(rrb.Horizontal(*views))
+    ) as rec:
+        for t in range(min(t_count, len(frames))):
+            rec.set_time("frame_index", sequence=t)
+            for origin in ["prediction"] + (["ground_truth"] if has_gt else []):
+                rec.log(f"{origin}/image", rr.Image(frames[t]))
+                counts[origin] = counts.get(origin, 0) + 1
+            _log_points(rec, "prediction", pred, pred_visible, t)
+            if has_gt:
+                _log_points(rec, "ground_truth", np.nan_to_num(gt, nan=-1.0), gt_visible, t)
+    return counts

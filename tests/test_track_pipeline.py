@@ -153,3 +153,33 @@ def test_bad_input_is_named_and_nothing_is_written(door_dataset, tmp_path):
     result = CliRunner().invoke(app, ["track", str(door_dataset), str(out), "--grid", "0"])
     assert result.exit_code == 2 and "--grid must be" in " ".join(result.output.split())
     assert _nothing_written(out)
+
+
+def test_query_views_and_clip_view(tracked, tmp_path):
+    from pipelines.query import query
+    from pipelines.view import Sink, view_track_clip
+    from tests.test_view import read_rrd
+
+    cfg, _ = tracked
+    # occlusion accuracy recomputed in SQL from the tracks equals the stored metric
+    table = query(
+        [cfg.out],
+        """SELECT m.clip_id, m.occlusion_accuracy AS stored,
+                  avg(CASE WHEN t.visible = t.gt_visible THEN 1.0 ELSE 0.0 END) AS recomputed
+           FROM tracks t JOIN track_metrics m USING (run, clip_id, backend)
+           JOIN clips c USING (run, clip_id)
+           WHERE t.frame > 0 AND t.gt_visible IS NOT NULL AND t.backend = 'lk'
+           GROUP BY ALL ORDER BY 1""",
+    ).to_pylist()
+    assert len(table) == 3
+    for row in table:
+        assert row["recomputed"] == pytest.approx(row["stored"])
+    rrd = tmp_path / "clip.rrd"
+    counts = view_track_clip(cfg.out, None, "lk-anchored", Sink(rrd=rrd))
+    assert counts == {"prediction": 40, "ground_truth": 40}
+    chunks = read_rrd(rrd)
+    assert {"/prediction/image", "/prediction/visible", "/ground_truth/occluded"} <= set(chunks)
+    shown = sum(c.num_rows for c in chunks["/prediction/tails"])
+    assert shown == 40
+    with pytest.raises(ValueError, match="no tracks of backend"):
+        view_track_clip(cfg.out, None, "nope", Sink(rrd=tmp_path / "x.rrd"))
