@@ -8,7 +8,7 @@ baselines measured in the same run:
   ``mujoco.Renderer`` RGB render loop of the same states;
 - the accuracy table (AJ, delta_avg, OA per backend) against simulator ground truth.
 
-    python benchmarks/track.py [--dataset DIR] [--episodes 3] [--clip-seconds 3]
+    python benchmarks/track.py [--dataset DIR] [--episodes 3] [--clip-seconds 3] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -94,6 +94,7 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, help="a Door dataset at 128 px (else collected)")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--clip-seconds", type=float, default=3.0)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     spec = ClipSpec(args.clip_seconds, None, min(2.0, args.clip_seconds))
     with tempfile.TemporaryDirectory() as tmp:
@@ -112,10 +113,14 @@ def main() -> None:
         ]
         total = sum(len(c) for c in clips)
         queries = query_grid(size, size, 20)
-        bare = bare_lk_fps(clips, queries)
-        start = time.perf_counter()
-        track(TrackConfig(root, Path(tmp) / "lk", clips=spec, ground_truth="off"))
-        pipeline = total / (time.perf_counter() - start)
+        # warm-up (imports, first decode), then interleaved rounds; best of each (noisy machine)
+        track(TrackConfig(root, Path(tmp) / "warm", clips=spec, ground_truth="off", episodes=[0]))
+        bare, pipeline = 0.0, 0.0
+        for round_ in range(args.rounds):
+            bare = max(bare, bare_lk_fps(clips, queries))
+            start = time.perf_counter()
+            track(TrackConfig(root, Path(tmp) / f"lk{round_}", clips=spec, ground_truth="off"))
+            pipeline = max(pipeline, total / (time.perf_counter() - start))
         print(f"{len(clips)} clips, {total} frames, {size}x{size}, 400 points")
         print(f"demoforge track (lk, end to end): {pipeline:8.1f} frames/s")
         print(f"bare OpenCV LK forward-backward:  {bare:8.1f} frames/s")
@@ -123,7 +128,9 @@ def main() -> None:
         gt_fps, render_fps = gt_and_bare_render_fps(root, windows, size)
         print(f"ground truth (depth+seg+projection): {gt_fps:6.1f} frames/s")
         print(f"bare mujoco.Renderer RGB loop:       {render_fps:6.1f} frames/s")
-        print(f"ratio: {gt_fps / render_fps:.2f}x (two renders per frame: expect about 0.5x)")
+        print(
+            f"ratio: {gt_fps / render_fps:.2f}x (depth + segmentation skip lighting and textures)"
+        )
         out = Path(tmp) / "all"
         report = track(TrackConfig(root, out, clips=spec, backends=tuple(backend_names())))
         print("\naccuracy against simulator ground truth (TAP-Vid, mean over clips)")

@@ -573,19 +573,18 @@ def track(
     episodes: Annotated[
         str | None, typer.Option(help="Episodes (or video numbers), e.g. 0,3,5-9.")
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Worker processes (or Ray CPUs).")] = 1,
-    executor: Annotated[str, typer.Option(help="local or ray.")] = "local",
-    ray_address: Annotated[str | None, typer.Option(help="Ray cluster address.")] = None,
-    shard_size: Annotated[int, typer.Option(min=1, help="Videos per shard.")] = 2,
-    resume: Annotated[bool, typer.Option(help="Skip finished shards of the same run.")] = False,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
 ) -> None:
     """Cut videos into clips, track a grid of points on each clip's first frame through it
     (Track2Act style), keep first/last frames, and score each tracker against simulator
     ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
     corner of the top-left pixel."""
     from labelers.tracking.registry import describe_backends
-    from pipelines.augment import parse_episode_spec
-    from pipelines.shards import ExecutorConfig, ResumeError, ShardError
+    from pipelines.shards import ResumeError, ShardError
     from pipelines.track import ClipSpec, TrackConfig
     from pipelines.track import track as run_track
 
@@ -602,7 +601,7 @@ def track(
             ground_truth=ground_truth,
             episodes=parse_episode_spec(episodes),
             shard_size=shard_size,
-            executor=ExecutorConfig(executor, workers, ray_address),
+            executor=executor_config(executor, workers, ray_address),
             resume=resume,
         )
         with progress_bar() as bar:

@@ -35,7 +35,7 @@ from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from labelers.tracking.registry import BACKENDS, make_tracker
 from pipelines.dataset_io import DatasetError, open_dataset, read_video_frames
-from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
+from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
 IMAGE_PREFIX = "observation.images."
@@ -58,7 +58,7 @@ class TrackConfig:
     backends: tuple[str, ...] = ("lk",)
     ground_truth: str = "auto"
     episodes: list[int] | None = None
-    shard_size: int = 2
+    shard_size: int | None = None  # videos per shard; default: about 64 shards
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     resume: bool = False
 
@@ -227,7 +227,7 @@ def source_fingerprint(source: Path) -> str:
     return f"{source.name}@sha256:{digest.hexdigest()[:16]}"
 
 
-def job_fingerprint(cfg: TrackConfig, job: TrackJob) -> dict:
+def job_fingerprint(cfg: TrackConfig, job: TrackJob, shard_size: int) -> dict:
     return {
         "source": source_fingerprint(Path(cfg.source)),
         "camera": job.camera,
@@ -238,7 +238,7 @@ def job_fingerprint(cfg: TrackConfig, job: TrackJob) -> dict:
         "jitter": cfg.jitter,
         "backends": {b: make_tracker(b).options() for b in cfg.backends},
         "ground_truth": job.ground_truth,
-        "shard_size": cfg.shard_size,
+        "shard_size": shard_size,
     }
 
 
@@ -541,8 +541,9 @@ def track(
 ) -> TrackReport:
     """Plan, run every shard and merge into ``cfg.out`` (see the module docstring)."""
     job = plan_track(cfg)
-    fingerprint_ = job_fingerprint(cfg, job)
-    shards = plan_shards(sorted(job.videos), cfg.shard_size)
+    shard_size = cfg.shard_size or default_shard_size(len(job.videos))
+    fingerprint_ = job_fingerprint(cfg, job, shard_size)
+    shards = plan_shards(sorted(job.videos), shard_size)
     summaries = run_sharded(
         Path(cfg.out),
         fingerprint_,
