@@ -14,6 +14,7 @@ from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
 from pipelines.progress import console, wide_console
 from pipelines.query import format_table, query
+from pipelines.shards import ExecutorConfig
 from pipelines.view import Sink, view_dataset
 
 ACT_STEPS = 600  # lerobot-train steps of the demo's tiny ACT (about 3 minutes on 2 cores)
@@ -51,7 +52,11 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages()
     cfg = CollectConfig(
-        out=out / "door_demo", episodes=episodes, seed=0, workers=workers, env=DoorEnvConfig()
+        out=out / "door_demo",
+        episodes=episodes,
+        seed=0,
+        env=DoorEnvConfig(),
+        executor=ExecutorConfig(workers=workers),
     )
     report = collect_with_progress(cfg, collect)
     stages.done(
@@ -62,7 +67,10 @@ def run_demo(
 
     augmented = augment_with_progress(
         AugmentConfig(
-            source=report.out, out=out / "door_demo_handles", concat_state=True, workers=workers
+            source=report.out,
+            out=out / "door_demo_handles",
+            concat_state=True,
+            executor=ExecutorConfig(workers=workers),
         ),
         augment,
     )
@@ -70,8 +78,7 @@ def run_demo(
     stages.done(
         "augment",
         augmented.out,
-        f"+11 handle dims (state 16 -> 27), max eef replay error {error:.1e} m"
-        + (f", {len(augmented.warnings)} warnings" if augmented.warnings else ""),
+        f"+11 handle dims (state 16 -> 27), max eef replay error {error:.1e} m",
     )
 
     rrd = out / "door_demo_handles_episode0.rrd"

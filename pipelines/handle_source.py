@@ -10,7 +10,13 @@ import numpy as np
 import pyarrow as pa
 
 from data_cards.card import FeatureDoc
-from extractors.episode_features import Overrides, episode_features
+from extractors.alignment import StateAlignment, dataset_state_alignment
+from extractors.episode_features import (
+    FIDELITY_LIMIT_M,
+    Overrides,
+    check_replay_fidelity,
+    episode_features,
+)
 from extractors.handle_features import (
     HANDLE_FEATURE_NAMES,
     HANDLE_FEATURE_UNITS,
@@ -19,7 +25,6 @@ from extractors.handle_features import (
 from pipelines.dataset_io import DatasetError, DatasetView
 from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
 
-FIDELITY_LIMIT_M = 0.01  # replayed vs recorded eef position; above it the replay is wrong
 EEF_POS_NAMES = ("eef_pos_x", "eef_pos_y", "eef_pos_z")
 OPENNESS_ALL = "observation.door_openness_all"
 HANDLE_DEFINITIONS = {
@@ -31,11 +36,6 @@ HANDLE_DEFINITIONS = {
 }
 
 
-class FidelityError(DatasetError):
-    """The replayed end effector is far from the recorded one: the states do not belong to
-    the frames (or the data is corrupt)."""
-
-
 def recorded_eef(view: DatasetView, frames: pa.Table) -> np.ndarray | None:
     """(T, 3) recorded eef position from ``observation.state``'s named columns, or None."""
     names = view.features.get("observation.state", {}).get("names") or []
@@ -43,6 +43,15 @@ def recorded_eef(view: DatasetView, frames: pa.Table) -> np.ndarray | None:
         return None
     state = np.asarray(frames["observation.state"].to_pylist(), dtype=np.float64)
     return state[:, [names.index(n) for n in EEF_POS_NAMES]]
+
+
+def _alignment_of(record: dict) -> StateAlignment:
+    errors = {a: record[f"state_alignment_error_{a}_m"] for a in ("first", "last")}
+    return StateAlignment(
+        record["state_alignment"],
+        record["state_alignment_rule"],
+        {a: e for a, e in errors.items() if e is not None},
+    )
 
 
 @dataclass
@@ -57,6 +66,7 @@ class HandleFeatureSource:
             "door_joint": self.overrides.door_joint,
             "handle": self.overrides.handle,
             "eef": self.overrides.eef,
+            "target_door": self.overrides.target_door,
             "allow_fidelity_error": self.allow_fidelity_error,
             "fidelity_limit_m": FIDELITY_LIMIT_M,
         }
@@ -64,20 +74,17 @@ class HandleFeatureSource:
     def episode(self, view: DatasetView, episode: int, frames: pa.Table) -> EpisodeColumns:
         extras = view.extras(episode)
         fixture = (extras.ep_meta.get("fixture_refs") or {}).get("fxtr")
-        recorded = recorded_eef(view, frames)
         result = episode_features(
-            episode, extras.model_path, extras.states, self.overrides, fixture, recorded
+            episode,
+            extras.model_path,
+            extras.saved_states,
+            self.overrides,
+            fixture,
+            recorded_eef(view, frames),
+            num_frames=extras.num_frames,
         )
-        error_frame = None
-        if recorded is not None:
-            error_frame = int(np.abs(result.eef_pos - recorded).max(axis=1).argmax())
-            if result.eef_error > FIDELITY_LIMIT_M and not self.allow_fidelity_error:
-                raise FidelityError(
-                    f"{extras.model_path.parent}: episode {episode}, frame {error_frame}: replayed "
-                    f"eef position is {result.eef_error:.3g} m from the recorded one (limit "
-                    f"{FIDELITY_LIMIT_M} m): the saved states do not reproduce the data "
-                    "(corrupt input?); --allow-fidelity-error to write it anyway"
-                )
+        if not self.allow_fidelity_error:
+            check_replay_fidelity(result, where=str(extras.model_path.parent))
         columns = {
             key: FeatureColumn(
                 values.astype(np.float32),
@@ -100,11 +107,19 @@ class HandleFeatureSource:
             "handle": result.handle_name,
             "door_names": list(result.door_names),
             "eef_replay_error_m": result.eef_error,
-            "eef_replay_error_frame": error_frame,
+            "eef_replay_error_frame": result.eef_error_frame,
+            "state_alignment": result.state_alignment,
+            "state_alignment_rule": result.state_alignment_rule,
+            **{
+                f"state_alignment_error_{a}_m": result.state_alignment_errors.get(a)
+                for a in ("first", "last")
+            },
         }
         return EpisodeColumns(columns, record)
 
     def check(self, records: list[dict]) -> None:
+        """One door set and one state alignment for the whole dataset."""
+        dataset_state_alignment({r["episode_index"]: _alignment_of(r) for r in records})
         first = records[0]
         for r in records[1:]:
             if r["door_names"] != first["door_names"]:
@@ -130,6 +145,9 @@ class HandleFeatureSource:
                 "episodes above 1e-4 m": int((errors_arr > 1e-4).sum()),
             }
         figures["episodes per target rule"] = dict(sorted(rules.items()))
+        alignment = dataset_state_alignment({r["episode_index"]: _alignment_of(r) for r in records})
+        figures["state alignment"] = alignment
+        summary["saved state rows used"] = f"{alignment} T of each episode's saved states"
         return CardSection(
             description=(
                 "each episode's saved MuJoCo states were replayed (positions only, "
