@@ -183,3 +183,25 @@ def test_query_views_and_clip_view(tracked, tmp_path):
     assert shown == 40
     with pytest.raises(ValueError, match="no tracks of backend"):
         view_track_clip(cfg.out, None, "nope", Sink(rrd=tmp_path / "x.rrd"))
+
+
+def test_v21_source_gives_the_same_clips_and_ground_truth(tracked, tmp_path):
+    from tests.test_dataset_io import make_v21_copy
+
+    cfg, _ = tracked
+    v21 = make_v21_copy(cfg.source, tmp_path / "v21")
+    out = tmp_path / "v21_tracks"
+    report = track(TrackConfig(v21, out, clips=SHORT, grid=6, backends=("lk",), episodes=[1]))
+    assert report.clips == 1 and set(report.metrics) == {"lk"}
+    ours = pq.read_table(out / "tracks").to_pandas()
+    v3 = pq.read_table(cfg.out / "tracks").to_pandas()
+    v3 = v3[(v3.backend == "lk") & (v3.clip_id == ours.clip_id.iloc[0])]
+    key = ["point_id", "frame"]
+    ours, v3 = (
+        ours.sort_values(key).reset_index(drop=True),
+        v3.sort_values(key).reset_index(drop=True),
+    )
+    # the simulator ground truth does not depend on the layout (or on the video's encoding)
+    assert ours[["gt_x", "gt_y", "gt_visible"]].equals(v3[["gt_x", "gt_y", "gt_visible"]])
+    clip = pq.read_table(out / "clips.parquet").to_pylist()[0]
+    assert (clip["episode"], clip["start_frame"], clip["end_frame"]) == (1, 0, 39)
