@@ -313,24 +313,42 @@ def view(
         int | None,
         typer.Option(help="Serve the recording over gRPC on this port (127.0.0.1 unless --host)."),
     ] = None,
+<<<<<<< HEAD
     host: Annotated[
         str,
         typer.Option(help="Address --serve listens on; anything but 127.0.0.1 exposes the data."),
     ] = "127.0.0.1",
+=======
+    clip: Annotated[
+        str | None, typer.Option(help="Clip id to show (track outputs; default the first).")
+    ] = None,
+    backend: Annotated[
+        str | None, typer.Option(help="Tracker backend to show (track outputs).")
+    ] = None,
+>>>>>>> track
 ) -> None:
     """Show a dataset episode in Rerun: camera frames, named state/action series on the
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
+<<<<<<< HEAD
     run folder: per-episode success and door openness, and the run summary."""
     from contextlib import nullcontext
 
     from pipelines.dataset_io import DatasetError
     from pipelines.view import ServeError, Sink, grpc_server, view_dataset, view_eval_run
+=======
+    run folder: per-episode success and door openness, and the run summary. For a track
+    output: a clip with its tracks (visible green, occluded red, short tails) beside the
+    simulator ground truth."""
+    from pipelines.dataset_io import DatasetError
+    from pipelines.view import Sink, view_dataset, view_eval_run, view_track_clip
+>>>>>>> track
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
     try:
+<<<<<<< HEAD
         with grpc_server(serve, host) if serve is not None else nullcontext() as url:
             sink = Sink(rrd, spawn, url)
             rows = view_eval_run(path, sink) if is_run else view_dataset(path, episode, sink)
@@ -348,6 +366,15 @@ def view(
             if serve is not None:
                 typer.prompt("press enter to stop serving", default="", show_default=False)
     except (DatasetError, ServeError, ValueError, OSError) as exc:
+=======
+        if (path / "clips.parquet").exists():
+            rows = view_track_clip(path, clip, backend, Sink(rrd, spawn, serve))
+        elif (path / "episodes.parquet").exists() and (path / "summary.json").exists():
+            rows = view_eval_run(path, Sink(rrd, spawn, serve))
+        else:
+            rows = view_dataset(path, episode, Sink(rrd, spawn, serve))
+    except (DatasetError, ValueError) as exc:
+>>>>>>> track
         _fail(str(exc))
 
 
@@ -587,6 +614,96 @@ def train(
     except (TrainError, FileExistsError) as exc:
         _fail(str(exc))
     console.print(f"wrote {path}")
+
+
+@app.command()
+def track(
+    source: Annotated[
+        Path,
+        typer.Argument(help="LeRobot dataset (v3.0 or v2.1) or a folder of mp4/mkv/webm files."),
+    ],
+    out: Annotated[Path, typer.Argument(help="Output folder (must not exist).")],
+    camera: Annotated[
+        str | None, typer.Option(help="Camera stream, e.g. agentview (default: the first).")
+    ] = None,
+    clip_seconds: Annotated[float, typer.Option(help="Clip length in seconds.")] = 4.5,
+    stride_seconds: Annotated[
+        float | None, typer.Option(help="Seconds between clip starts (default: clip length).")
+    ] = None,
+    min_seconds: Annotated[
+        float, typer.Option(help="Videos shorter than this give no clip (they are counted).")
+    ] = 4.0,
+    grid: Annotated[int, typer.Option(help="Queries: a grid x grid lattice on frame 0.")] = 20,
+    margin: Annotated[
+        float | None, typer.Option(help="Grid margin in pixels (default 5% of the short side).")
+    ] = None,
+    jitter: Annotated[
+        float, typer.Option(help="Jitter grid points by this fraction of a cell.")
+    ] = 0.0,
+    backend: Annotated[str, typer.Option(help="Tracker backend(s), comma-separated.")] = "lk",
+    ground_truth: Annotated[
+        str, typer.Option(help="auto (when extras/ holds simulator states), on or off.")
+    ] = "auto",
+    episodes: Annotated[
+        str | None, typer.Option(help="Episodes (or video numbers), e.g. 0,3,5-9.")
+    ] = None,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
+) -> None:
+    """Cut videos into clips, track a grid of points on each clip's first frame through it
+    (Track2Act style), keep first/last frames, and score each tracker against simulator
+    ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
+    corner of the top-left pixel."""
+    from labelers.tracking.registry import describe_backends
+    from pipelines.shards import ResumeError, ShardError
+    from pipelines.track import ClipSpec, TrackConfig
+    from pipelines.track import track as run_track
+
+    try:
+        cfg = TrackConfig(
+            source=source,
+            out=out,
+            camera=camera,
+            clips=ClipSpec(clip_seconds, stride_seconds, min_seconds),
+            grid=grid,
+            margin=margin,
+            jitter=jitter,
+            backends=tuple(b.strip() for b in backend.split(",") if b.strip()),
+            ground_truth=ground_truth,
+            episodes=parse_episode_spec(episodes),
+            shard_size=shard_size,
+            executor=executor_config(executor, workers, ray_address),
+            resume=resume,
+        )
+        with progress_bar() as bar:
+            task = bar.add_task("track", total=None, status="")
+            report = run_track(
+                cfg,
+                on_shard=lambda shard, summary, resumed: bar.update(
+                    task, advance=len(shard.items), status=f"{summary['clips']} clips"
+                ),
+            )
+    except (ValueError, FileExistsError, ResumeError, ShardError) as exc:
+        message = str(exc)
+        if "backend" in message:
+            message += f" ({describe_backends()})"
+        _fail(message)
+    if report.skipped:
+        console.print(f"{out} is complete already (--resume): nothing to do")
+        return
+    console.print(
+        f"wrote {report.out}: {report.clips} clips from {report.videos} videos "
+        f"({len(report.videos_without_clip)} too short for a clip)"
+    )
+    for name, m in report.metrics.items():
+        if "average_jaccard" in m:
+            console.print(
+                f"  {name}: AJ {m['average_jaccard']:.3f}  δ_avg {m['delta_avg']:.3f}  "
+                f"OA {m['occlusion_accuracy']:.3f}  ({m['frames_per_second']:.0f} frames/s)"
+            )
 
 
 @app.command()
