@@ -313,45 +313,48 @@ def view(
         int | None,
         typer.Option(help="Serve the recording over gRPC on this port (127.0.0.1 unless --host)."),
     ] = None,
-<<<<<<< HEAD
     host: Annotated[
         str,
         typer.Option(help="Address --serve listens on; anything but 127.0.0.1 exposes the data."),
     ] = "127.0.0.1",
-=======
     clip: Annotated[
         str | None, typer.Option(help="Clip id to show (track outputs; default the first).")
     ] = None,
     backend: Annotated[
         str | None, typer.Option(help="Tracker backend to show (track outputs).")
     ] = None,
->>>>>>> track
 ) -> None:
     """Show a dataset episode in Rerun: camera frames, named state/action series on the
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
-<<<<<<< HEAD
-    run folder: per-episode success and door openness, and the run summary."""
-    from contextlib import nullcontext
-
-    from pipelines.dataset_io import DatasetError
-    from pipelines.view import ServeError, Sink, grpc_server, view_dataset, view_eval_run
-=======
     run folder: per-episode success and door openness, and the run summary. For a track
     output: a clip with its tracks (visible green, occluded red, short tails) beside the
     simulator ground truth."""
+    from contextlib import nullcontext
+
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import Sink, view_dataset, view_eval_run, view_track_clip
->>>>>>> track
+    from pipelines.view import (
+        ServeError,
+        Sink,
+        grpc_server,
+        view_dataset,
+        view_eval_run,
+        view_track_clip,
+    )
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
+    is_track = (path / "clips.parquet").exists()
     try:
-<<<<<<< HEAD
         with grpc_server(serve, host) if serve is not None else nullcontext() as url:
             sink = Sink(rrd, spawn, url)
-            rows = view_eval_run(path, sink) if is_run else view_dataset(path, episode, sink)
+            if is_track:
+                rows = view_track_clip(path, clip, backend, sink)
+            elif is_run:
+                rows = view_eval_run(path, sink)
+            else:
+                rows = view_dataset(path, episode, sink)
             where = (
                 f"wrote {rrd}"
                 if rrd
@@ -360,21 +363,16 @@ def view(
             what = (
                 f"{max(rows.values(), default=0)} episodes"
                 if is_run
-                else f"episode {episode}, {max(rows.values(), default=0)} frames"
+                else (
+                    "one clip"
+                    if is_track
+                    else f"episode {episode}, {max(rows.values(), default=0)} frames"
+                )
             )
             console.print(f"{where}: {what}, {len(rows)} entities", markup=False)
             if serve is not None:
                 typer.prompt("press enter to stop serving", default="", show_default=False)
     except (DatasetError, ServeError, ValueError, OSError) as exc:
-=======
-        if (path / "clips.parquet").exists():
-            rows = view_track_clip(path, clip, backend, Sink(rrd, spawn, serve))
-        elif (path / "episodes.parquet").exists() and (path / "summary.json").exists():
-            rows = view_eval_run(path, Sink(rrd, spawn, serve))
-        else:
-            rows = view_dataset(path, episode, Sink(rrd, spawn, serve))
-    except (DatasetError, ValueError) as exc:
->>>>>>> track
         _fail(str(exc))
 
 
