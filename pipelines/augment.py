@@ -113,13 +113,16 @@ def _arrow(values: np.ndarray) -> pa.Array:
 
 
 def new_columns(
-    job: AugmentJob, result: EpisodeColumns, state: np.ndarray | None, state_names: list[str]
+    job: AugmentJob, result: EpisodeColumns, frames: pa.Table, features: dict
 ) -> dict[str, FeatureColumn]:
     """The columns to write for one episode: the source's, with its state keys also appended
     to ``observation.state`` (``concat_state``) and/or written as one
     ``observation.environment_state`` instead of separate keys (``as_environment_state``)."""
     source = make_feature_source(job.feature_source, **job.options)
     columns = dict(result.columns)
+    has_state = "observation.state" in frames.column_names
+    state = _numpy(frames["observation.state"]) if has_state else None
+    state_names = list(features.get("observation.state", {}).get("names") or [])
     parts = [columns[k] for k in source.state_keys if k in columns]
     if job.as_environment_state:
         for key in source.state_keys:
@@ -148,55 +151,61 @@ def new_columns(
 
 def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the shard's episodes with their new columns, as a small v3.0 dataset."""
-    from lerobot.datasets.compute_stats import compute_episode_stats
-
     view = _view(job.source)
     source = make_feature_source(job.feature_source, **job.options)
     info = v3_info(view)
     features = {k: v for k, v in info["features"].items() if v["dtype"] not in ("video", "image")}
-    state_names = list(features.get("observation.state", {}).get("names") or [])
-    tables, episodes, stats, records = [], [], [], []
+    source_stats = view.episodes_stats(shard.items)
+    tables, episodes, stats, records, docs = [], [], [], [], {}
     start = 0
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
         result = source.episode(view, episode, frames)
-        state = (
-            _numpy(frames["observation.state"])
-            if "observation.state" in frames.column_names
-            else None
-        )
-        columns = new_columns(job, result, state, state_names)
-        table = frames.select([k for k in frames.column_names if k in features])
-        table = table.set_column(
-            table.column_names.index("episode_index"),
-            "episode_index",
-            pa.array(np.full(len(table), local, np.int64)),
-        )
-        table = table.set_column(
-            table.column_names.index("index"),
-            "index",
-            pa.array(np.arange(start, start + len(table), dtype=np.int64)),
-        )
-        for key, column in columns.items():
-            if key in table.column_names:
-                table = table.set_column(table.column_names.index(key), key, _arrow(column.values))
-            else:
-                table = table.append_column(key, _arrow(column.values))
-            features[key] = column.spec
-        data = {
-            k: _numpy(table[k])
-            for k in table.column_names
-            if features[k]["dtype"] not in ("string", "language")
-        }
-        stats.append(compute_episode_stats(data, features))
+        columns = new_columns(job, result, frames, features)
+        table = _episode_table(frames, features, columns, local, start)
+        features.update({k: c.spec for k, c in columns.items()})
+        changed = {*columns, "episode_index", "index"}
+        stats.append(_episode_stats(table, features, source_stats.get(episode, {}), changed))
         episodes.append({"tasks": view.episode(episode).tasks, "length": len(table)})
         records.append({"episode_index": episode, "frames": len(table), **result.record})
+        docs.update({k: asdict(c.doc) for k, c in columns.items()})
         tables.append(table)
         start += len(table)
-        docs = {k: asdict(c.doc) for k, c in columns.items()}
     frames_table = pa.concat_tables(tables, promote_options="permissive")
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats)
     return {"records": records, "docs": docs}
+
+
+def _episode_table(
+    frames: pa.Table, features: dict, columns: dict[str, FeatureColumn], local: int, start: int
+) -> pa.Table:
+    """One episode's rows with the new columns, ``episode_index`` = ``local`` and ``index``
+    from ``start`` (shard-local numbering; the merge offsets both)."""
+    table = frames.select([k for k in frames.column_names if k in features])
+    renumbered = {
+        "episode_index": np.full(len(table), local, np.int64),
+        "index": np.arange(start, start + len(table), dtype=np.int64),
+    }
+    for key, values in renumbered.items():
+        table = table.set_column(table.column_names.index(key), key, pa.array(values))
+    for key, column in columns.items():
+        if key in table.column_names:
+            table = table.set_column(table.column_names.index(key), key, _arrow(column.values))
+        else:
+            table = table.append_column(key, _arrow(column.values))
+    return table
+
+
+def _episode_stats(table: pa.Table, features: dict, source: dict, changed: set[str]) -> dict:
+    """lerobot's per-episode stats: recomputed (``compute_episode_stats``) for ``changed``
+    columns and for any the source has no stats of, copied from the source otherwise."""
+    from lerobot.datasets.compute_stats import compute_episode_stats
+
+    numeric = [k for k in table.column_names if features[k]["dtype"] not in ("string", "language")]
+    todo = [k for k in numeric if k in changed or k not in source]
+    stats = compute_episode_stats({k: _numpy(table[k]) for k in todo}, features)
+    stats.update({k: source[k] for k in numeric if k not in todo})
+    return stats
 
 
 def augment_shard_input(job: AugmentJob, shard: Shard) -> str:

@@ -244,6 +244,20 @@ class DatasetView:
                 out[index] = rows
         return out
 
+    def episodes_stats(self, episodes: Iterable[int]) -> dict[int, dict[str, dict]]:
+        """lerobot's per-episode stats (``{feature: {stat: array}}``) of ``episodes`` from the
+        ``stats/FEATURE/STAT`` columns of a v3.0 episode table; empty for v2.1."""
+        if not self.version.startswith("v3"):
+            return {}
+        wanted = sorted(set(episodes))
+        tables = [
+            pq.read_table(p, filters=[("episode_index", "in", wanted)])
+            for p in episode_meta_files(self.root)
+        ]
+        table = pa.concat_tables(tables, promote_options="permissive")
+        indices = table["episode_index"].to_pylist()
+        return dict(zip(indices, stats_from_episode_rows(table), strict=True))
+
     def column(self, episode_index: int, key: str) -> np.ndarray:
         """One feature of one episode as a (T, ...) array."""
         values = self.frames(episode_index, [key])[key]
@@ -323,6 +337,23 @@ def files_digest(paths: Iterable[Path]) -> str:
             elif not f.exists():
                 digest.update(f"{f}:missing".encode())
     return digest.hexdigest()[:16]
+
+
+def stats_from_episode_rows(episodes: pa.Table) -> list[dict[str, dict[str, np.ndarray]]]:
+    """Per-episode ``{feature: {stat: array}}`` from the ``stats/FEATURE/STAT`` columns of an
+    episode metadata table, one per row, as lerobot's ``aggregate_stats`` takes them."""
+    columns = [c for c in episodes.column_names if c.startswith(EPISODE_STATS_PREFIX)]
+    values = {c: episodes[c].to_pylist() for c in columns}
+    out = []
+    for i in range(episodes.num_rows):
+        stats: dict[str, dict[str, np.ndarray]] = {}
+        for column in columns:
+            if values[column][i] is None:
+                continue
+            feature, _, stat = column.removeprefix(EPISODE_STATS_PREFIX).rpartition("/")
+            stats.setdefault(feature, {})[stat] = np.asarray(values[column][i])
+        out.append(stats)
+    return out
 
 
 def open_dataset(root: Path | str) -> DatasetView:

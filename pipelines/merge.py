@@ -20,6 +20,7 @@ from pipelines.dataset_io import (
     episode_meta_files,
     read_info,
     read_stats,
+    stats_from_episode_rows,
     v3_info,
     write_info,
 )
@@ -61,7 +62,7 @@ def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
         state["episodes"] += info["total_episodes"]
         state["frames"] += info["total_frames"]
     episodes = _write_merged_meta(Path(out), infos[0], tasks, episodes_tables, state)
-    write_stats(aggregate_stats(episode_stats(episodes)), Path(out))
+    write_stats(aggregate_stats(stats_from_episode_rows(episodes)), Path(out))
 
 
 def _chunk_file(path: Path) -> tuple[int, int]:
@@ -187,23 +188,6 @@ def _write_merged_meta(
     merged.update(total_tasks=len(tasks), splits={"train": f"0:{state['episodes']}"})
     write_info(out, merged)
     return table
-
-
-def episode_stats(episodes: pa.Table) -> list[dict[str, dict[str, np.ndarray]]]:
-    """Per-episode ``{feature: {stat: array}}`` from the ``stats/FEATURE/STAT`` columns of an
-    episode metadata table, as lerobot's ``aggregate_stats`` takes them."""
-    columns = [c for c in episodes.column_names if c.startswith("stats/")]
-    values = {c: episodes[c].to_pylist() for c in columns}
-    out = []
-    for i in range(episodes.num_rows):
-        stats: dict[str, dict[str, np.ndarray]] = {}
-        for column in columns:
-            if values[column][i] is None:
-                continue
-            feature, _, stat = column.removeprefix("stats/").rpartition("/")
-            stats.setdefault(feature, {})[stat] = np.asarray(values[column][i])
-        out.append(stats)
-    return out
 
 
 def _source_video_rows(view: DatasetView, out: Path, episodes: list[int]) -> list[dict]:
