@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
+import re
 import shlex
 import sys
 from dataclasses import asdict, dataclass, field
@@ -115,6 +116,90 @@ def write_card_meta(root: Path, meta: CardMeta) -> None:
     (Path(root) / CARD_META).write_text(meta.to_json(), encoding="utf-8")
 
 
+SUCCESS_OPENNESS = 0.9  # the task's success: target door >= 0.9 of its hinge range
+SUCCESS_SOURCES = {
+    "ep_meta": "`success` in extras/episode_*/ep_meta.json",
+    "openness": f"`observation.door_openness` >= {SUCCESS_OPENNESS} at the last frame",
+    "next.success": "`next.success` at the last frame",
+}
+# the stated task success (target door >= 0.9 after the last action) is recomputed from the
+# first of these the data has (the openness observation is read before the last action, so it
+# is second); next.success is robosuite's own, weaker flag (hinge > 0.3 rad), shown beside it
+TASK_SUCCESS_SOURCES = ("ep_meta", "openness")
+
+
+@dataclass
+class DataFacts:
+    """What the data itself says, recomputed by reading it (not ``info.json``).
+
+    feature_shapes: per feature, the shape found in the data files (parquet list lengths,
+    video frame height x width x 3). successes: per ``SUCCESS_SOURCES`` key present in the
+    data, (episodes flagged successful, episodes with the flag).
+    """
+
+    episodes: int
+    frames: int
+    feature_shapes: dict[str, tuple[int, ...]]
+    successes: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+    def success_text(self) -> str:
+        return "; ".join(
+            f"{SUCCESS_SOURCES[k]}: {n}/{total}" for k, (n, total) in self.successes.items()
+        )
+
+
+_FRACTION = re.compile(r"\((\d+)\s*/\s*(\d+)\)")
+_PERCENT = re.compile(r"([0-9.]+)\s*%")
+
+
+def _stated_success(text: str) -> tuple[int, int] | float | None:
+    """``(k, n)`` from a stated ``"... (k/n)"``, else a rate from ``"...%"``, else None."""
+    if m := _FRACTION.search(text):
+        return int(m.group(1)), int(m.group(2))
+    if m := _PERCENT.search(text):
+        return float(m.group(1)) / 100.0
+    return None
+
+
+def fact_problems(info: dict, meta: CardMeta | None, facts: DataFacts) -> list[str]:
+    """Where the figures a card states (from ``info.json`` and the card meta) disagree with
+    the figures recomputed from the data; empty when every one matches."""
+    problems = []
+    for what, stated, found in (
+        ("episodes", info.get("total_episodes"), facts.episodes),
+        ("frames", info.get("total_frames"), facts.frames),
+    ):
+        if stated != found:
+            problems.append(f"{what}: the card states {stated}, the data has {found}")
+    for key, spec in info.get("features", {}).items():
+        if key not in facts.feature_shapes:
+            continue
+        stated = tuple(int(x) for x in spec.get("shape", ()))
+        if stated != facts.feature_shapes[key]:
+            problems.append(
+                f"feature {key}: the card states shape {list(stated)}, "
+                f"the data has {list(facts.feature_shapes[key])}"
+            )
+    for key, text in (meta.summary_extra if meta else {}).items():
+        if "success" in key.lower():
+            problems += _success_problems(key, str(text), facts)
+    return problems
+
+
+def _success_problems(key: str, text: str, facts: DataFacts) -> list[str]:
+    stated = _stated_success(text)
+    if stated is None:
+        return []
+    source = next((s for s in TASK_SUCCESS_SOURCES if s in facts.successes), None)
+    if source is None:
+        return [f"{key}: the card states {text}, but the data holds no success flags"]
+    n, total = facts.successes[source]
+    ok = stated == (n, total) if isinstance(stated, tuple) else abs(stated - n / total) < 5e-4
+    if ok:
+        return []
+    return [f"{key}: the card states {text}, the data has {n}/{total} ({SUCCESS_SOURCES[source]})"]
+
+
 def dataset_summary(info: dict, tasks: list[str]) -> dict:
     return {
         "episodes": info["total_episodes"],
@@ -136,8 +221,11 @@ def front_matter(info: dict) -> dict:
     }
 
 
-def render_card(info: dict, tasks: list[str], meta: CardMeta) -> str:
-    """The README.md text of a dataset with this ``info.json``, tasks and card meta."""
+def render_card(
+    info: dict, tasks: list[str], meta: CardMeta, facts: DataFacts | None = None
+) -> str:
+    """The README.md text of a dataset with this ``info.json``, tasks and card meta; with
+    ``facts``, the success flags found in the data get a row of their own."""
     features = []
     for key, spec in info["features"].items():
         doc = meta.feature_docs.get(key, FeatureDoc())
@@ -154,7 +242,10 @@ def render_card(info: dict, tasks: list[str], meta: CardMeta) -> str:
                 "definition": doc.definition,
             }
         )
-    summary = dataset_summary(info, tasks) | {"extra": meta.summary_extra}
+    extra = dict(meta.summary_extra)
+    if facts is not None and facts.successes:
+        extra["success flags in the data"] = facts.success_text()
+    summary = dataset_summary(info, tasks) | {"extra": extra}
     steps = [
         asdict(s)
         | {

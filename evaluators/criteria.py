@@ -1,34 +1,65 @@
 """Success criteria for door tasks: one function per criterion, one registry entry each.
 
-Each criterion takes the live env and the openness of every door (D,) and says whether the
-episode counts as a success at this step.
+The task's success (``target-door``, the default everywhere) is the episode's target door
+open to at least ``threshold`` (default 0.9) of its hinge range. ``any-door`` / ``all-doors``
+serve models with several doors (RoboCasa's OpenCabinet counts any door); ``env`` is
+robosuite's own ``_check_success`` (Door: hinge > 0.3 rad, openness 0.75), which ignores the
+threshold. Every criterion reads a ``DoorStatus`` of one step.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
-Criterion = Callable[[object, np.ndarray, float], bool]
+DEFAULT_CRITERION = "target-door"
+DEFAULT_THRESHOLD = 0.9  # fraction of the hinge range
 
 
-def env_success(env, openness: np.ndarray, threshold: float) -> bool:
-    """robosuite's own success (Door: hinge > 0.3 rad)."""
-    return bool(env._check_success())
+@dataclass(frozen=True)
+class DoorStatus:
+    """The doors after one step. openness: (D,) float, each door's openness in [0, 1] in
+    ``discover_doors`` order; target: index of the episode's target door in it;
+    env_success: robosuite's own success flag."""
+
+    openness: np.ndarray
+    target: int
+    env_success: bool
 
 
-def any_door(env, openness: np.ndarray, threshold: float) -> bool:
+Criterion = Callable[[DoorStatus, float], bool]
+
+
+def env_success(status: DoorStatus, threshold: float) -> bool:
+    """robosuite's own success (Door: hinge > 0.3 rad); ``threshold`` is not used."""
+    return bool(status.env_success)
+
+
+def target_door(status: DoorStatus, threshold: float) -> bool:
+    """The episode's target door is open to at least ``threshold`` of its hinge range."""
+    return bool(status.openness[status.target] >= threshold)
+
+
+def any_door(status: DoorStatus, threshold: float) -> bool:
     """Some door is open to at least ``threshold`` of its hinge range."""
-    return bool((openness >= threshold).any())
+    return bool((status.openness >= threshold).any())
 
 
-def all_doors(env, openness: np.ndarray, threshold: float) -> bool:
+def all_doors(status: DoorStatus, threshold: float) -> bool:
     """Every door is open to at least ``threshold`` of its hinge range."""
-    return bool((openness >= threshold).all())
+    return bool((status.openness >= threshold).all())
 
 
-CRITERIA: dict[str, Criterion] = {"env": env_success, "any-door": any_door, "all-doors": all_doors}
+CRITERIA: dict[str, Criterion] = {
+    "target-door": target_door,
+    "any-door": any_door,
+    "all-doors": all_doors,
+    "env": env_success,
+}
+USES_THRESHOLD = {"target-door": True, "any-door": True, "all-doors": True, "env": False}
 
 
 def get_criterion(name: str) -> Criterion:
@@ -37,3 +68,24 @@ def get_criterion(name: str) -> Criterion:
             f"unknown success criterion {name!r}; choose one of: {', '.join(CRITERIA)}"
         )
     return CRITERIA[name]
+
+
+def check_threshold(threshold: float) -> float:
+    """``threshold`` when it is a finite fraction in (0, 1]; else a ValueError that says so."""
+    if not (isinstance(threshold, int | float) and math.isfinite(threshold)):
+        raise ValueError(f"--threshold must be a number in (0, 1], got {threshold!r}")
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(
+            f"--threshold must be in (0, 1] (a fraction of the hinge range), got {threshold}"
+        )
+    return float(threshold)
+
+
+def criterion_column(name: str) -> str:
+    """The ``episodes.parquet`` column of a criterion: ``success_target_door`` etc."""
+    return "success_" + name.replace("-", "_")
+
+
+def all_criteria(status: DoorStatus, threshold: float) -> dict[str, bool]:
+    """Every criterion's verdict on one step, keyed by ``criterion_column``."""
+    return {criterion_column(n): c(status, threshold) for n, c in CRITERIA.items()}

@@ -13,6 +13,7 @@ from extractors.doors import Door, Frame, discover_doors, find_eef, select_targe
 from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
 
 IMAGE_PREFIX = "observation.images."
+ENVIRONMENT_STATE = "observation.environment_state"  # LeRobot's slot for privileged object state
 HANDLE_NAMES = [n for names in HANDLE_FEATURE_NAMES.values() for n in names]
 
 
@@ -23,13 +24,16 @@ class ObservationError(ValueError):
 @dataclass(frozen=True)
 class ObservationSpec:
     """What a policy sees. ``state_names``: ``observation.state`` in order; ``cameras`` and
-    ``image_size``: rendered frames; ``handle_keys``: separate handle features to provide."""
+    ``image_size``: rendered frames; ``handle_keys``: separate handle features to provide;
+    ``environment_state``: names, in order, of ``observation.environment_state`` (empty:
+    none), each a handle feature name."""
 
     state_names: tuple[str, ...] = tuple(STATE_NAMES)
     cameras: tuple[str, ...] = ("agentview",)
     image_size: int = 128
     handle_keys: tuple[str, ...] = ()
     fps: int = 20
+    environment_state: tuple[str, ...] = ()
 
     @classmethod
     def from_features(cls, features: dict[str, dict], fps: int = 20) -> ObservationSpec:
@@ -38,8 +42,11 @@ class ObservationSpec:
         names = tuple(state.get("names") or STATE_NAMES)
         known = set(STATE_NAMES) | set(HANDLE_NAMES)
         unknown = [n for n in names if n not in known]
-        cameras, sizes, missing = [], set(), []
+        env_names, env_problem = _environment_state_names(features.get(ENVIRONMENT_STATE))
+        cameras, sizes, missing = [], set(), [env_problem] if env_problem else []
         for key, spec in features.items():
+            if key == ENVIRONMENT_STATE:
+                continue
             if key.startswith(IMAGE_PREFIX):
                 cameras.append(key[len(IMAGE_PREFIX) :])
                 sizes.add(int(spec["shape"][0]))
@@ -61,11 +68,41 @@ class ObservationSpec:
         if len(sizes) > 1:
             raise ObservationError(f"cameras of different sizes {sorted(sizes)} are not supported")
         handle_keys = tuple(k for k in features if k in HANDLE_FEATURE_NAMES)
-        return cls(names, tuple(cameras), sizes.pop() if sizes else 128, handle_keys, fps)
+        size = sizes.pop() if sizes else 128
+        return cls(names, tuple(cameras), size, handle_keys, fps, env_names)
 
     @property
     def needs_handle(self) -> bool:
-        return bool(self.handle_keys) or any(n in HANDLE_NAMES for n in self.state_names)
+        return (
+            bool(self.handle_keys)
+            or bool(self.environment_state)
+            or any(n in HANDLE_NAMES for n in self.state_names)
+        )
+
+
+def _environment_state_names(spec: dict | None) -> tuple[tuple[str, ...], str | None]:
+    """Names of a declared ``observation.environment_state`` and a problem, if any.
+
+    Without names (a LeRobot policy config has none), an 11-d vector is the handle features
+    in ``HANDLE_FEATURE_NAMES`` order, as ``augment --as-environment-state`` writes them.
+    """
+    if spec is None:
+        return (), None
+    shape = tuple(spec.get("shape") or ())
+    names = spec.get("names")
+    if isinstance(names, dict):
+        names = next(iter(names.values()), None)
+    if not names:
+        if shape == (len(HANDLE_NAMES),):
+            return tuple(HANDLE_NAMES), None
+        return (), (
+            f"{ENVIRONMENT_STATE} of shape {list(shape)} without names (it provides the "
+            f"{len(HANDLE_NAMES)} handle features {HANDLE_NAMES})"
+        )
+    unknown = [n for n in names if n not in HANDLE_NAMES]
+    if unknown:
+        return (), f"{ENVIRONMENT_STATE} names {unknown}"
+    return tuple(names), None
 
 
 class ObservationBuilder:
@@ -105,6 +142,10 @@ class ObservationBuilder:
         out["observation.state"] = np.array(
             [values[n] for n in self.spec.state_names], dtype=np.float32
         )
+        if self.spec.environment_state:
+            out[ENVIRONMENT_STATE] = np.array(
+                [values[n] for n in self.spec.environment_state], dtype=np.float32
+            )
         for cam, image in camera_frames(obs, self.spec.cameras).items():
             out[f"{IMAGE_PREFIX}{cam}"] = image
         return out

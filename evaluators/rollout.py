@@ -3,23 +3,31 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
+from evaluators.criteria import (
+    DEFAULT_CRITERION,
+    DEFAULT_THRESHOLD,
+    DoorStatus,
+    all_criteria,
+    get_criterion,
+)
 from evaluators.observations import ObservationBuilder, ObservationSpec
+from evaluators.progress import first_close_near_handle, handle_distance, handle_geoms
 from evaluators.sim_env import (
     DoorEnvConfig,
     door_placement,
     flat_state,
     reset_door_env,
+    robosuite_success,
 )
 from extractors.doors import discover_doors
 from extractors.handle_features import door_openness
 
-SUCCESS_OPENNESS = 0.9  # fraction of the hinge range, on top of robosuite's own success
+SUCCESS_OPENNESS = DEFAULT_THRESHOLD  # the task's success: target door >= 0.9 of its range
 
 
 class Policy(Protocol):
@@ -36,9 +44,11 @@ class Rollout:
 
     states: (T+1, 1+nq+nv) flattened MjSimState before each action, plus the final state.
     proprio: (T, 16) float32 ``observation.state``; actions: (T, 7) float32.
-    images: ``{camera: (T, H, W, 3) uint8}``; rewards, openness: (T,) after each step;
+    images: ``{camera: (T, H, W, 3) uint8}``; rewards, openness: (T,) after each step, openness
+    of the target door; openness_all: (T, D) every door's openness after each step;
     env_success: (T,) bool, robosuite's own success after each step; success_flags: (T,) the
-    run's success criterion after each step.
+    scored criterion after each step; handle_distance: (T,) m from the grip site to the
+    target handle's geometry before each action; target_door: index into ``discover_doors``.
     """
 
     seed: int
@@ -53,6 +63,11 @@ class Rollout:
     model_xml: str
     placement: dict
     wall_time_s: float
+    openness_all: np.ndarray | None = None
+    handle_distance: np.ndarray | None = None
+    target_door: int = 0
+    criterion: str = DEFAULT_CRITERION
+    threshold: float = DEFAULT_THRESHOLD
     meta: dict = field(default_factory=dict)
 
     @property
@@ -61,13 +76,24 @@ class Rollout:
 
     @property
     def success(self) -> bool:
-        """The success criterion holds at the last frame."""
+        """The scored criterion holds at the last frame."""
         return bool(self.success_flags[-1])
 
+    def final_criteria(self) -> dict[str, bool]:
+        """Every criterion at the last frame, keyed ``success_<criterion>``."""
+        status = DoorStatus(self.openness_all[-1], self.target_door, bool(self.env_success[-1]))
+        return all_criteria(status, self.threshold)
 
-def default_success(env, openness: np.ndarray) -> bool:
-    """robosuite's success and the first door open to at least ``SUCCESS_OPENNESS``."""
-    return bool(env._check_success() and openness[0] >= SUCCESS_OPENNESS)
+    def progress(self) -> dict[str, float | int | None]:
+        """Progress measures: closest approach to the handle geometry (m), first frame the
+        gripper is commanded closed within 2 cm of it (None if never), max target openness."""
+        return {
+            "min_handle_distance_m": float(self.handle_distance.min()),
+            "first_close_near_handle_frame": first_close_near_handle(
+                self.handle_distance, self.actions[:, -1]
+            ),
+            "max_door_openness": float(self.openness.max()),
+        }
 
 
 def run_episode(
@@ -77,61 +103,78 @@ def run_episode(
     seed: int,
     max_steps: int,
     settle_steps: int = 10,
-    success: Callable[[object, np.ndarray], bool] = default_success,
+    success: str = DEFAULT_CRITERION,
+    threshold: float = DEFAULT_THRESHOLD,
     spec: ObservationSpec | None = None,
     keep_images: bool = True,
 ) -> Rollout:
-    """Reset with ``seed``, run ``policy`` until ``success`` has held for ``settle_steps``
-    frames or ``max_steps`` frames have been taken, and record it all.
+    """Reset with ``seed``, run ``policy`` until the ``success`` criterion (a ``CRITERIA``
+    name, at ``threshold``) has held for ``settle_steps`` frames or ``max_steps`` frames have
+    been taken, and record it all. Only the scored criterion ends an episode early.
 
     The policy sees observations built by ``spec`` (default: the 16-d state and ``cfg``'s
     cameras); its ``reset(env)`` may move the env to another initial state and return the
     new robosuite observation.
     """
     start = time.perf_counter()
+    criterion = get_criterion(success)
     obs = reset_door_env(env, seed)
     obs = policy.reset(env) or obs
     build = ObservationBuilder(
         spec or ObservationSpec(cameras=cfg.cameras, image_size=cfg.image_size)
     )
     build.reset(env)
-    model = env.sim.model._model
+    model, data = env.sim.model._model, env.sim.data._data
     doors = discover_doors(model)
     target = build.door_index(doors)
-    states, proprio, actions, rewards, openness, env_success, flags = [], [], [], [], [], [], []
+    geoms = handle_geoms(model, doors[target])
+    rec: dict[str, list] = {
+        k: [] for k in ("states", "proprio", "actions", "rewards", "open", "env", "flags", "dist")
+    }
     images: dict[str, list] = {cam: [] for cam in cfg.cameras} if keep_images else {}
     model_xml = env.sim.model.get_xml()
     placement = door_placement(env)
     settled = 0
     for _ in range(max_steps):
-        observation = build(env, obs)
-        states.append(flat_state(env))
-        proprio.append(build.last_proprio)
+        observation = build(env, obs)  # runs kinematics: the distance below is current
+        rec["dist"].append(handle_distance(model, data, geoms, build.eef))
+        rec["states"].append(flat_state(env))
+        rec["proprio"].append(build.last_proprio)
         for cam in images:
             images[cam].append(np.ascontiguousarray(obs[f"{cam}_image"][::-1]))
         action = np.asarray(policy.act(observation), dtype=np.float64)
         obs, reward, _, _ = env.step(action)
-        actions.append(action.astype(np.float32))
-        rewards.append(float(reward))
-        door_open = np.array([float(door_openness(env.sim.data.qpos, d)) for d in doors])
-        openness.append(door_open[target])
-        env_success.append(bool(env._check_success()))
-        flags.append(success(env, door_open))
-        settled = settled + 1 if flags[-1] else 0
+        rec["actions"].append(action.astype(np.float32))
+        rec["rewards"].append(float(reward))
+        status = DoorStatus(
+            np.array([float(door_openness(data.qpos, d)) for d in doors]),
+            target,
+            robosuite_success(env),
+        )
+        rec["open"].append(status.openness)
+        rec["env"].append(status.env_success)
+        rec["flags"].append(criterion(status, threshold))
+        settled = settled + 1 if rec["flags"][-1] else 0
         if settled >= settle_steps:
             break
-    states.append(flat_state(env))
+    rec["states"].append(flat_state(env))
+    openness_all = np.stack(rec["open"])
     return Rollout(
         seed=seed,
-        states=np.stack(states),
-        proprio=np.stack(proprio),
-        actions=np.stack(actions),
+        states=np.stack(rec["states"]),
+        proprio=np.stack(rec["proprio"]),
+        actions=np.stack(rec["actions"]),
         images={cam: np.stack(v) for cam, v in images.items()},
-        rewards=np.asarray(rewards, dtype=np.float32),
-        openness=np.asarray(openness),
-        env_success=np.asarray(env_success),
-        success_flags=np.asarray(flags),
+        rewards=np.asarray(rec["rewards"], dtype=np.float32),
+        openness=openness_all[:, target],
+        env_success=np.asarray(rec["env"]),
+        success_flags=np.asarray(rec["flags"]),
         model_xml=model_xml,
         placement=placement,
         wall_time_s=time.perf_counter() - start,
+        openness_all=openness_all,
+        handle_distance=np.asarray(rec["dist"]),
+        target_door=target,
+        criterion=success,
+        threshold=threshold,
     )

@@ -35,6 +35,13 @@ ACTION_UNITS = (
     "OSC_POSE delta in [-1, 1]: x 0.05 m, rotation x 0.5 rad per step; gripper -1 open, +1 close"
 )
 SUPPORTED_ENVS = ("door",)
+# door placement ranges (x m, y m, yaw rad), relative to the table centre. "default": a little
+# wider than robosuite's own; "wide": wide enough that a policy blind to the door cannot
+# memorise where the handle is (the scripted expert still opens it, see DESIGN.md).
+PLACEMENTS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
+    "default": ((0.05, 0.11), (-0.04, 0.04), (-np.pi / 2.0 - 0.25, -np.pi / 2.0 + 0.05)),
+    "wide": ((0.0, 0.16), (-0.16, 0.16), (-np.pi / 2.0 - 0.45, -np.pi / 2.0 + 0.25)),
+}
 
 
 @dataclass(frozen=True)
@@ -47,15 +54,25 @@ class DoorEnvConfig:
     control_freq: int = 20
     horizon: int = 500
     robot: str = "Panda"
-    # door placement ranges, relative to the table centre (robosuite's defaults, widened)
-    placement_x: tuple[float, float] = (0.05, 0.11)
-    placement_y: tuple[float, float] = (-0.04, 0.04)
-    placement_yaw: tuple[float, float] = (-np.pi / 2.0 - 0.25, -np.pi / 2.0 + 0.05)
+    placement: str = "default"  # a PLACEMENTS name: the door's x, y and yaw ranges
     env_name: str = field(default="Door", init=False)
+
+    def __post_init__(self) -> None:
+        if self.placement not in PLACEMENTS:
+            raise ValueError(
+                f"unknown placement {self.placement!r}; choose one of: {', '.join(PLACEMENTS)}"
+            )
+
+    @property
+    def placement_ranges(self) -> dict[str, tuple[float, float]]:
+        """``{"x": (lo, hi) m, "y": (lo, hi) m, "yaw": (lo, hi) rad}`` of the door placement."""
+        x, y, yaw = PLACEMENTS[self.placement]
+        return {"x": x, "y": y, "yaw": yaw}
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["cameras"] = list(self.cameras)
+        d["placement_ranges"] = {k: list(v) for k, v in self.placement_ranges.items()}
         return d
 
 
@@ -90,12 +107,13 @@ def make_door_env(cfg: DoorEnvConfig):
         ignore_done=True,
         hard_reset=True,
     )
+    ranges = cfg.placement_ranges
     env.placement_initializer = UniformRandomSampler(
         name="ObjectSampler",
         mujoco_objects=env.door,
-        x_range=list(cfg.placement_x),
-        y_range=list(cfg.placement_y),
-        rotation=cfg.placement_yaw,
+        x_range=list(ranges["x"]),
+        y_range=list(ranges["y"]),
+        rotation=ranges["yaw"],
         rotation_axis="z",
         ensure_object_boundary_in_range=False,
         ensure_valid_placement=True,
@@ -109,6 +127,11 @@ def reset_door_env(env, seed: int) -> dict:
     from numpy's global generator, so seeding it makes the episode reproducible)."""
     np.random.seed(seed)
     return env.reset()
+
+
+def robosuite_success(env) -> bool:
+    """robosuite's own success of the task (Door: hinge > 0.3 rad)."""
+    return bool(env._check_success())
 
 
 def proprio_state(env) -> np.ndarray:

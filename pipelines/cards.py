@@ -1,19 +1,143 @@
-"""Writing and checking the data card of a dataset on disk."""
+"""Writing and checking the data card of a dataset on disk.
+
+``card --check`` checks facts, not only the template: every figure the card states (episodes,
+frames, feature shapes, success rate) is recomputed from the data files and compared.
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-from data_cards.card import CardMeta, read_card_meta, render_card, write_card_meta
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from data_cards.card import (
+    SUCCESS_OPENNESS,
+    CardMeta,
+    DataFacts,
+    fact_problems,
+    read_card_meta,
+    render_card,
+    write_card_meta,
+)
 from pipelines.atomic import write_text_atomic
-from pipelines.dataset_io import open_dataset
+from pipelines.dataset_io import DatasetError, DatasetView, open_dataset
+from pipelines.extras import episode_dir
 
 
-def card_text(root: Path, meta: CardMeta | None = None) -> str:
+def _read_table(path: Path) -> pa.Table:
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise DatasetError(f"{path}: cannot read parquet: {exc}") from exc
+
+
+def _column_shape(column: pa.ChunkedArray) -> tuple[int, ...] | None:
+    """(L,) of a list column whose every row has length L; (1,) for a scalar column; None
+    for anything else (mixed lengths give (-1,) so that no stated shape matches)."""
+    if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type):
+        lengths = pc.list_value_length(column)
+        low, high = pc.min(lengths).as_py(), pc.max(lengths).as_py()
+        return (int(low),) if low == high and low is not None else (-1,)
+    if pa.types.is_integer(column.type) or pa.types.is_floating(column.type):
+        return (1,)
+    if pa.types.is_boolean(column.type):
+        return (1,)
+    return None
+
+
+def _video_shape(view: DatasetView, key: str) -> tuple[int, ...] | None:
+    import av
+
+    path = view.episodes[0].videos[key][0] if view.episodes else None
+    if path is None or not path.exists():
+        return None
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return (int(stream.codec_context.height), int(stream.codec_context.width), 3)
+
+
+def _last_frames(tables: list[pa.Table], key: str) -> dict[int, object]:
+    """``{episode_index: value of key at its last frame}`` over the data tables."""
+    last: dict[int, tuple[int, object]] = {}
+    for table in tables:
+        if key not in table.column_names:
+            continue
+        episodes = table["episode_index"].to_pylist()
+        frames = table["frame_index"].to_pylist()
+        values = table[key].to_pylist()
+        for ep, frame, value in zip(episodes, frames, values, strict=True):
+            if ep not in last or frame > last[ep][0]:
+                last[ep] = (frame, value)
+    return {ep: value for ep, (_, value) in last.items()}
+
+
+def _flag(value) -> bool:
+    return bool(np.asarray(value, dtype=float).reshape(-1)[0])
+
+
+def _ep_meta_successes(view: DatasetView, episodes: list[int]) -> tuple[int, int] | None:
+    flags = []
+    for ep in episodes:
+        path = episode_dir(view.extras_dir, ep) / "ep_meta.json"
+        if not path.exists():
+            return None
+        try:
+            meta = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{path}: episode {ep}: cannot read ep_meta.json: {exc}") from exc
+        if "success" not in meta:
+            return None
+        flags.append(bool(meta["success"]))
+    return sum(flags), len(flags)
+
+
+def read_data_facts(root: Path) -> DataFacts:
+    """Episodes, frames, feature shapes and success flags recomputed from the data files."""
+    view = open_dataset(root)
+    files = sorted((Path(root) / "data").rglob("*.parquet"))
+    if not files:
+        raise DatasetError(f"{Path(root) / 'data'}: no data files")
+    tables = [_read_table(p) for p in files]
+    for path, table in zip(files, tables, strict=True):
+        for column in ("episode_index", "frame_index"):
+            if column not in table.column_names:
+                raise DatasetError(f"{path}: no {column} column")
+    episodes = sorted({ep for t in tables for ep in t["episode_index"].to_pylist()})
+    shapes: dict[str, tuple[int, ...]] = {}
+    for key, spec in view.features.items():
+        if spec.get("dtype") == "video":
+            shape = _video_shape(view, key)
+        elif any(key in t.column_names for t in tables):
+            found = {_column_shape(t[key]) for t in tables if key in t.column_names}
+            shape = found.pop() if len(found) == 1 else (-1,)
+        else:
+            shape = (0,)  # a feature the info states and no data file holds
+        if shape is not None:
+            shapes[key] = shape
+    successes: dict[str, tuple[int, int]] = {}
+    if (ep_meta := _ep_meta_successes(view, episodes)) is not None:
+        successes["ep_meta"] = ep_meta
+    for source, key, test in (
+        ("openness", "observation.door_openness", lambda v: _flag(v) >= SUCCESS_OPENNESS),
+        ("next.success", "next.success", _flag),
+    ):
+        last = _last_frames(tables, key)
+        if last:
+            successes[source] = (sum(test(v) for v in last.values()), len(last))
+    frames = sum(t.num_rows for t in tables)
+    return DataFacts(len(episodes), frames, shapes, successes)
+
+
+def card_text(root: Path, meta: CardMeta | None = None, facts: DataFacts | None = None) -> str:
     """Render the card of the dataset at ``root`` from its files (and ``meta`` if given)."""
     view = open_dataset(root)
     meta = meta or read_card_meta(root) or CardMeta(title=Path(root).name, description="")
-    return render_card(view.info, sorted(view.tasks.values()), meta)
+    facts = facts or read_data_facts(root)
+    return render_card(view.info, sorted(view.tasks.values()), meta, facts)
 
 
 def write_card(root: Path, meta: CardMeta | None = None) -> Path:
@@ -27,15 +151,23 @@ def write_card(root: Path, meta: CardMeta | None = None) -> Path:
 
 
 def check_card(root: Path) -> list[str]:
-    """Lines where README.md differs from the card the data renders; empty when it matches."""
+    """Problems with the card of the dataset at ``root``; empty when it matches.
+
+    First the figures the card states, recomputed from the data (episodes, frames, feature
+    shapes, success rate); then the lines where README.md differs from the card the data
+    renders. A folder that is not a dataset raises ``DatasetError`` saying so.
+    """
     import difflib
 
+    view = open_dataset(root)  # "not a LeRobot dataset" before anything else
+    facts = read_data_facts(root)
+    problems = fact_problems(view.info, read_card_meta(root), facts)
     path = Path(root) / "README.md"
     if not path.exists():
-        return [f"{path}: no data card"]
-    expected = card_text(root).splitlines()
+        return [*problems, f"{path}: no data card"]
+    expected = card_text(root, facts=facts).splitlines()
     actual = path.read_text(encoding="utf-8").splitlines()
-    return [
+    return problems + [
         line
         for line in difflib.unified_diff(
             actual, expected, "README.md", "rendered from data", lineterm="", n=0

@@ -200,13 +200,18 @@ def card(
         if check:
             diff = check_card(path)
             if diff:
-                console.print(f"[bold red]card does not match the data[/] in {path}:")
+                console.print(
+                    f"card does not match the data in {path}:", style="bold red", markup=False
+                )
                 console.print("\n".join(diff[:40]), markup=False)
                 raise typer.Exit(code=1)
-            console.print(f"{path / 'README.md'} matches the data")
+            console.print(
+                f"{path / 'README.md'} matches the data (figures recomputed from the data)",
+                markup=False,
+            )
             return
-        console.print(f"wrote {write_card(path)}")
-    except DatasetError as exc:
+        console.print(f"wrote {write_card(path)}", markup=False)
+    except (DatasetError, ValueError) as exc:
         _fail(str(exc))
 
 
@@ -307,11 +312,18 @@ def eval_sim_cmd(
         int, typer.Option(min=1, help="Worker processes; results do not depend on it.")
     ] = 1,
     success: Annotated[
-        str, typer.Option(help="Success criterion: env, any-door or all-doors.")
-    ] = "env",
+        str,
+        typer.Option(
+            help="Success criterion: target-door (the task's: target door >= threshold of its "
+            "range), any-door, all-doors, or env (robosuite's own, hinge > 0.3 rad)."
+        ),
+    ] = "target-door",
     threshold: Annotated[
-        float, typer.Option(help="Openness threshold of any-door/all-doors.")
+        float, typer.Option(help="Openness threshold in (0, 1] of the door criteria.")
     ] = 0.9,
+    placement: Annotated[
+        str, typer.Option(help="Door placement ranges: default or wide.")
+    ] = "default",
     videos: Annotated[int, typer.Option(min=0, help="Write videos of the first K episodes.")] = 0,
     rrd: Annotated[
         bool, typer.Option(help="Also write a Rerun recording of the rollouts.")
@@ -338,6 +350,7 @@ def eval_sim_cmd(
         videos=videos,
         rrd=rrd,
         dataset=dataset,
+        placement=placement,
     )
     try:
         summary = eval_sim_with_progress(cfg, eval_sim)

@@ -15,8 +15,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from evaluators.criteria import get_criterion
-from evaluators.observations import ObservationError, ObservationSpec
+from evaluators.criteria import (
+    CRITERIA,
+    DEFAULT_CRITERION,
+    DEFAULT_THRESHOLD,
+    USES_THRESHOLD,
+    check_threshold,
+    criterion_column,
+    get_criterion,
+)
+from evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
 from evaluators.offline import OfflineScores, phases_of, score_actions
 from evaluators.rollout import Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig
@@ -44,21 +52,33 @@ class SimEvalConfig:
     seed: int = 1000
     max_steps: int = 500
     workers: int = 1
-    success: str = "env"
-    threshold: float = 0.9
+    success: str = DEFAULT_CRITERION
+    threshold: float = DEFAULT_THRESHOLD
     videos: int = 0
     rrd: bool = False
     dataset: Path | None = None  # the dataset the policy was trained on (observation layout)
+    placement: str = "default"  # door placement ranges (evaluators.sim_env.PLACEMENTS)
 
 
 @dataclass
 class EpisodeResult:
+    """One episode of ``eval sim``. ``success``: the scored criterion at the last frame;
+    ``success_<criterion>``: every criterion at the last frame (the episode ends early only
+    on the scored one); progress: closest approach of the grip site to the handle geometry
+    (m), first frame the gripper is commanded closed within 2 cm of it (None: never)."""
+
     episode: int
     seed: int
     success: bool
+    success_target_door: bool
+    success_any_door: bool
+    success_all_doors: bool
+    success_env: bool
     steps: int
     max_door_openness: float
     final_door_openness: float
+    min_handle_distance_m: float
+    first_close_near_handle_frame: int | None
     episode_return: float
     wall_time_s: float
 
@@ -80,7 +100,7 @@ _WORKER: dict = {}
 def _worker_state(cfg: SimEvalConfig, policy=None):
     """(env, env config, policy, spec), built once per process (``policy``: one already
     built in this process, so that it is not loaded twice)."""
-    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0)
+    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0, cfg.placement)
     if key not in _WORKER:
         import torch
 
@@ -91,7 +111,12 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
         policy = policy or make_policy(cfg.policy)
         spec = observation_spec(policy, cfg.dataset)
         cameras = spec.cameras or (("agentview",) if cfg.videos > 0 else ())
-        env_cfg = DoorEnvConfig(cameras=cameras, image_size=spec.image_size, horizon=cfg.max_steps)
+        env_cfg = DoorEnvConfig(
+            cameras=cameras,
+            image_size=spec.image_size,
+            horizon=cfg.max_steps,
+            placement=cfg.placement,
+        )
         _WORKER.clear()
         _WORKER[key] = (make_door_env(env_cfg), env_cfg, policy, spec)
     return _WORKER[key]
@@ -102,7 +127,6 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
     import torch
 
     env, env_cfg, policy, spec = _worker_state(cfg)
-    criterion = get_criterion(cfg.success)
     seed = cfg.seed + episode
     torch.manual_seed(seed)
     rollout = run_episode(
@@ -112,7 +136,8 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
         seed,
         cfg.max_steps,
         settle_steps=1,
-        success=lambda e, openness: criterion(e, openness, cfg.threshold),
+        success=cfg.success,
+        threshold=cfg.threshold,
         spec=spec,
         keep_images=episode < cfg.videos,
     )
@@ -120,9 +145,10 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
         episode=episode,
         seed=seed,
         success=rollout.success,
+        **rollout.final_criteria(),
         steps=rollout.steps,
-        max_door_openness=float(rollout.openness.max()),
         final_door_openness=float(rollout.openness[-1]),
+        **rollout.progress(),
         episode_return=float(rollout.rewards.sum()),
         wall_time_s=rollout.wall_time_s,
     )
@@ -180,11 +206,14 @@ def _validate_sim(cfg: SimEvalConfig):
     if cfg.env not in SUPPORTED_ENVS:
         raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
     get_criterion(cfg.success)
+    check_threshold(cfg.threshold)
+    DoorEnvConfig(placement=cfg.placement)  # unknown placements fail here
     policy = make_policy(cfg.policy)  # fail here, before any output, on a bad policy
     spec = observation_spec(policy, cfg.dataset)
     if hasattr(policy, "config"):  # a LeRobot policy: its inputs must be in the spec
         provided = {
             "observation.state",
+            *([ENVIRONMENT_STATE] if spec.environment_state else []),
             *spec.handle_keys,
             *(f"observation.images.{c}" for c in spec.cameras),
         }
@@ -219,7 +248,7 @@ def eval_sim(cfg: SimEvalConfig, on_episode: Callable[[EpisodeResult], None] | N
                         )
             if on_episode:
                 on_episode(result)
-        pq.write_table(pa.Table.from_pylist([asdict(r) for r in results]), tmp / "episodes.parquet")
+        pq.write_table(episodes_table(results), tmp / "episodes.parquet")
         if cfg.rrd:
             _log_rollouts(tmp / "eval.rrd", kept)
         summary = sim_summary(cfg, results, spec)
@@ -227,10 +256,42 @@ def eval_sim(cfg: SimEvalConfig, on_episode: Callable[[EpisodeResult], None] | N
     return summary
 
 
+def episodes_table(results: list[EpisodeResult]) -> pa.Table:
+    """``episodes.parquet``'s table (explicit types: a column of None stays an int column)."""
+    schema = pa.schema(
+        [(f.name, _ARROW_TYPES[str(f.type)]) for f in EpisodeResult.__dataclass_fields__.values()]
+    )
+    return pa.Table.from_pylist([asdict(r) for r in results], schema=schema)
+
+
+_ARROW_TYPES = {
+    "int": pa.int64(),
+    "bool": pa.bool_(),
+    "float": pa.float64(),
+    "int | None": pa.int64(),
+}
+
+
+def _progress_summary(results: list[EpisodeResult]) -> dict:
+    """Progress measures over episodes: medians, and how many closed near the handle."""
+    closed = [r.first_close_near_handle_frame for r in results]
+    reached = [c for c in closed if c is not None]
+    return {
+        "min_handle_distance_m_median": float(
+            np.median([r.min_handle_distance_m for r in results])
+        ),
+        "closed_near_handle_episodes": len(reached),
+        "first_close_near_handle_frame_median": float(np.median(reached)) if reached else None,
+        "max_door_openness_median": float(np.median([r.max_door_openness for r in results])),
+        "max_door_openness_mean": float(np.mean([r.max_door_openness for r in results])),
+    }
+
+
 def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: ObservationSpec) -> dict:
     successes = sum(r.success for r in results)
     interval = wilson_interval(successes, len(results))
     steps = np.array([r.steps for r in results])
+    uses_threshold = USES_THRESHOLD[cfg.success]
     return {
         "kind": "sim",
         "policy": cfg.policy,
@@ -238,19 +299,29 @@ def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: Observat
             "name": cfg.env,
             "task": "robosuite Door, Panda, OSC_POSE delta, 20 Hz",
             "max_steps": cfg.max_steps,
+            "placement": cfg.placement,
+            "placement_ranges": DoorEnvConfig(placement=cfg.placement).to_dict()[
+                "placement_ranges"
+            ],
         },
         "observation": {
             "state_names": list(spec.state_names),
             "cameras": list(spec.cameras),
             "image_size": spec.image_size,
+            "environment_state": spec.environment_state,
         },
         "criterion": cfg.success,
-        "threshold": cfg.threshold,
+        "threshold": cfg.threshold if uses_threshold else None,
+        "criterion_definition": get_criterion(cfg.success).__doc__.strip(),
         "episodes": len(results),
         "seeds": [r.seed for r in results],
         "successes": successes,
         "success_rate": interval.estimate,
         "success_rate_wilson95": [interval.low, interval.high],
+        "successes_by_criterion": {
+            name: sum(getattr(r, criterion_column(name)) for r in results) for name in CRITERIA
+        },
+        "progress": _progress_summary(results),
         "steps_mean": float(steps.mean()),
         "steps_median": float(np.median(steps)),
     }
@@ -297,6 +368,8 @@ def _dataset_observations(view: DatasetView, episode: int, spec: ObservationSpec
         if key not in view.features:
             raise ObservationError(f"{view.root}: the policy needs {key}, which the dataset lacks")
         columns[key] = view.column(episode, key).reshape(len(state), -1).astype(np.float32)
+    if spec.environment_state:
+        columns[ENVIRONMENT_STATE] = _environment_state_column(view, episode, spec, len(state))
     ep = view.episode(episode)
     for cam in spec.cameras:
         key = f"observation.images.{cam}"
@@ -304,6 +377,42 @@ def _dataset_observations(view: DatasetView, episode: int, spec: ObservationSpec
             raise ObservationError(f"{view.root}: the policy needs {key}, which the dataset lacks")
         columns[key] = read_video_frames(*ep.videos[key])
     return [{k: v[t] for k, v in columns.items()} for t in range(len(state))]
+
+
+def _environment_state_column(
+    view: DatasetView, episode: int, spec: ObservationSpec, frames: int
+) -> np.ndarray:
+    """(T, E) float32 ``observation.environment_state`` in ``spec``'s name order, from the
+    dataset's own column (reordered by its names) or from its separate handle features."""
+    if ENVIRONMENT_STATE in view.features:
+        names = _feature_names(view.features[ENVIRONMENT_STATE]) or list(spec.environment_state)
+        missing = [n for n in spec.environment_state if n not in names]
+        if missing:
+            raise ObservationError(
+                f"{view.root}: {ENVIRONMENT_STATE} lacks the policy's names {missing}"
+            )
+        values = view.column(episode, ENVIRONMENT_STATE).reshape(frames, -1)
+        return values[:, [names.index(n) for n in spec.environment_state]].astype(np.float32)
+    from extractors.handle_features import HANDLE_FEATURE_NAMES
+
+    by_name = {}
+    for key, names in HANDLE_FEATURE_NAMES.items():
+        if key in view.features:
+            values = view.column(episode, key).reshape(frames, -1)
+            by_name.update({n: values[:, i] for i, n in enumerate(names)})
+    missing = [n for n in spec.environment_state if n not in by_name]
+    if missing:
+        raise ObservationError(
+            f"{view.root}: the policy needs {ENVIRONMENT_STATE} {missing}, which the dataset lacks"
+        )
+    return np.stack([by_name[n] for n in spec.environment_state], axis=1).astype(np.float32)
+
+
+def _feature_names(spec: dict) -> list[str]:
+    names = spec.get("names")
+    if isinstance(names, dict):
+        names = next(iter(names.values()), None)
+    return list(names or [])
 
 
 def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> OfflineEpisode:

@@ -32,9 +32,8 @@ def test_expert_opens_the_door_in_most_seeds(tmp_path):
     assert low <= summary["success_rate"] <= high
     rows = pq.read_table(tmp_path / "expert" / "episodes.parquet").to_pylist()
     assert [r["seed"] for r in rows] == list(range(1000, 1020))
-    assert all(
-        r["max_door_openness"] >= 0.75 for r in rows if r["success"]
-    )  # hinge > 0.3 of 0.4 rad
+    # the task's success: the door at >= 90% of its range when the episode ends
+    assert all(r["final_door_openness"] >= 0.9 for r in rows if r["success"])
 
 
 def test_zero_policy_never_succeeds_and_compare_is_paired(tmp_path):
