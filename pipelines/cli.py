@@ -381,15 +381,28 @@ def eval_offline_cmd(
     dataset: Annotated[Path, typer.Option(help="Dataset with the held-out demonstrations.")],
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     episodes: Annotated[str | None, typer.Option(help="Episodes to score, e.g. 15-19.")] = None,
+    allow_training_episodes: Annotated[
+        bool,
+        typer.Option(
+            help="Score episodes the checkpoint was trained on (flagged in the summary) "
+            "instead of refusing."
+        ),
+    ] = False,
 ) -> None:
-    """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
-    units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
+    """Score a policy's actions against recorded ones of held-out episodes (checked against
+    the checkpoint's train_config.json): one-step, whole-chunk-at-every-frame and open-loop
+    queue errors, per dimension in action units and normalised, gripper accuracy and balanced
+    accuracy, and the constant-predictor baseline beside each."""
     from evaluators.policies.registry import PolicySpecError
     from pipelines.augment import parse_episode_spec
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
 
     cfg = OfflineEvalConfig(
-        policy=policy, dataset=dataset, out=out, episodes=parse_episode_spec(episodes)
+        policy=policy,
+        dataset=dataset,
+        out=out,
+        episodes=parse_episode_spec(episodes),
+        allow_training_episodes=allow_training_episodes,
     )
     try:
         with progress_bar() as bar:
@@ -398,28 +411,61 @@ def eval_offline_cmd(
             summary = eval_offline(cfg, on_episode=lambda ep: bar.update(task, advance=1))
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
-    console.print(
-        f"wrote {out}: {policy} action MSE {summary['mse_mean']:.4g}, gripper accuracy "
-        f"{summary['gripper_accuracy']:.1%} over {len(summary['episodes'])} episodes"
-    )
+    console.print(offline_report(summary, out), markup=False)
+
+
+def offline_report(summary: dict, out: Path) -> str:
+    """The lines ``eval offline`` prints: each error under its name, beside the baseline."""
+    base = summary["baseline_constant"]
+    lines = [f"wrote {out}: {summary['policy']} over {len(summary['episodes'])} episodes"]
+    for name, e in summary["errors"].items():
+        balanced = e["gripper_balanced_accuracy"]
+        lines.append(
+            f"  {name}: nmse {e['nmse_mean']:.3g} (constant {base['nmse_mean']:.3g}), arm mse "
+            f"{e['arm_mse_mean']:.3g} (constant {base['arm_mse_mean']:.3g}), gripper accuracy "
+            f"{e['gripper_accuracy']:.1%} (constant {base['gripper_accuracy']:.1%}), balanced "
+            + (f"{balanced:.1%} (constant 50.0%)" if balanced is not None else "n/a")
+        )
+    held = summary["held_out"]
+    if held.get("checked") and not held["held_out"]:
+        lines.append(
+            f"  WARNING: scored episodes {held['scored_training_episodes']} are training episodes"
+        )
+    elif not held.get("checked"):
+        lines.append(f"  held-out not checked: {held['reason']}")
+    return "\n".join(lines)
 
 
 @eval_app.command("compare")
 def eval_compare_cmd(
     run_a: Annotated[Path, typer.Argument(help="First eval run folder.")],
     run_b: Annotated[Path, typer.Argument(help="Second eval run folder.")],
+    format: Annotated[str, typer.Option(help="table or json.")] = "table",
 ) -> None:
     """Paired comparison on shared seeds: success difference with Newcombe's 95% interval and
     the exact McNemar p-value; for offline runs, per-dimension error differences."""
     import json
 
-    from pipelines.evaluate import compare_runs
+    from rich.table import Table
+    from rich.text import Text
 
+    from pipelines.evaluate import compare_rows, compare_runs
+
+    if format not in ("table", "json"):
+        _fail(f"unknown format {format!r}; use table or json")
     try:
         result = compare_runs(run_a, run_b)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         _fail(str(exc))
-    typer.echo(json.dumps(result, indent=2))
+    if format == "json":
+        typer.echo(json.dumps(result, indent=2))
+        return
+    table = Table(title=f"eval compare ({result['kind']})")
+    table.add_column("figure")
+    table.add_column("value")
+    for figure, value in compare_rows(result):
+        table.add_row(Text(figure), Text(value))
+    console.print(table)
 
 
 @app.command()

@@ -7,8 +7,9 @@ simulation, ``videos/`` of the first K episodes and an optional ``eval.rrd``.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,13 @@ from evaluators.criteria import (
     get_criterion,
 )
 from evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
-from evaluators.offline import OfflineScores, phases_of, score_actions
+from evaluators.offline import (
+    chunk_mse_by_horizon,
+    chunk_targets,
+    constant_baseline,
+    phases_of,
+    score_actions,
+)
 from evaluators.rollout import Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig
 from evaluators.stats import (
@@ -327,7 +334,7 @@ def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: Observat
     }
 
 
-# --- offline ----------------------------------------------------------------------------
+# --- offline ---------------------------------------------------------------------------
 
 
 @dataclass
@@ -336,15 +343,25 @@ class OfflineEvalConfig:
     dataset: Path
     out: Path
     episodes: list[int] | None = None
+    # score episodes the checkpoint was trained on (flagged in the summary) instead of refusing
+    allow_training_episodes: bool = False
 
 
 @dataclass
 class OfflineEpisode:
+    """Predictions for one episode of T frames, A action dims, chunks of H steps.
+
+    recorded, one_step: (T, A) action units; phases: (T,) indices into ``PHASES``;
+    open_loop: (T, A) what the policy's queue executed stepping through the episode (chunking
+    policies only); chunks: (T, H, A) the chunk predicted from every frame (chunking only).
+    """
+
     episode: int
-    predicted: np.ndarray  # (T, 7)
-    recorded: np.ndarray  # (T, 7)
-    phases: np.ndarray  # (T,) int, index into PHASES
-    chunk_errors: list[np.ndarray] = field(default_factory=list)  # each (H,) per-step MSE
+    recorded: np.ndarray
+    phases: np.ndarray
+    one_step: np.ndarray
+    open_loop: np.ndarray | None = None
+    chunks: np.ndarray | None = None
 
 
 def _episode_openness(view: DatasetView, episode: int) -> np.ndarray:
@@ -415,39 +432,161 @@ def _feature_names(spec: dict) -> list[str]:
     return list(names or [])
 
 
+def _action(policy, observation: dict, width: int, episode: int, frame: int) -> np.ndarray:
+    """The policy's action for one frame, checked against the dataset's action width."""
+    action = np.asarray(policy.act(observation), dtype=np.float64).reshape(-1)
+    if action.shape != (width,):
+        raise EvalError(
+            f"{policy.name}: predicts {action.size}-d actions but the dataset's action has "
+            f"{width} dims (episode {episode}, frame {frame})"
+        )
+    return action
+
+
+def _sim_predictions(policy, view: DatasetView, episode: int, env, width: int) -> np.ndarray:
+    """(T, A) actions of a policy that reads the simulator, from each saved state in turn."""
+    from extractors.scene import read_model_xml
+
+    extras = view.extras(episode)
+    env.reset_from_xml_string(read_model_xml(extras.model_path))
+    policy.reset(env)
+    out = []
+    for t in range(view.episode(episode).length):
+        env.sim.set_state_from_flattened(extras.states[t])
+        env.sim.forward()
+        out.append(_action(policy, {}, width, episode, t))
+    return np.stack(out)
+
+
 def _offline_episode(policy, view: DatasetView, episode: int, env=None) -> OfflineEpisode:
     recorded = view.column(episode, "action")
-    openness = _episode_openness(view, episode)
-    phases = phases_of(openness, recorded[:, -1])
-    predicted = np.empty_like(recorded)
-    chunks: list[np.ndarray] = []
+    width = recorded.shape[1]
+    phases = phases_of(_episode_openness(view, episode), recorded[:, -1])
     if getattr(policy, "needs_sim", False):
-        from extractors.scene import read_model_xml
+        one_step = _sim_predictions(policy, view, episode, env, width)
+        return OfflineEpisode(episode, recorded, phases, one_step)
+    spec = (
+        policy.observation_spec(view.fps)
+        if hasattr(policy, "observation_spec")
+        else ObservationSpec(cameras=())
+    )
+    observations = _dataset_observations(view, episode, spec)
+    policy.reset(None)
+    acted = np.stack([_action(policy, o, width, episode, t) for t, o in enumerate(observations)])
+    if not hasattr(policy, "predict_chunk"):
+        return OfflineEpisode(episode, recorded, phases, acted)
+    chunks = np.stack([policy.predict_chunk(o) for o in observations])
+    return OfflineEpisode(episode, recorded, phases, chunks[:, 0], acted, chunks)
 
-        extras = view.extras(episode)
-        env.reset_from_xml_string(read_model_xml(extras.model_path))
-        policy.reset(env)
-        for t in range(len(recorded)):
-            env.sim.set_state_from_flattened(extras.states[t])
-            env.sim.forward()
-            predicted[t] = policy.act({})
-    else:
-        spec = (
-            policy.observation_spec(view.fps)
-            if hasattr(policy, "observation_spec")
-            else ObservationSpec(cameras=())
+
+@dataclass
+class TrainingRecord:
+    """What a checkpoint's ``train_config.json`` says it was trained on."""
+
+    path: Path
+    dataset_root: Path | None
+    episodes: list[int] | None  # None: every episode of the dataset
+    eval_split: float
+
+
+def read_training_record(policy) -> TrainingRecord | None:
+    """The training dataset and episodes of a LeRobot checkpoint (``train_config.json`` beside
+    its weights, as lerobot-train writes it); None for policies without one. The file is data:
+    only its ``dataset`` fields are read."""
+    folder = getattr(policy, "path", None)
+    if folder is None or not (Path(folder) / "train_config.json").is_file():
+        return None
+    path = Path(folder) / "train_config.json"
+    try:
+        dataset = json.loads(path.read_text(encoding="utf-8")).get("dataset") or {}
+        episodes = dataset.get("episodes")
+        episodes = None if episodes is None else [int(e) for e in episodes]
+        split = float(dataset.get("eval_split") or 0.0)
+        root = Path(dataset["root"]) if dataset.get("root") else None
+    except (OSError, ValueError, TypeError, AttributeError) as exc:
+        raise EvalError(f"{path}: cannot read the training episodes: {exc}") from exc
+    return TrainingRecord(path, root, episodes, split)
+
+
+def _trained_episodes(record: TrainingRecord, view: DatasetView) -> list[int]:
+    """The episodes lerobot-train trained on: its list (or all), less the last
+    ceil(n * eval_split) per task that lerobot's ``make_train_eval_datasets`` holds out."""
+    episodes = record.episodes or [e.index for e in view.episodes]
+    if record.eval_split <= 0:
+        return sorted(episodes)
+    by_task: dict[str, list[int]] = {}
+    for ep in episodes:
+        tasks = view.episode(ep).tasks
+        by_task.setdefault(tasks[0] if tasks else "", []).append(ep)
+    kept = []
+    for eps in by_task.values():
+        kept += eps[: len(eps) - math.ceil(len(eps) * record.eval_split)]
+    return sorted(kept)
+
+
+def held_out_check(cfg: OfflineEvalConfig, view: DatasetView, episodes: list[int], policy) -> dict:
+    """Whether the scored episodes are held out from the checkpoint's training episodes.
+
+    Raises ``EvalError`` when they overlap, unless ``cfg.allow_training_episodes`` (then the
+    summary flags it). Returns the record for the summary's ``held_out`` entry.
+    """
+    record = read_training_record(policy)
+    if record is None:
+        return {"checked": False, "reason": "the policy records no training episodes"}
+    same = record.dataset_root is not None and (
+        record.dataset_root.resolve() == Path(cfg.dataset).resolve()
+    )
+    if not same:
+        return {
+            "checked": False,
+            "reason": f"trained on {record.dataset_root}, scored on another dataset",
+            "train_config": str(record.path),
+        }
+    trained = _trained_episodes(record, view)
+    overlap = sorted(set(trained) & set(episodes))
+    if overlap and not cfg.allow_training_episodes:
+        raise EvalError(
+            f"{record.path}: the checkpoint was trained on episodes {_spec(overlap)} of "
+            f"{cfg.dataset}, which are among the scored ones; score held-out episodes "
+            f"(not {_spec(trained)}) or pass --allow-training-episodes"
         )
-        observations = _dataset_observations(view, episode, spec)
-        policy.reset(None)
-        for t, obs in enumerate(observations):
-            predicted[t] = policy.act(obs)
-        if hasattr(policy, "predict_chunk"):
-            step = policy.chunk_stride
-            for t in range(0, len(recorded), step):
-                chunk = policy.predict_chunk(observations[t])
-                horizon = min(len(chunk), len(recorded) - t)
-                chunks.append(((chunk[:horizon] - recorded[t : t + horizon]) ** 2).mean(axis=1))
-    return OfflineEpisode(episode, predicted, recorded, phases, chunks)
+    return {
+        "checked": True,
+        "held_out": not overlap,
+        "training_episodes": trained,
+        "scored_training_episodes": overlap,
+        "train_config": str(record.path),
+    }
+
+
+def _spec(episodes: list[int]) -> str:
+    """``0-3,7`` for [0, 1, 2, 3, 7]."""
+    parts, start = [], None
+    for i, ep in enumerate(episodes):
+        if start is None:
+            start = ep
+        if i + 1 == len(episodes) or episodes[i + 1] != ep + 1:
+            parts.append(str(start) if start == ep else f"{start}-{ep}")
+            start = None
+    return ",".join(parts)
+
+
+def _action_stats(view: DatasetView) -> tuple[np.ndarray, np.ndarray]:
+    """(A,) mean and std of the dataset's recorded actions over all its frames."""
+    actions = np.concatenate([view.column(e.index, "action") for e in view.episodes])
+    return actions.mean(axis=0), actions.std(axis=0)
+
+
+def _check_action_width(policy, view: DatasetView) -> int:
+    width = int(view.features["action"]["shape"][0])
+    config = getattr(policy, "config", None)
+    declared = getattr(config, "output_features", {}).get("action") if config else None
+    if declared is not None and tuple(declared.shape) != (width,):
+        raise EvalError(
+            f"{policy.name}: its action has {list(declared.shape)} dims but {view.root}'s "
+            f"action has {width} ({', '.join(view.features['action'].get('names') or [])})"
+        )
+    return width
 
 
 def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
@@ -459,12 +598,15 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
     for ep in episodes:
         view.episode(ep)  # raises for episodes that do not exist
     policy = make_policy(cfg.policy)
+    _check_action_width(policy, view)
+    held_out = held_out_check(cfg, view, episodes, policy)
     env = None
     if getattr(policy, "needs_sim", False):
         from evaluators.sim_env import make_door_env
 
         env = make_door_env(DoorEnvConfig(cameras=()))
     names = list(view.features["action"].get("names") or ACTION_NAMES)
+    mean, std = _action_stats(view)
     with atomic_output_dir(Path(cfg.out)) as tmp:
         tmp.mkdir(parents=True)
         scored: list[OfflineEpisode] = []
@@ -472,37 +614,81 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
         for ep in episodes:
             result = _offline_episode(policy, view, ep, env)
             scored.append(result)
-            s = score_actions(result.predicted, result.recorded, result.phases, names)
-            rows.append({"episode": ep, "frames": len(result.recorded), **s.flat()})
+            rows.append(_offline_row(result, names, mean, std))
             if on_episode:
                 on_episode(ep)
         pq.write_table(pa.Table.from_pylist(rows), tmp / "episodes.parquet")
-        total = score_actions(
-            np.concatenate([r.predicted for r in scored]),
-            np.concatenate([r.recorded for r in scored]),
-            np.concatenate([r.phases for r in scored]),
-            names,
-        )
-        summary = offline_summary(cfg, episodes, total, scored)
+        summary = offline_summary(cfg, episodes, scored, names, (mean, std))
+        summary["held_out"] = held_out
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
+def _offline_row(r: OfflineEpisode, names: list[str], mean: np.ndarray, std: np.ndarray) -> dict:
+    row = {"episode": r.episode, "frames": len(r.recorded)}
+    row.update(score_actions(r.one_step, r.recorded, r.phases, names, std).flat("one_step"))
+    if r.open_loop is not None:
+        row.update(
+            score_actions(r.open_loop, r.recorded, r.phases, names, std).flat("open_loop_queue")
+        )
+    baseline = constant_baseline(r.recorded, mean)
+    row.update(score_actions(baseline, r.recorded, r.phases, names, std).flat("baseline_constant"))
+    return row
+
+
+def _chunk_pairs(scored: list[OfflineEpisode]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (chunk step prediction, recorded action, phase of the predicted frame) pair of
+    the chunks predicted at every frame: (N, H, A), (N, H, A) with NaN past an episode's end,
+    and (N, H) phases."""
+    preds, targets, phases = [], [], []
+    for r in scored:
+        pred, target = chunk_targets(r.chunks, r.recorded)
+        frames, horizon = pred.shape[:2]
+        index = np.minimum(np.arange(frames)[:, None] + np.arange(horizon)[None, :], frames - 1)
+        preds.append(pred)
+        targets.append(target)
+        phases.append(r.phases[index])
+    return np.concatenate(preds), np.concatenate(targets), np.concatenate(phases)
+
+
 def offline_summary(
-    cfg: OfflineEvalConfig, episodes: list[int], total: OfflineScores, scored: list[OfflineEpisode]
+    cfg: OfflineEvalConfig,
+    episodes: list[int],
+    scored: list[OfflineEpisode],
+    names: list[str],
+    action_stats: tuple[np.ndarray, np.ndarray],
 ) -> dict:
-    summary = {
+    """Each error under its own name (see ``evaluators.offline``), with the constant baseline."""
+    mean, std = action_stats
+    recorded = np.concatenate([r.recorded for r in scored])
+    phases = np.concatenate([r.phases for r in scored])
+    one_step = np.concatenate([r.one_step for r in scored])
+    errors = {"one_step": score_actions(one_step, recorded, phases, names, std).to_dict()}
+    summary: dict = {
         "kind": "offline",
         "policy": cfg.policy,
         "dataset": str(cfg.dataset),
         "episodes": episodes,
+        "action_names": names,
+        "action_mean": mean.tolist(),
+        "action_std": std.tolist(),
+        "normalisation": "nmse = mse / std**2 of the dataset's actions, per dimension",
     }
-    summary.update(total.to_dict())
-    chunks = [c for r in scored for c in r.chunk_errors]
-    if chunks:
-        horizon = max(len(c) for c in chunks)
-        by_step = [float(np.mean([c[h] for c in chunks if len(c) > h])) for h in range(horizon)]
-        summary["chunk_mse_by_horizon"] = by_step
+    if scored[0].chunks is not None:
+        open_loop = np.concatenate([r.open_loop for r in scored])
+        errors["open_loop_queue"] = score_actions(open_loop, recorded, phases, names, std).to_dict()
+        pred, target, pair_phases = _chunk_pairs(scored)
+        valid = ~np.isnan(target[..., 0])
+        errors["chunk_every_frame"] = score_actions(
+            pred[valid], target[valid], pair_phases[valid], names, std
+        ).to_dict()
+        summary["chunk_mse_by_horizon"] = chunk_mse_by_horizon(pred, target, std)
+    summary["errors"] = errors
+    baseline = constant_baseline(recorded, mean)
+    summary["baseline_constant"] = score_actions(baseline, recorded, phases, names, std).to_dict()
+    # earlier key names, kept for readers of older runs: the one-step figures
+    summary["mse_mean"] = float(np.mean(list(errors["one_step"]["mse"].values())))
+    summary["gripper_accuracy"] = errors["one_step"]["gripper_accuracy"]
     return summary
 
 
@@ -552,11 +738,44 @@ def compare_runs(run_a: Path, run_b: Path) -> dict:
     shared = sorted(set(rows_a) & set(rows_b))
     if not shared:
         raise EvalError("the runs share no episodes")
+    first_a, first_b = rows_a[shared[0]], rows_b[shared[0]]
     keys = [
-        k for k in rows_a[shared[0]] if k.startswith(("mse/", "l1/")) and k in rows_b[shared[0]]
+        k
+        for k in first_a
+        if k.startswith("one_step/")
+        and ("/mse/" in k or "/nmse" in k or "/l1/" in k or k.endswith("arm_mse_mean"))
+        and isinstance(first_a[k], float)
+        and isinstance(first_b.get(k), float)
     ]
     out["shared_episodes"] = len(shared)
     out["difference_a_minus_b"] = {
         k: float(np.mean([rows_a[e][k] - rows_b[e][k] for e in shared])) for k in keys
     }
     return out
+
+
+def compare_rows(result: dict) -> list[tuple[str, str]]:
+    """``compare_runs``' result as (figure, value) rows for a table."""
+    rows = [
+        (
+            "runs",
+            f"A = {result['a']} ({result['policy_a']}); B = {result['b']} ({result['policy_b']})",
+        )
+    ]
+    if result["kind"] == "sim":
+        low, high = result["difference_newcombe95"]
+        rows += [
+            ("shared seeds", str(result["shared_seeds"])),
+            ("success rate A", f"{result['success_rate_a']:.1%}"),
+            ("success rate B", f"{result['success_rate_b']:.1%}"),
+            ("A - B (Newcombe 95%)", f"{result['difference']:+.1%} [{low:+.1%}, {high:+.1%}]"),
+            (
+                "discordant (only A / only B)",
+                f"{result['discordant']['only_a']} / {result['discordant']['only_b']}",
+            ),
+            ("exact McNemar p", f"{result['mcnemar_exact_p']:.3g}"),
+        ]
+        return rows
+    rows.append(("shared episodes", str(result["shared_episodes"])))
+    rows += [(f"A - B {k}", f"{v:+.4g}") for k, v in result["difference_a_minus_b"].items()]
+    return rows

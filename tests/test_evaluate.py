@@ -71,16 +71,18 @@ def test_offline_expert_matches_its_own_demonstrations(door_dataset, tmp_path):
     summary = eval_offline(
         OfflineEvalConfig(policy="expert", dataset=door_dataset, out=tmp_path / "off", episodes=[2])
     )
-    assert summary["mse_mean"] < 1e-6
-    assert summary["gripper_accuracy"] == 1.0
-    assert set(summary["phase_frames"]) == {"approach", "grasp", "door moving"}
-    assert all(v > 0 for v in summary["phase_frames"].values())
+    one_step = summary["errors"]["one_step"]
+    assert max(one_step["mse"].values()) < 1e-6 and one_step["nmse_mean"] < 1e-4
+    assert one_step["gripper_accuracy"] == 1.0 and one_step["gripper_balanced_accuracy"] == 1.0
+    assert set(one_step["phase_frames"]) == {"approach", "grasp", "door moving"}
+    assert all(v > 0 for v in one_step["phase_frames"].values())
+    assert "chunk_every_frame" not in summary["errors"]  # the expert does not chunk
     zero = eval_offline(
         OfflineEvalConfig(policy="zero", dataset=door_dataset, out=tmp_path / "zero", episodes=[2])
     )
-    assert zero["mse_mean"] > 0.01
+    assert zero["errors"]["one_step"]["arm_mse_mean"] > 0.01
     diff = compare_runs(tmp_path / "off", tmp_path / "zero")
-    assert diff["difference_a_minus_b"]["mse/delta_eef_y"] < 0
+    assert diff["difference_a_minus_b"]["one_step/mse/delta_eef_y"] < 0
 
 
 @pytest.fixture(scope="module")
@@ -97,9 +99,11 @@ def test_trained_lerobot_policy_scores_offline_and_in_sim(act_checkpoint, door_d
     ).exists()
     spec = f"lerobot:{act_checkpoint}"
     offline = eval_offline(
-        OfflineEvalConfig(policy=spec, dataset=door_dataset, out=tmp_path / "off", episodes=[0])
+        OfflineEvalConfig(policy=spec, dataset=door_dataset, out=tmp_path / "off", episodes=[2])
     )
-    assert offline["mse_mean"] > 0 and len(offline["chunk_mse_by_horizon"]) == 10
+    assert offline["held_out"]["checked"] and offline["held_out"]["held_out"]
+    assert offline["errors"]["one_step"]["nmse_mean"] > 0
+    assert len(offline["chunk_mse_by_horizon"]["nmse_mean"]) == 10
     sim = eval_sim(
         SimEvalConfig(policy=spec, out=tmp_path / "sim", episodes=1, max_steps=12, videos=1)
     )
@@ -160,3 +164,141 @@ def test_live_observation_matches_augment_features(door_dataset, tmp_path):
         np.testing.assert_allclose(live["observation.state"], recorded[t], atol=1e-5)
         np.testing.assert_allclose(live["observation.handle_pos"], live["observation.state"][16:19])
         obs, *_ = env.step(expert.act(live))
+
+
+def test_checkpoint_scored_on_its_training_episodes_is_refused_or_flagged(
+    act_checkpoint, door_dataset, tmp_path
+):
+    spec = f"lerobot:{act_checkpoint}"
+    train_config = json.loads((act_checkpoint / "train_config.json").read_text())
+    assert train_config["dataset"]["episodes"] == [0, 1]
+    with pytest.raises(EvalError, match=r"trained on episodes 0-1 .* --allow-training-episodes"):
+        eval_offline(
+            OfflineEvalConfig(policy=spec, dataset=door_dataset, out=tmp_path / "a", episodes=None)
+        )
+    assert not (tmp_path / "a").exists()
+    flagged = eval_offline(
+        OfflineEvalConfig(
+            policy=spec,
+            dataset=door_dataset,
+            out=tmp_path / "b",
+            episodes=[1],
+            allow_training_episodes=True,
+        )
+    )
+    assert flagged["held_out"]["held_out"] is False
+    assert flagged["held_out"]["scored_training_episodes"] == [1]
+
+
+def test_offline_errors_each_under_its_own_name(act_checkpoint, door_dataset, tmp_path):
+    """One-step = first chunk step from every frame; the whole chunk from every frame; the
+    open-loop queue; normalised by the dataset's action std; constant baseline beside."""
+    import numpy as np
+
+    from evaluators.policies.lerobot_policy import LeRobotPolicy
+    from pipelines.dataset_io import open_dataset
+    from pipelines.evaluate import _dataset_observations
+
+    summary = eval_offline(
+        OfflineEvalConfig(
+            policy=f"lerobot:{act_checkpoint}",
+            dataset=door_dataset,
+            out=tmp_path / "o",
+            episodes=[2],
+        )
+    )
+    errors = summary["errors"]
+    assert set(errors) == {"one_step", "chunk_every_frame", "open_loop_queue"}
+    view = open_dataset(door_dataset)
+    frames = view.episode(2).length
+    horizon = summary["chunk_mse_by_horizon"]
+    assert horizon["pairs"] == [frames - h for h in range(10)]  # a chunk at every frame
+    assert errors["chunk_every_frame"]["frames"] == sum(horizon["pairs"])
+    assert horizon["nmse_mean"][0] == pytest.approx(errors["one_step"]["nmse_mean"])
+    # recompute the one-step error from the policy itself, frame by frame
+    policy = LeRobotPolicy(act_checkpoint)
+    observations = _dataset_observations(view, 2, policy.observation_spec(view.fps))
+    first = np.stack([policy.predict_chunk(o)[0] for o in observations])
+    recorded = view.column(2, "action")
+    expected = ((first - recorded) ** 2).mean(axis=0)
+    assert list(errors["one_step"]["mse"].values()) == pytest.approx(expected, rel=1e-5)
+    std = np.asarray(summary["action_std"])
+    nmse = list(errors["one_step"]["nmse"].values())
+    assert nmse == pytest.approx(expected / std**2, rel=1e-5)
+    # the open-loop queue is a different quantity, not the headline
+    assert errors["open_loop_queue"]["mse"] != errors["one_step"]["mse"]
+
+
+def test_constant_baseline_and_balanced_gripper_accuracy(door_dataset, tmp_path):
+    summary = eval_offline(
+        OfflineEvalConfig(policy="zero", dataset=door_dataset, out=tmp_path / "z")
+    )
+    base, zero = summary["baseline_constant"], summary["errors"]["one_step"]
+    names = summary["action_names"]
+    # the dataset's mean action scored on every frame of the dataset: nmse 1 per arm dim
+    assert [base["nmse"][n] for n in names[:-1]] == pytest.approx([1.0] * 6)
+    # a policy that never closes is right on the open frames only: balanced accuracy 0.5
+    assert zero["gripper_balanced_accuracy"] == 0.5 == base["gripper_balanced_accuracy"]
+    assert 0 < zero["gripper_accuracy"] < 1
+
+
+def wrong_width_policy():
+    """A ``python:`` policy whose actions have 6 dims (the Door dataset's have 7)."""
+    import numpy as np
+
+    class SixDims:
+        name = "six"
+
+        def reset(self, env):
+            return None
+
+        def act(self, observation):
+            return np.zeros(6)
+
+    return SixDims()
+
+
+def test_policy_with_another_action_dimension_is_a_clear_error(door_dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    result = CliRunner().invoke(
+        app,
+        [
+            "eval",
+            "offline",
+            "--policy",
+            f"python:{__name__}:wrong_width_policy",
+            "--dataset",
+            str(door_dataset),
+            "--out",
+            str(tmp_path / "w"),
+            "--episodes",
+            "1",
+        ],
+    )
+    assert result.exit_code == 2, result.output
+    assert "predicts 6-d actions but the dataset's action has 7 dims (episode 1, frame 0)" in (
+        " ".join(result.output.split())
+    )
+    assert not (tmp_path / "w").exists()
+
+
+def test_compare_prints_a_table_and_json_on_request(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    for policy in ("zero", "random"):
+        eval_sim(SimEvalConfig(policy=policy, out=tmp_path / policy, episodes=2, max_steps=5))
+    runner = CliRunner()
+    table = runner.invoke(
+        app, ["eval", "compare", str(tmp_path / "zero"), str(tmp_path / "random")]
+    )
+    assert table.exit_code == 0 and "exact McNemar p" in table.output and "{" not in table.output
+    raw = runner.invoke(
+        app,
+        ["eval", "compare", str(tmp_path / "zero"), str(tmp_path / "random"), "--format", "json"],
+    )
+    assert json.loads(raw.output)["shared_seeds"] == 2
