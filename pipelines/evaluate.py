@@ -86,6 +86,9 @@ class EpisodeResult:
     final_door_openness: float
     min_handle_distance_m: float
     first_close_near_handle_frame: int | None
+    door_pos_x: float  # world position (m) and yaw (rad) of the door body this episode
+    door_pos_y: float
+    door_yaw: float
     episode_return: float
     wall_time_s: float
 
@@ -156,6 +159,9 @@ def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout |
         steps=rollout.steps,
         final_door_openness=float(rollout.openness[-1]),
         **rollout.progress(),
+        door_pos_x=float(rollout.placement["pos"][0]),
+        door_pos_y=float(rollout.placement["pos"][1]),
+        door_yaw=float(rollout.placement["yaw"]),
         episode_return=float(rollout.rewards.sum()),
         wall_time_s=rollout.wall_time_s,
     )
