@@ -96,6 +96,29 @@ class Rollout:
         }
 
 
+class _Recorder:
+    """Per-step lists of one episode, stacked into a ``Rollout`` at the end."""
+
+    def __init__(self, cameras: tuple[str, ...]):
+        self.states, self.proprio, self.actions, self.rewards = [], [], [], []
+        self.openness, self.env_success, self.flags, self.distance = [], [], [], []
+        self.images: dict[str, list] = {cam: [] for cam in cameras}
+
+    def before_action(self, env, obs: dict, proprio: np.ndarray, distance: float) -> None:
+        self.distance.append(distance)
+        self.states.append(flat_state(env))
+        self.proprio.append(proprio)
+        for cam in self.images:
+            self.images[cam].append(np.ascontiguousarray(obs[f"{cam}_image"][::-1]))
+
+    def after_action(self, action, reward: float, status: DoorStatus, success: bool) -> None:
+        self.actions.append(np.asarray(action, dtype=np.float32))
+        self.rewards.append(float(reward))
+        self.openness.append(status.openness)
+        self.env_success.append(status.env_success)
+        self.flags.append(success)
+
+
 def run_episode(
     env,
     cfg: DoorEnvConfig,
@@ -128,52 +151,39 @@ def run_episode(
     doors = discover_doors(model)
     target = build.door_index(doors)
     geoms = handle_geoms(model, doors[target])
-    rec: dict[str, list] = {
-        k: [] for k in ("states", "proprio", "actions", "rewards", "open", "env", "flags", "dist")
-    }
-    images: dict[str, list] = {cam: [] for cam in cfg.cameras} if keep_images else {}
-    model_xml = env.sim.model.get_xml()
-    placement = door_placement(env)
+    rec = _Recorder(cfg.cameras if keep_images else ())
+    model_xml, placement = env.sim.model.get_xml(), door_placement(env)
     settled = 0
     for _ in range(max_steps):
         observation = build(env, obs)  # runs kinematics: the distance below is current
-        rec["dist"].append(handle_distance(model, data, geoms, build.eef))
-        rec["states"].append(flat_state(env))
-        rec["proprio"].append(build.last_proprio)
-        for cam in images:
-            images[cam].append(np.ascontiguousarray(obs[f"{cam}_image"][::-1]))
+        rec.before_action(
+            env, obs, build.last_proprio, handle_distance(model, data, geoms, build.eef)
+        )
         action = np.asarray(policy.act(observation), dtype=np.float64)
         obs, reward, _, _ = env.step(action)
-        rec["actions"].append(action.astype(np.float32))
-        rec["rewards"].append(float(reward))
-        status = DoorStatus(
-            np.array([float(door_openness(data.qpos, d)) for d in doors]),
-            target,
-            robosuite_success(env),
-        )
-        rec["open"].append(status.openness)
-        rec["env"].append(status.env_success)
-        rec["flags"].append(criterion(status, threshold))
-        settled = settled + 1 if rec["flags"][-1] else 0
+        openness = np.array([float(door_openness(data.qpos, d)) for d in doors])
+        status = DoorStatus(openness, target, robosuite_success(env))
+        rec.after_action(action, reward, status, criterion(status, threshold))
+        settled = settled + 1 if rec.flags[-1] else 0
         if settled >= settle_steps:
             break
-    rec["states"].append(flat_state(env))
-    openness_all = np.stack(rec["open"])
+    rec.states.append(flat_state(env))
+    openness_all = np.stack(rec.openness)
     return Rollout(
         seed=seed,
-        states=np.stack(rec["states"]),
-        proprio=np.stack(rec["proprio"]),
-        actions=np.stack(rec["actions"]),
-        images={cam: np.stack(v) for cam, v in images.items()},
-        rewards=np.asarray(rec["rewards"], dtype=np.float32),
+        states=np.stack(rec.states),
+        proprio=np.stack(rec.proprio),
+        actions=np.stack(rec.actions),
+        images={cam: np.stack(v) for cam, v in rec.images.items()},
+        rewards=np.asarray(rec.rewards, dtype=np.float32),
         openness=openness_all[:, target],
-        env_success=np.asarray(rec["env"]),
-        success_flags=np.asarray(rec["flags"]),
+        env_success=np.asarray(rec.env_success),
+        success_flags=np.asarray(rec.flags),
         model_xml=model_xml,
         placement=placement,
         wall_time_s=time.perf_counter() - start,
         openness_all=openness_all,
-        handle_distance=np.asarray(rec["dist"]),
+        handle_distance=np.asarray(rec.distance),
         target_door=target,
         criterion=success,
         threshold=threshold,

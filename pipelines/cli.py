@@ -357,9 +357,18 @@ def eval_sim_cmd(
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
     low, high = summary["success_rate_wilson95"]
+    progress = summary["progress"]
+    criterion = summary["criterion"] + (
+        f" >= {summary['threshold']}" if summary["threshold"] is not None else ""
+    )
     console.print(
-        f"wrote {out}: {policy} success {summary['successes']}/{summary['episodes']} = "
-        f"{summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, {high:.1%}]), median steps {summary['steps_median']:.0f}"
+        f"wrote {out}: {policy} success ({criterion}) {summary['successes']}/"
+        f"{summary['episodes']} = {summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, "
+        f"{high:.1%}]), median steps {summary['steps_median']:.0f}; closed within 2 cm of the "
+        f"handle in {progress['closed_near_handle_episodes']}, median closest approach "
+        f"{progress['min_handle_distance_m_median'] * 100:.1f} cm, median max openness "
+        f"{progress['max_door_openness_median']:.2f}",
+        markup=False,
     )
 
 
