@@ -60,7 +60,14 @@ def handle_distance(
     model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int], grip: Frame
 ) -> float:
     """Distance (m) from the grip site to the nearest handle geom surface, after kinematics."""
-    point = np.asarray(frame_pos(data, grip), dtype=np.float64)
+    return distance_to_geoms(model, data, geoms, np.asarray(frame_pos(data, grip)))
+
+
+def distance_to_geoms(
+    model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int], point: np.ndarray
+) -> float:
+    """Distance (m) from a world point (3,) to the nearest surface of ``geoms`` (0 inside)."""
+    point = np.asarray(point, dtype=np.float64)
     return min(_point_to_geom(model, data, g, point) for g in geoms)
 
 

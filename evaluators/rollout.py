@@ -118,6 +118,28 @@ class _Recorder:
         self.env_success.append(status.env_success)
         self.flags.append(success)
 
+    def rollout(self, seed, target, model_xml, placement, criterion, threshold, start) -> Rollout:
+        openness_all = np.stack(self.openness)
+        return Rollout(
+            seed=seed,
+            states=np.stack(self.states),
+            proprio=np.stack(self.proprio),
+            actions=np.stack(self.actions),
+            images={cam: np.stack(v) for cam, v in self.images.items()},
+            rewards=np.asarray(self.rewards, dtype=np.float32),
+            openness=openness_all[:, target],
+            env_success=np.asarray(self.env_success),
+            success_flags=np.asarray(self.flags),
+            model_xml=model_xml,
+            placement=placement,
+            wall_time_s=time.perf_counter() - start,
+            openness_all=openness_all,
+            handle_distance=np.asarray(self.distance),
+            target_door=target,
+            criterion=criterion,
+            threshold=threshold,
+        )
+
 
 def run_episode(
     env,
@@ -168,23 +190,4 @@ def run_episode(
         if settled >= settle_steps:
             break
     rec.states.append(flat_state(env))
-    openness_all = np.stack(rec.openness)
-    return Rollout(
-        seed=seed,
-        states=np.stack(rec.states),
-        proprio=np.stack(rec.proprio),
-        actions=np.stack(rec.actions),
-        images={cam: np.stack(v) for cam, v in rec.images.items()},
-        rewards=np.asarray(rec.rewards, dtype=np.float32),
-        openness=openness_all[:, target],
-        env_success=np.asarray(rec.env_success),
-        success_flags=np.asarray(rec.flags),
-        model_xml=model_xml,
-        placement=placement,
-        wall_time_s=time.perf_counter() - start,
-        openness_all=openness_all,
-        handle_distance=np.asarray(rec.distance),
-        target_door=target,
-        criterion=success,
-        threshold=threshold,
-    )
+    return rec.rollout(seed, target, model_xml, placement, success, threshold, start)

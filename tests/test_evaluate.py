@@ -302,3 +302,14 @@ def test_compare_prints_a_table_and_json_on_request(tmp_path):
         ["eval", "compare", str(tmp_path / "zero"), str(tmp_path / "random"), "--format", "json"],
     )
     assert json.loads(raw.output)["shared_seeds"] == 2
+
+
+def test_training_episodes_follow_lerobots_eval_split(door_dataset):
+    from pipelines.dataset_io import open_dataset
+    from pipelines.evaluate import TrainingRecord, _trained_episodes
+
+    view = open_dataset(door_dataset)
+    record = TrainingRecord(Path("train_config.json"), door_dataset, None, 0.34)
+    # one task, 3 episodes: lerobot holds out the last ceil(3 * 0.34) = 2
+    assert _trained_episodes(record, view) == [0]
+    assert _trained_episodes(TrainingRecord(record.path, door_dataset, [1, 2], 0.0), view) == [1, 2]

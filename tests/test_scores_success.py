@@ -86,3 +86,31 @@ def test_bad_thresholds_are_refused_before_any_output(tmp_path, threshold):
     assert result.exit_code == 2, result.output
     assert "--threshold must be" in result.output and "Traceback" not in result.output
     assert not out.exists()
+
+
+def test_handle_distance_is_to_the_geometry_not_the_site():
+    import mujoco
+    import numpy as np
+
+    from evaluators.progress import distance_to_geoms, handle_geoms
+    from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
+    from extractors.doors import discover_doors
+    from extractors.handle_features import frame_pos, frame_xaxis
+
+    env = make_door_env(DoorEnvConfig(cameras=()))
+    reset_door_env(env, 3)
+    model, data = env.sim.model._model, env.sim.data._data
+    mujoco.mj_kinematics(model, data)
+    door = discover_doors(model)[0]
+    geoms = handle_geoms(model, door)
+    bar = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "Door_handle")
+    assert bar in geoms
+    # where the expert grasps: 3.5 cm in from the site along the bar, on the geometry
+    grasp = frame_pos(data, door.handle) - 0.035 * frame_xaxis(data, door.handle)
+    assert distance_to_geoms(model, data, geoms, grasp) == 0.0
+    # 5 cm out from the bar's centre along its 2 cm half-height axis: 3 cm from the surface
+    up = data.geom_xmat[bar].reshape(3, 3)[:, 2]
+    assert distance_to_geoms(model, data, [bar], data.geom_xpos[bar] + 0.05 * up) == (
+        pytest.approx(0.03, abs=1e-9)
+    )
+    assert np.linalg.norm(grasp - frame_pos(data, door.handle)) == pytest.approx(0.035)
