@@ -164,11 +164,13 @@ def chunk_mse_by_horizon(
     pred: np.ndarray, target: np.ndarray, action_std: np.ndarray
 ) -> dict[str, list]:
     """Per chunk step h: mse (action units, per dimension), nmse averaged over dimensions, and
-    the number of (frame, h) pairs, from ``chunk_targets``' (N, H, A) arrays (NaN = no pair)."""
+    the number of (frame, h) pairs, from ``chunk_targets``' (N, H, A) arrays (NaN = no pair);
+    steps no episode is long enough for are left out."""
     valid = ~np.isnan(target[..., 0])
     sq = (pred - target) ** 2
     scale = np.maximum(np.asarray(action_std, dtype=np.float64), 1e-8) ** 2
     counts = valid.sum(axis=0)
-    mse = [np.nanmean(sq[:, h], axis=0).tolist() for h in range(sq.shape[1])]
-    nmse = [float(np.nanmean(sq[:, h] / scale)) for h in range(sq.shape[1])]
-    return {"mse_per_dim": mse, "nmse_mean": nmse, "pairs": counts.tolist()}
+    horizons = [h for h in range(sq.shape[1]) if counts[h] > 0]  # longer chunks than episodes
+    mse = [sq[valid[:, h], h].mean(axis=0).tolist() for h in horizons]
+    nmse = [float((sq[valid[:, h], h] / scale).mean()) for h in horizons]
+    return {"mse_per_dim": mse, "nmse_mean": nmse, "pairs": [int(counts[h]) for h in horizons]}

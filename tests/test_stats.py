@@ -57,3 +57,22 @@ def test_invalid_counts():
         wilson_interval(3, 2)
     with pytest.raises(ValueError):
         wilson_interval(0, 0)
+
+
+def test_balanced_accuracy_sees_through_a_constant_gripper():
+    import numpy as np
+
+    from evaluators.offline import balanced_accuracy, chunk_mse_by_horizon, chunk_targets
+
+    recorded = np.array([False] * 52 + [True] * 48)  # 52% open frames
+    always_open = np.zeros(100, dtype=bool)
+    assert np.mean(always_open == recorded) == 0.52
+    assert balanced_accuracy(always_open, recorded) == 0.5
+    assert balanced_accuracy(recorded.copy(), recorded) == 1.0
+    assert balanced_accuracy(always_open, np.zeros(100, dtype=bool)) is None
+    # chunks (T=3, H=2, A=1): step h of the chunk at frame t is compared with frame t + h
+    chunks = np.array([[[1.0], [2.0]], [[2.0], [3.0]], [[3.0], [9.0]]])
+    pred, target = chunk_targets(chunks, np.array([[1.0], [2.0], [4.0]]))
+    by_h = chunk_mse_by_horizon(pred, target, np.ones(1))
+    assert by_h["pairs"] == [3, 2]
+    assert by_h["mse_per_dim"] == [[1 / 3], [0.5]]
