@@ -37,12 +37,13 @@ ACTION_UNITS = (
 SUPPORTED_ENVS = ("door",)
 # door placement ranges (x m, y m, yaw rad), relative to the table centre. "default": a little
 # wider than robosuite's own; "wide": wide enough that a policy blind to the door cannot
-# memorise where the handle is. Measured on seeds 1000-1019 (settle 1 step, 200 steps max):
-# expert 20/20 default, 19/20 wide; one expert episode's actions replayed open-loop on the
-# other 18 seeds (a blind policy), twice: 20/36 default, 2/36 wide.
+# memorise where the handle is. Measured with benchmarks/placement_success.py (200 steps max):
+# the scripted expert opens the door (>= 0.9) in 20/20 default and 19/20 wide episodes of seeds
+# 1000-1019, 37/40 wide of seeds 0-39; a blind policy (one expert episode's actions replayed
+# open loop on the other seeds, twice) in 20/36 default, 5/36 and 8/76 wide.
 PLACEMENTS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
     "default": ((0.05, 0.11), (-0.04, 0.04), (-np.pi / 2.0 - 0.25, -np.pi / 2.0 + 0.05)),
-    "wide": ((-0.02, 0.18), (-0.22, 0.22), (-np.pi / 2.0 - 0.35, -np.pi / 2.0 + 0.30)),
+    "wide": ((0.03, 0.21), (-0.26, 0.26), (-np.pi / 2.0 - 0.30, -np.pi / 2.0 + 0.30)),
 }
 
 
