@@ -291,13 +291,18 @@ def card(
         if check:
             diff = check_card(path)
             if diff:
-                console.print(f"[bold red]card does not match the data[/] in {path}:")
+                console.print(
+                    f"card does not match the data in {path}:", style="bold red", markup=False
+                )
                 console.print("\n".join(diff[:40]), markup=False)
                 raise typer.Exit(code=1)
-            console.print(f"{path / 'README.md'} matches the data")
+            console.print(
+                f"{path / 'README.md'} matches the data (figures recomputed from the data)",
+                markup=False,
+            )
             return
-        console.print(f"wrote {write_card(path)}")
-    except DatasetError as exc:
+        console.print(f"wrote {write_card(path)}", markup=False)
+    except (DatasetError, ValueError) as exc:
         _fail(str(exc))
 
 
@@ -467,11 +472,18 @@ def eval_sim_cmd(
     shard_size: ShardSizeOpt = None,
     resume: ResumeOpt = False,
     success: Annotated[
-        str, typer.Option(help="Success criterion: env, any-door or all-doors.")
-    ] = "env",
+        str,
+        typer.Option(
+            help="Success criterion: target-door (the task's: target door >= threshold of its "
+            "range), any-door, all-doors, or env (robosuite's own, hinge > 0.3 rad)."
+        ),
+    ] = "target-door",
     threshold: Annotated[
-        float, typer.Option(help="Openness threshold of any-door/all-doors.")
+        float, typer.Option(help="Openness threshold in (0, 1] of the door criteria.")
     ] = 0.9,
+    placement: Annotated[
+        str, typer.Option(help="Door placement ranges: default or wide.")
+    ] = "default",
     videos: Annotated[int, typer.Option(min=0, help="Write videos of the first K episodes.")] = 0,
     rrd: Annotated[
         bool, typer.Option(help="Also write a Rerun recording of the rollouts.")
@@ -505,15 +517,25 @@ def eval_sim_cmd(
         ray_address=ray_address,
         resume=resume,
         shard_size=shard_size,
+        placement=placement,
     )
     try:
         summary = eval_sim_with_progress(cfg, eval_sim)
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
     low, high = summary["success_rate_wilson95"]
+    progress = summary["progress"]
+    criterion = summary["criterion"] + (
+        f" >= {summary['threshold']}" if summary["threshold"] is not None else ""
+    )
     console.print(
-        f"wrote {out}: {policy} success {summary['successes']}/{summary['episodes']} = "
-        f"{summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, {high:.1%}]), median steps {summary['steps_median']:.0f}"
+        f"wrote {out}: {policy} success ({criterion}) {summary['successes']}/"
+        f"{summary['episodes']} = {summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, "
+        f"{high:.1%}]), median steps {summary['steps_median']:.0f}; closed within 2 cm of the "
+        f"handle in {progress['closed_near_handle_episodes']}, median closest approach "
+        f"{progress['min_handle_distance_m_median'] * 100:.1f} cm, median max openness "
+        f"{progress['max_door_openness_median']:.2f}",
+        markup=False,
     )
 
 
@@ -536,16 +558,29 @@ def eval_offline_cmd(
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     episodes: Annotated[str | None, typer.Option(help="Episodes to score, e.g. 15-19.")] = None,
     trust_remote_code: TrustRemoteCode = False,
+    allow_training_episodes: Annotated[
+        bool,
+        typer.Option(
+            help="Score episodes the checkpoint was trained on (flagged in the summary) "
+            "instead of refusing."
+        ),
+    ] = False,
 ) -> None:
-    """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
-    units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
+    """Score a policy's actions against recorded ones of held-out episodes (checked against
+    the checkpoint's train_config.json): one-step, whole-chunk-at-every-frame and open-loop
+    queue errors, per dimension in action units and normalised, gripper accuracy and balanced
+    accuracy, and the constant-predictor baseline beside each."""
     from evaluators.policies.registry import PolicySpecError
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
 
     cfg = OfflineEvalConfig(
-        policy=policy, dataset=dataset, out=out, episodes=parse_episode_spec(episodes)
+        policy=policy,
+        dataset=dataset,
+        out=out,
+        episodes=parse_episode_spec(episodes),
+        allow_training_episodes=allow_training_episodes,
     )
     try:
         with progress_bar() as bar:
@@ -554,28 +589,61 @@ def eval_offline_cmd(
             summary = eval_offline(cfg, on_episode=lambda ep: bar.update(task, advance=1))
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
-    console.print(
-        f"wrote {out}: {policy} action MSE {summary['mse_mean']:.4g}, gripper accuracy "
-        f"{summary['gripper_accuracy']:.1%} over {len(summary['episodes'])} episodes"
-    )
+    console.print(offline_report(summary, out), markup=False)
+
+
+def offline_report(summary: dict, out: Path) -> str:
+    """The lines ``eval offline`` prints: each error under its name, beside the baseline."""
+    base = summary["baseline_constant"]
+    lines = [f"wrote {out}: {summary['policy']} over {len(summary['episodes'])} episodes"]
+    for name, e in summary["errors"].items():
+        balanced = e["gripper_balanced_accuracy"]
+        lines.append(
+            f"  {name}: nmse {e['nmse_mean']:.3g} (constant {base['nmse_mean']:.3g}), arm mse "
+            f"{e['arm_mse_mean']:.3g} (constant {base['arm_mse_mean']:.3g}), gripper accuracy "
+            f"{e['gripper_accuracy']:.1%} (constant {base['gripper_accuracy']:.1%}), balanced "
+            + (f"{balanced:.1%} (constant 50.0%)" if balanced is not None else "n/a")
+        )
+    held = summary["held_out"]
+    if held.get("checked") and not held["held_out"]:
+        lines.append(
+            f"  WARNING: scored episodes {held['scored_training_episodes']} are training episodes"
+        )
+    elif not held.get("checked"):
+        lines.append(f"  held-out not checked: {held['reason']}")
+    return "\n".join(lines)
 
 
 @eval_app.command("compare")
 def eval_compare_cmd(
     run_a: Annotated[Path, typer.Argument(help="First eval run folder.")],
     run_b: Annotated[Path, typer.Argument(help="Second eval run folder.")],
+    format: Annotated[str, typer.Option(help="table or json.")] = "table",
 ) -> None:
     """Paired comparison on shared seeds: success difference with Newcombe's 95% interval and
     the exact McNemar p-value; for offline runs, per-dimension error differences."""
     import json
 
-    from pipelines.evaluate import compare_runs
+    from rich.table import Table
+    from rich.text import Text
 
+    from pipelines.evaluate import compare_rows, compare_runs
+
+    if format not in ("table", "json"):
+        _fail(f"unknown format {format!r}; use table or json")
     try:
         result = compare_runs(run_a, run_b)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         _fail(str(exc))
-    typer.echo(json.dumps(result, indent=2))
+    if format == "json":
+        typer.echo(json.dumps(result, indent=2))
+        return
+    table = Table(title=f"eval compare ({result['kind']})")
+    table.add_column("figure")
+    table.add_column("value")
+    for figure, value in compare_rows(result):
+        table.add_row(Text(figure), Text(value))
+    console.print(table)
 
 
 @app.command()
