@@ -4,16 +4,20 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.setup-stamp
+LOCK := requirements.lock
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup lock demo test lint bench clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Versions come from the committed lock only. robosuite requires opencv-python (GUI build) and
+# we want opencv-python-headless; both write cv2/, so exactly one is kept on purpose: the
+# headless build, reinstalled after the GUI one is removed (tests/test_environment.py checks).
+$(STAMP): pyproject.toml $(LOCK)
 	@PY312=$$(command -v python3.12 >/dev/null 2>&1 && python3.12 -c 'import sys' 2>/dev/null && command -v python3.12); \
 	if [ -z "$$PY312" ] && command -v pyenv >/dev/null 2>&1; then \
 	  PY312=$$(ls -d "$$(pyenv root)"/versions/3.12.*/bin/python3.12 2>/dev/null | sort -V | tail -n 1); \
@@ -24,9 +28,16 @@ $(STAMP): pyproject.toml
 	fi; \
 	echo "using $$PY312"; \
 	[ -x $(PY) ] || $$PY312 -m venv $(VENV); \
-	$(PY) -m pip install --quiet --upgrade pip && \
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -c $(LOCK) -e '.[dev]' && \
+	$(PY) -m pip uninstall --quiet -y opencv-python && \
+	$(PY) -m pip install --quiet --no-deps --force-reinstall -c $(LOCK) opencv-python-headless
 	@touch $(STAMP)
+
+# Refresh the lock from pyproject.toml (needs the package index; commit the result).
+lock: setup
+	$(PY) -m pip install --quiet uv
+	$(VENV)/bin/uv pip compile pyproject.toml --extra dev --python-version 3.12 \
+	  --python-platform x86_64-unknown-linux-gnu -o $(LOCK)
 
 demo: setup
 	$(VENV)/bin/demoforge demo --out runs/demo

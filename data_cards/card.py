@@ -39,6 +39,7 @@ class ProvenanceStep:
     version: str = ""
     versions: dict = field(default_factory=dict)
     time: str = ""
+    seconds: float | None = None  # wall time of the step
 
     def __post_init__(self) -> None:
         self.version = self.version or package_version("demoforge")

@@ -11,6 +11,8 @@ converter), copies ``extras/`` and writes the card. The input is never modified.
 
 from __future__ import annotations
 
+import json
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -20,9 +22,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
 from extractors.episode_features import Overrides
 from pipelines.cards import write_card
+from pipelines.cli_types import cli_command
 from pipelines.dataset_io import (
     AUGMENT_EPISODES_PATH,
     DatasetError,
@@ -275,7 +278,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         shards,
         augment_shard,
         job,
-        partial(_merge, cfg, view, episodes, fingerprint),
+        partial(_merge, cfg, view, episodes, fingerprint, time.perf_counter()),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=on_shard,
@@ -294,6 +297,7 @@ def _merge(
     view: DatasetView,
     episodes: list[int],
     fingerprint: dict,
+    started: float,
     done: list,
     tmp: Path,
 ) -> None:
@@ -307,8 +311,48 @@ def _merge(
     table = pa.Table.from_pylist([{"output_episode_index": i, **r} for i, r in enumerate(records)])
     pq.write_table(table, tmp_records)
     docs = {k: FeatureDoc(**v) for k, v in done[-1][2]["docs"].items()}
+    meta = card_for(
+        read_card_meta(view.root),
+        cfg,
+        source.card(records),
+        docs,
+        fingerprint,
+        time.perf_counter() - started,
+    )
+    if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
+        meta.summary_extra["expert success rate"] = _success_rate(view, episodes)
     write_card(
-        tmp, card_for(read_card_meta(view.root), cfg, source.card(records), docs, fingerprint)
+        tmp,
+        meta,
+    )
+
+
+def _success_rate(view: DatasetView, episodes: list[int]) -> str:
+    """``"87.5% (14/16)"`` from the ``success`` of each episode's ep_meta.json."""
+    flags = []
+    for episode in episodes:
+        path = episode_dir(view.extras_dir, episode) / "ep_meta.json"
+        flags.append(bool(json.loads(path.read_text()).get("success")) if path.exists() else False)
+    return f"{sum(flags) / max(len(flags), 1):.1%} ({sum(flags)}/{len(flags)})"
+
+
+def augment_command(cfg: AugmentConfig) -> str:
+    """The command that redoes this augmentation alone."""
+    o = cfg.overrides
+    episodes = ",".join(map(str, cfg.episodes)) if cfg.episodes else None
+    return cli_command(
+        "augment",
+        cfg.source,
+        cfg.out,
+        concat_state=cfg.concat_state,
+        as_environment_state=cfg.as_environment_state,
+        episodes=episodes,
+        door_joint=o.door_joint,
+        handle=o.handle,
+        eef=o.eef,
+        target_door=o.target_door,
+        allow_fidelity_error=cfg.allow_fidelity_error,
+        shard_size=cfg.shard_size,
     )
 
 
@@ -318,6 +362,7 @@ def card_for(
     section,
     docs: dict[str, FeatureDoc],
     fingerprint: dict,
+    seconds: float | None = None,
 ) -> CardMeta:
     meta = source_meta or CardMeta(title=Path(cfg.source).name, description="")
     meta.title = f"{meta.title} + {cfg.feature_source} features"
@@ -335,7 +380,8 @@ def card_for(
     meta.provenance.append(
         ProvenanceStep(
             step="augment",
-            command=command_line(),
+            command=augment_command(cfg),
+            seconds=seconds,
             parameters={k: v for k, v in fingerprint.items() if k not in ("step", "input")},
             input_fingerprint=fingerprint["input"],
             figures=section.figures,

@@ -129,6 +129,9 @@ def collect(
     use_latch: Annotated[
         bool, typer.Option(help="Use the Door's latch (the handle must be turned).")
     ] = False,
+    placement: Annotated[
+        str, typer.Option(help="Door placement ranges: default or wide.")
+    ] = "default",
     workers: WorkersOpt = 1,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
@@ -153,7 +156,10 @@ def collect(
             max_steps=max_steps,
             settle_steps=settle_steps,
             env=DoorEnvConfig(
-                cameras=parse_cameras(cameras), image_size=image_size, use_latch=use_latch
+                cameras=parse_cameras(cameras),
+                image_size=image_size,
+                use_latch=use_latch,
+                placement=placement,
             ),
             executor=executor_config(executor, workers, ray_address),
             resume=resume,

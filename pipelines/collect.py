@@ -5,16 +5,18 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, command_line, tool_versions
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
 from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS, DoorEnvConfig
 from pipelines.cards import write_card
+from pipelines.cli_types import cli_command
 from pipelines.dataset_io import write_dataset
 from pipelines.extras import episode_dir, write_dataset_meta, write_episode_extras
 from pipelines.merge import merge_frame_shards
@@ -153,7 +155,25 @@ def episode_meta(rollout: Rollout, index: int) -> dict:
     }
 
 
-def card_meta(cfg: CollectConfig, report: CollectReport) -> CardMeta:
+def collect_command(cfg: CollectConfig) -> str:
+    """The command that redoes this collection alone."""
+    env = cfg.env
+    return cli_command(
+        "collect",
+        out=cfg.out,
+        episodes=cfg.episodes,
+        seed=cfg.seed,
+        image_size=env.image_size,
+        cameras=",".join(env.cameras),
+        max_steps=cfg.max_steps,
+        settle_steps=cfg.settle_steps,
+        placement=env.placement,
+        use_latch=env.use_latch,
+        shard_size=cfg.shard_size,
+    )
+
+
+def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None = None) -> CardMeta:
     docs = {
         "observation.state": FeatureDoc(
             STATE_UNITS, "Panda proprioception: eef pos, eef quat, gripper qpos, joint pos"
@@ -197,7 +217,8 @@ def card_meta(cfg: CollectConfig, report: CollectReport) -> CardMeta:
         provenance=[
             ProvenanceStep(
                 step="collect",
-                command=command_line(),
+                command=collect_command(cfg),
+                seconds=seconds,
                 parameters={
                     "episodes": cfg.episodes,
                     "seed": cfg.seed,
@@ -216,6 +237,7 @@ def collect(
     """Collect ``cfg.episodes`` expert episodes into ``cfg.out`` as shards of seeds, merged
     with lerobot's aggregation (see ``pipelines.shards``). ``on_episodes(n, successes)`` is
     called as each shard finishes."""
+    started = time.perf_counter()
     seeds = cfg.episode_seeds()
     shard_size = cfg.shard_size or default_shard_size(len(seeds), max_size=50)
     fingerprint = {
@@ -230,7 +252,7 @@ def collect(
         plan_shards(seeds, shard_size),
         collect_shard,
         cfg,
-        lambda done, tmp: _merge(cfg, done, tmp),
+        lambda done, tmp: _merge(cfg, done, tmp, time.perf_counter() - started),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=(lambda _s, summary, _r: on_episodes(summary["episodes"], summary["successes"]))
@@ -247,7 +269,9 @@ def collect(
     )
 
 
-def _merge(cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path) -> None:
+def _merge(
+    cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path, seconds: float
+) -> None:
     """Shard datasets -> one dataset (videos concatenated by stream copy), extras renumbered."""
     merge_frame_shards([d / "dataset" for _, d, _ in done], tmp)
     extras, offset = tmp / "extras", 0
@@ -275,4 +299,4 @@ def _merge(cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path) 
         frames=sum(s["frames"] for _, _, s in done),
         successes=sum(s["successes"] for _, _, s in done),
     )
-    write_card(tmp, card_meta(cfg, report))
+    write_card(tmp, card_meta(cfg, report, seconds))

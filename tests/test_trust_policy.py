@@ -183,7 +183,7 @@ def test_state_order_comes_from_the_training_dataset(checkpoint, copy, door_data
                 episodes=[2],
             )
         )
-    assert runs["permuted"]["mse"] == runs["original"]["mse"]
+    assert runs["permuted"]["errors"] == runs["original"]["errors"]
 
 
 def test_unmatched_training_names_are_refused(copy, door_dataset, tmp_path):
