@@ -26,7 +26,7 @@ class ObservationSpec:
     """What a policy sees. ``state_names``: ``observation.state`` in order; ``cameras`` and
     ``image_size``: rendered frames; ``handle_keys``: separate handle features to provide;
     ``environment_state``: names, in order, of ``observation.environment_state`` (empty:
-    none), each a handle feature name."""
+    none), each a handle feature or state name."""
 
     state_names: tuple[str, ...] = tuple(STATE_NAMES)
     cameras: tuple[str, ...] = ("agentview",)
@@ -99,7 +99,7 @@ def _environment_state_names(spec: dict | None) -> tuple[tuple[str, ...], str | 
             f"{ENVIRONMENT_STATE} of shape {list(shape)} without names (it provides the "
             f"{len(HANDLE_NAMES)} handle features {HANDLE_NAMES})"
         )
-    unknown = [n for n in names if n not in HANDLE_NAMES]
+    unknown = [n for n in names if n not in HANDLE_NAMES and n not in STATE_NAMES]
     if unknown:
         return (), f"{ENVIRONMENT_STATE} names {unknown}"
     return tuple(names), None

@@ -57,8 +57,11 @@ class AugmentConfig:
     shard_size: int | None = None
     overrides: Overrides = field(default_factory=Overrides)
     allow_fidelity_error: bool = False
+    videos: bool = True  # False: a video-less copy (state-only training sets)
 
     def source_options(self) -> dict:
+        if self.feature_source != "handles":
+            return {}
         return {"overrides": self.overrides, "allow_fidelity_error": self.allow_fidelity_error}
 
 
@@ -230,6 +233,7 @@ def fingerprint_of(
         **source.parameters(),
         "concat_state": cfg.concat_state,
         "as_environment_state": cfg.as_environment_state,
+        "videos": cfg.videos,
         "episodes": episodes,
         "shard_size": shard_size,
     }
@@ -305,7 +309,8 @@ def _merge(
     source = make_feature_source(cfg.feature_source, **cfg.source_options())
     source.check(records)
     merge_frame_shards([d for _, d, _ in done], tmp)
-    add_source_videos(view, tmp, episodes)
+    if cfg.videos:
+        add_source_videos(view, tmp, episodes)
     copy_extras(view, tmp, episodes)
     tmp_records = tmp / AUGMENT_EPISODES_PATH
     table = pa.Table.from_pylist([{"output_episode_index": i, **r} for i, r in enumerate(records)])
@@ -344,6 +349,8 @@ def augment_command(cfg: AugmentConfig) -> str:
         "augment",
         cfg.source,
         cfg.out,
+        features=cfg.feature_source if cfg.feature_source != "handles" else None,
+        no_videos=not cfg.videos,
         concat_state=cfg.concat_state,
         as_environment_state=cfg.as_environment_state,
         episodes=episodes,

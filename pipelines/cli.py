@@ -26,7 +26,10 @@ from rich.text import Text  # noqa: E402
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli_types import parse_cameras, parse_episode_spec  # noqa: E402
+from pipelines.feature_sources import FEATURE_SOURCES  # noqa: E402
 from pipelines.progress import console, progress_bar  # noqa: E402
+
+FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
 app = typer.Typer(
     name="demoforge",
@@ -207,6 +210,13 @@ def augment(
         ),
     ] = False,
     episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
+    features: Annotated[
+        str,
+        typer.Option(help=f"Feature source: {', '.join(FEATURE_SOURCE_NAMES)} (default handles)."),
+    ] = "handles",
+    videos: Annotated[
+        bool, typer.Option(help="Copy the source's videos (--no-videos: a state-only copy).")
+    ] = True,
     workers: WorkersOpt = 1,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
@@ -248,6 +258,8 @@ def augment(
         cfg = AugmentConfig(
             source=source,
             out=out,
+            feature_source=features,
+            videos=videos,
             concat_state=concat_state,
             as_environment_state=as_environment_state,
             episodes=parse_episode_spec(episodes),

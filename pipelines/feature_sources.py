@@ -82,7 +82,16 @@ def _handle_source(**options) -> FeatureSource:
     return HandleFeatureSource(**options)
 
 
-FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {"handles": _handle_source}
+def _eef_source(**_options) -> FeatureSource:
+    from pipelines.eef_source import EefFeatureSource
+
+    return EefFeatureSource()
+
+
+FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {
+    "handles": _handle_source,
+    "eef": _eef_source,
+}
 
 
 def make_feature_source(name: str, **options) -> FeatureSource:
