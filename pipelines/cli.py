@@ -27,7 +27,7 @@ from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli_types import parse_cameras, parse_episode_spec  # noqa: E402
 from pipelines.feature_sources import FEATURE_SOURCES  # noqa: E402
-from pipelines.progress import console, progress_bar  # noqa: E402
+from pipelines.progress import console, progress_bar, run_with_progress  # noqa: E402
 
 FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
@@ -168,7 +168,9 @@ def collect(
             resume=resume,
             shard_size=shard_size,
         )
-        report = collect_with_progress(cfg, run_collect)
+        report = run_with_progress(
+            "collect", cfg.episodes, lambda tick: run_collect(cfg, on_episodes=tick)
+        )
     if report.skipped:
         console.print(
             f"{out} is complete already for these options (--resume): nothing to do", markup=False
@@ -179,18 +181,6 @@ def collect(
         f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})",
         markup=False,
     )
-
-
-def collect_with_progress(cfg, run_collect):
-    with progress_bar() as bar:
-        task = bar.add_task("collect", total=cfg.episodes, status="")
-        successes = [0]
-
-        def tick(episodes: int, won: int) -> None:
-            successes[0] += won
-            bar.update(task, advance=episodes, status=f"success {successes[0]}")
-
-        return run_collect(cfg, on_episodes=tick)
 
 
 @app.command()
@@ -253,6 +243,7 @@ def augment(
     from extractors.episode_features import Overrides
     from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
+    from pipelines.dataset_io import open_dataset
 
     with user_errors():
         cfg = AugmentConfig(
@@ -271,7 +262,10 @@ def augment(
             ),
             allow_fidelity_error=allow_fidelity_error,
         )
-        report = augment_with_progress(cfg, run_augment)
+        total = len(cfg.episodes or open_dataset(source).episodes)
+        report = run_with_progress(
+            "augment", total, lambda tick: run_augment(cfg, on_episodes=tick)
+        )
     if report.skipped:
         console.print(
             f"{out} is complete already for this input and options (--resume): nothing to do",
@@ -283,15 +277,6 @@ def augment(
     console.print(
         f"wrote {report.out}: {report.episodes} episodes augmented{fidelity}", markup=False
     )
-
-
-def augment_with_progress(cfg, run_augment):
-    from pipelines.dataset_io import open_dataset
-
-    total = len(cfg.episodes) if cfg.episodes else len(open_dataset(cfg.source).episodes)
-    with progress_bar() as bar:
-        task = bar.add_task("augment", total=total, status="")
-        return run_augment(cfg, on_episodes=lambda n: bar.update(task, advance=n))
 
 
 @app.command()
@@ -538,7 +523,9 @@ def eval_sim_cmd(
         placement=placement,
     )
     try:
-        summary = eval_sim_with_progress(cfg, eval_sim)
+        summary = run_with_progress(
+            f"eval {cfg.policy}", cfg.episodes, lambda tick: eval_sim(cfg, on_episodes=tick)
+        )
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
     low, high = summary["success_rate_wilson95"]
@@ -555,18 +542,6 @@ def eval_sim_cmd(
         f"{progress['max_door_openness_median']:.2f}",
         markup=False,
     )
-
-
-def eval_sim_with_progress(cfg, run):
-    with progress_bar() as bar:
-        task = bar.add_task(f"eval {cfg.policy}", total=cfg.episodes, status="")
-        wins = [0]
-
-        def tick(episodes: int, successes: int) -> None:
-            wins[0] += successes
-            bar.update(task, advance=episodes, status=f"success {wins[0]}")
-
-        return run(cfg, on_episodes=tick)
 
 
 @eval_app.command("offline")
@@ -795,7 +770,9 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
         "runs/demo"
     ),
-    episodes: Annotated[int, typer.Option(min=2, help="Episodes of the demo dataset.")] = 20,
+    episodes: Annotated[
+        int, typer.Option(min=6, help="Episodes of the demo dataset (the last 4 are held out).")
+    ] = 16,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 2,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = True,
 ) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -27,3 +29,18 @@ def progress_bar() -> Progress:
         console=console,
         transient=False,
     )
+
+
+def run_with_progress[T](description: str, total: int | None, run: Callable[..., T]) -> T:
+    """``run(tick)`` under a progress bar, where ``tick(n, successes=None)`` advances it by
+    ``n`` items (and counts successes when given): the one bar of collect, augment, eval."""
+    with progress_bar() as bar:
+        task = bar.add_task(description, total=total, status="")
+        wins: list[int] = []
+
+        def tick(n: int, successes: int | None = None) -> None:
+            if successes is not None:
+                wins.append(successes)
+            bar.update(task, advance=n, status=f"success {sum(wins)}" if wins else "")
+
+        return run(tick)
