@@ -60,7 +60,7 @@ def main(
 
 def _fail(message: str) -> None:
     """One short error line, printed as text (never as markup: paths may contain brackets)."""
-    console.print(Text.assemble(("error: ", "bold red"), str(message)))
+    console.print(Text.assemble(("error: ", "bold red"), str(message)), soft_wrap=True)
     raise typer.Exit(code=2)
 
 
@@ -241,6 +241,7 @@ def augment(
     Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
     continues an interrupted run of the same input and options."""
     from extractors.episode_features import Overrides
+    from pipelines.atomic import check_disjoint
     from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
     from pipelines.dataset_io import open_dataset
@@ -262,6 +263,7 @@ def augment(
             ),
             allow_fidelity_error=allow_fidelity_error,
         )
+        check_disjoint(out, [source])  # before the progress bar: nothing starts
         total = len(cfg.episodes or open_dataset(source).episodes)
         report = run_with_progress(
             "augment", total, lambda tick: run_augment(cfg, on_episodes=tick)

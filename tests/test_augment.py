@@ -298,3 +298,47 @@ def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
     np.testing.assert_allclose(openness_all[:, 1], 0.0, atol=1e-6)
     assert set(view.column(0, "observation.hinge_direction").reshape(-1)) == {-1.0}
     assert "observation.door_openness_all" in load_lerobot(tmp_path / "out").meta.stats
+
+
+def test_blind_source_as_environment_state_without_videos(door_dataset, tmp_path):
+    """The ablation's blind arm: environment_state holds the recorded eef position (no door
+    information), no videos are copied, and the card names the command that redoes it."""
+    out = tmp_path / "blind"
+    augment(
+        AugmentConfig(
+            source=door_dataset,
+            out=out,
+            feature_source="eef",
+            as_environment_state=True,
+            videos=False,
+        )
+    )
+    ds = load_lerobot(out)
+    spec = ds.meta.features["observation.environment_state"]
+    assert spec["names"] == ["eef_pos_x", "eef_pos_y", "eef_pos_z"]
+    assert not [k for k, v in ds.meta.features.items() if v["dtype"] == "video"]
+    assert not (out / "videos").exists()
+    item = ds[5]
+    np.testing.assert_allclose(item["observation.environment_state"], item["observation.state"][:3])
+    card = (out / "README.md").read_text()
+    assert "demoforge augment" in card and "--features eef --no-videos" in card
+    assert "--as-environment-state" in card and "duration:" in card
+
+
+def test_handles_as_environment_state_replace_the_separate_keys(door_dataset, tmp_path):
+    out = tmp_path / "env"
+    augment(AugmentConfig(source=door_dataset, out=out, as_environment_state=True))
+    features = load_lerobot(out).meta.features
+    assert features["observation.environment_state"]["names"] == [
+        n for names in HANDLE_FEATURE_NAMES.values() for n in names
+    ]
+    assert not set(NEW_FEATURES) & set(features)
+
+
+def test_subset_card_restates_the_success_rate_and_checks(door_dataset, tmp_path):
+    from pipelines.cards import check_card
+
+    out = tmp_path / "subset"
+    augment(AugmentConfig(source=door_dataset, out=out, episodes=[0, 2]))
+    assert check_card(out) == []
+    assert "(2/2)" in (out / "README.md").read_text()

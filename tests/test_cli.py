@@ -71,3 +71,28 @@ def test_card_front_matter_and_figures_match_the_data(door_dataset):
     provenance = json.loads((door_dataset / "meta" / "demoforge.json").read_text())["provenance"]
     assert [step["step"] for step in provenance] == ["collect"]
     assert {"lerobot", "robosuite", "mujoco"} <= set(provenance[0]["versions"])
+
+
+def test_errors_are_one_plain_line_even_for_names_with_markup(tmp_path):
+    weird = tmp_path / "[/red]ds"
+    result = runner.invoke(app, ["augment", str(weird), str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert "error:" in result.output and "[/red]ds" in result.output.replace("\n", "")
+    assert "Traceback" not in result.output
+
+
+def test_bad_episode_specs_are_clear_errors(door_dataset, tmp_path):
+    for spec in ("3-1", "abc", "-1", "1-", "1-3-5"):
+        result = runner.invoke(
+            app, ["augment", str(door_dataset), str(tmp_path / "out"), "--episodes", spec]
+        )
+        assert result.exit_code == 2, spec
+        assert "bad episode spec" in result.output, spec
+        assert not (tmp_path / "out").exists()
+
+
+def test_output_inside_the_input_is_refused_by_the_cli(door_dataset, tmp_path):
+    result = runner.invoke(app, ["augment", str(door_dataset), str(door_dataset / "sub")])
+    assert result.exit_code == 2
+    assert "lies inside the input" in result.output.replace("\n", " ")
+    assert not (door_dataset / "sub").exists()

@@ -44,7 +44,11 @@ def assert_same_dataset(a: Path, b: Path) -> None:
     for key in stats_a:
         for stat in stats_a[key]:
             np.testing.assert_allclose(
-                stats_a[key][stat], stats_b[key][stat], rtol=1e-6, atol=1e-7, err_msg=f"{key}/{stat}"
+                stats_a[key][stat],
+                stats_b[key][stat],
+                rtol=1e-6,
+                atol=1e-7,
+                err_msg=f"{key}/{stat}",
             )
     assert load_lerobot(a).num_frames == load_lerobot(b).num_frames
 
