@@ -11,6 +11,8 @@ converter), copies ``extras/`` and writes the card. The input is never modified.
 
 from __future__ import annotations
 
+import json
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import partial
@@ -20,9 +22,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
 from extractors.episode_features import Overrides
 from pipelines.cards import write_card
+from pipelines.cli_types import cli_command
 from pipelines.dataset_io import (
     AUGMENT_EPISODES_PATH,
     DatasetError,
@@ -54,8 +57,11 @@ class AugmentConfig:
     shard_size: int | None = None
     overrides: Overrides = field(default_factory=Overrides)
     allow_fidelity_error: bool = False
+    videos: bool = True  # False: a video-less copy (state-only training sets)
 
     def source_options(self) -> dict:
+        if self.feature_source != "handles":
+            return {}
         return {"overrides": self.overrides, "allow_fidelity_error": self.allow_fidelity_error}
 
 
@@ -113,13 +119,16 @@ def _arrow(values: np.ndarray) -> pa.Array:
 
 
 def new_columns(
-    job: AugmentJob, result: EpisodeColumns, state: np.ndarray | None, state_names: list[str]
+    job: AugmentJob, result: EpisodeColumns, frames: pa.Table, features: dict
 ) -> dict[str, FeatureColumn]:
     """The columns to write for one episode: the source's, with its state keys also appended
     to ``observation.state`` (``concat_state``) and/or written as one
     ``observation.environment_state`` instead of separate keys (``as_environment_state``)."""
     source = make_feature_source(job.feature_source, **job.options)
     columns = dict(result.columns)
+    has_state = "observation.state" in frames.column_names
+    state = _numpy(frames["observation.state"]) if has_state else None
+    state_names = list(features.get("observation.state", {}).get("names") or [])
     parts = [columns[k] for k in source.state_keys if k in columns]
     if job.as_environment_state:
         for key in source.state_keys:
@@ -148,55 +157,61 @@ def new_columns(
 
 def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the shard's episodes with their new columns, as a small v3.0 dataset."""
-    from lerobot.datasets.compute_stats import compute_episode_stats
-
     view = _view(job.source)
     source = make_feature_source(job.feature_source, **job.options)
     info = v3_info(view)
     features = {k: v for k, v in info["features"].items() if v["dtype"] not in ("video", "image")}
-    state_names = list(features.get("observation.state", {}).get("names") or [])
-    tables, episodes, stats, records = [], [], [], []
+    source_stats = view.episodes_stats(shard.items)
+    tables, episodes, stats, records, docs = [], [], [], [], {}
     start = 0
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
         result = source.episode(view, episode, frames)
-        state = (
-            _numpy(frames["observation.state"])
-            if "observation.state" in frames.column_names
-            else None
-        )
-        columns = new_columns(job, result, state, state_names)
-        table = frames.select([k for k in frames.column_names if k in features])
-        table = table.set_column(
-            table.column_names.index("episode_index"),
-            "episode_index",
-            pa.array(np.full(len(table), local, np.int64)),
-        )
-        table = table.set_column(
-            table.column_names.index("index"),
-            "index",
-            pa.array(np.arange(start, start + len(table), dtype=np.int64)),
-        )
-        for key, column in columns.items():
-            if key in table.column_names:
-                table = table.set_column(table.column_names.index(key), key, _arrow(column.values))
-            else:
-                table = table.append_column(key, _arrow(column.values))
-            features[key] = column.spec
-        data = {
-            k: _numpy(table[k])
-            for k in table.column_names
-            if features[k]["dtype"] not in ("string", "language")
-        }
-        stats.append(compute_episode_stats(data, features))
+        columns = new_columns(job, result, frames, features)
+        table = _episode_table(frames, features, columns, local, start)
+        features.update({k: c.spec for k, c in columns.items()})
+        changed = {*columns, "episode_index", "index"}
+        stats.append(_episode_stats(table, features, source_stats.get(episode, {}), changed))
         episodes.append({"tasks": view.episode(episode).tasks, "length": len(table)})
         records.append({"episode_index": episode, "frames": len(table), **result.record})
+        docs.update({k: asdict(c.doc) for k, c in columns.items()})
         tables.append(table)
         start += len(table)
-        docs = {k: asdict(c.doc) for k, c in columns.items()}
     frames_table = pa.concat_tables(tables, promote_options="permissive")
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats)
     return {"records": records, "docs": docs}
+
+
+def _episode_table(
+    frames: pa.Table, features: dict, columns: dict[str, FeatureColumn], local: int, start: int
+) -> pa.Table:
+    """One episode's rows with the new columns, ``episode_index`` = ``local`` and ``index``
+    from ``start`` (shard-local numbering; the merge offsets both)."""
+    table = frames.select([k for k in frames.column_names if k in features])
+    renumbered = {
+        "episode_index": np.full(len(table), local, np.int64),
+        "index": np.arange(start, start + len(table), dtype=np.int64),
+    }
+    for key, values in renumbered.items():
+        table = table.set_column(table.column_names.index(key), key, pa.array(values))
+    for key, column in columns.items():
+        if key in table.column_names:
+            table = table.set_column(table.column_names.index(key), key, _arrow(column.values))
+        else:
+            table = table.append_column(key, _arrow(column.values))
+    return table
+
+
+def _episode_stats(table: pa.Table, features: dict, source: dict, changed: set[str]) -> dict:
+    """lerobot's per-episode stats: recomputed (``compute_episode_stats``) for ``changed``
+    columns and for any the source has no stats of, copied from the source otherwise."""
+    from lerobot.datasets.compute_stats import compute_episode_stats
+
+    numeric = [k for k in table.column_names if features[k]["dtype"] not in ("string", "language")]
+    todo = [k for k in numeric if k in changed or k not in source]
+    stats = compute_episode_stats({k: _numpy(table[k]) for k in todo}, features)
+    stats.update({k: source[k] for k in numeric if k not in todo})
+    return stats
 
 
 def augment_shard_input(job: AugmentJob, shard: Shard) -> str:
@@ -218,6 +233,7 @@ def fingerprint_of(
         **source.parameters(),
         "concat_state": cfg.concat_state,
         "as_environment_state": cfg.as_environment_state,
+        "videos": cfg.videos,
         "episodes": episodes,
         "shard_size": shard_size,
     }
@@ -266,7 +282,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         shards,
         augment_shard,
         job,
-        partial(_merge, cfg, view, episodes, fingerprint),
+        partial(_merge, cfg, view, episodes, fingerprint, time.perf_counter()),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=on_shard,
@@ -285,6 +301,7 @@ def _merge(
     view: DatasetView,
     episodes: list[int],
     fingerprint: dict,
+    started: float,
     done: list,
     tmp: Path,
 ) -> None:
@@ -292,14 +309,57 @@ def _merge(
     source = make_feature_source(cfg.feature_source, **cfg.source_options())
     source.check(records)
     merge_frame_shards([d for _, d, _ in done], tmp)
-    add_source_videos(view, tmp, episodes)
+    if cfg.videos:
+        add_source_videos(view, tmp, episodes)
     copy_extras(view, tmp, episodes)
     tmp_records = tmp / AUGMENT_EPISODES_PATH
     table = pa.Table.from_pylist([{"output_episode_index": i, **r} for i, r in enumerate(records)])
     pq.write_table(table, tmp_records)
     docs = {k: FeatureDoc(**v) for k, v in done[-1][2]["docs"].items()}
+    meta = card_for(
+        read_card_meta(view.root),
+        cfg,
+        source.card(records),
+        docs,
+        fingerprint,
+        time.perf_counter() - started,
+    )
+    if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
+        meta.summary_extra["expert success rate"] = _success_rate(view, episodes)
     write_card(
-        tmp, card_for(read_card_meta(view.root), cfg, source.card(records), docs, fingerprint)
+        tmp,
+        meta,
+    )
+
+
+def _success_rate(view: DatasetView, episodes: list[int]) -> str:
+    """``"87.5% (14/16)"`` from the ``success`` of each episode's ep_meta.json."""
+    flags = []
+    for episode in episodes:
+        path = episode_dir(view.extras_dir, episode) / "ep_meta.json"
+        flags.append(bool(json.loads(path.read_text()).get("success")) if path.exists() else False)
+    return f"{sum(flags) / max(len(flags), 1):.1%} ({sum(flags)}/{len(flags)})"
+
+
+def augment_command(cfg: AugmentConfig) -> str:
+    """The command that redoes this augmentation alone."""
+    o = cfg.overrides
+    episodes = ",".join(map(str, cfg.episodes)) if cfg.episodes else None
+    return cli_command(
+        "augment",
+        cfg.source,
+        cfg.out,
+        features=cfg.feature_source if cfg.feature_source != "handles" else None,
+        no_videos=not cfg.videos,
+        concat_state=cfg.concat_state,
+        as_environment_state=cfg.as_environment_state,
+        episodes=episodes,
+        door_joint=o.door_joint,
+        handle=o.handle,
+        eef=o.eef,
+        target_door=o.target_door,
+        allow_fidelity_error=cfg.allow_fidelity_error,
+        shard_size=cfg.shard_size,
     )
 
 
@@ -309,6 +369,7 @@ def card_for(
     section,
     docs: dict[str, FeatureDoc],
     fingerprint: dict,
+    seconds: float | None = None,
 ) -> CardMeta:
     meta = source_meta or CardMeta(title=Path(cfg.source).name, description="")
     meta.title = f"{meta.title} + {cfg.feature_source} features"
@@ -326,7 +387,8 @@ def card_for(
     meta.provenance.append(
         ProvenanceStep(
             step="augment",
-            command=command_line(),
+            command=augment_command(cfg),
+            seconds=seconds,
             parameters={k: v for k, v in fingerprint.items() if k not in ("step", "input")},
             input_fingerprint=fingerprint["input"],
             figures=section.figures,

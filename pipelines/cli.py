@@ -26,7 +26,10 @@ from rich.text import Text  # noqa: E402
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli_types import parse_cameras, parse_episode_spec  # noqa: E402
-from pipelines.progress import console, progress_bar  # noqa: E402
+from pipelines.feature_sources import FEATURE_SOURCES  # noqa: E402
+from pipelines.progress import console, progress_bar, run_with_progress  # noqa: E402
+
+FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
 app = typer.Typer(
     name="demoforge",
@@ -57,7 +60,7 @@ def main(
 
 def _fail(message: str) -> None:
     """One short error line, printed as text (never as markup: paths may contain brackets)."""
-    console.print(Text.assemble(("error: ", "bold red"), str(message)))
+    console.print(Text.assemble(("error: ", "bold red"), str(message)), soft_wrap=True)
     raise typer.Exit(code=2)
 
 
@@ -129,6 +132,9 @@ def collect(
     use_latch: Annotated[
         bool, typer.Option(help="Use the Door's latch (the handle must be turned).")
     ] = False,
+    placement: Annotated[
+        str, typer.Option(help="Door placement ranges: default or wide.")
+    ] = "default",
     workers: WorkersOpt = 1,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
@@ -171,12 +177,15 @@ def collect(
                 image_size=image_size,
                 use_latch=use_latch,
                 visual_shift=visual_shift,
+                placement=placement,
             ),
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
             shard_size=shard_size,
         )
-        report = collect_with_progress(cfg, run_collect)
+        report = run_with_progress(
+            "collect", cfg.episodes, lambda tick: run_collect(cfg, on_episodes=tick)
+        )
         if action_free:
             from pipelines.label import make_action_free
 
@@ -193,18 +202,6 @@ def collect(
         f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})",
         markup=False,
     )
-
-
-def collect_with_progress(cfg, run_collect):
-    with progress_bar() as bar:
-        task = bar.add_task("collect", total=cfg.episodes, status="")
-        successes = [0]
-
-        def tick(episodes: int, won: int) -> None:
-            successes[0] += won
-            bar.update(task, advance=episodes, status=f"success {successes[0]}")
-
-        return run_collect(cfg, on_episodes=tick)
 
 
 @app.command()
@@ -224,6 +221,13 @@ def augment(
         ),
     ] = False,
     episodes: Annotated[str | None, typer.Option(help="Episodes to augment, e.g. 0,3,5-9.")] = None,
+    features: Annotated[
+        str,
+        typer.Option(help=f"Feature source: {', '.join(FEATURE_SOURCE_NAMES)} (default handles)."),
+    ] = "handles",
+    videos: Annotated[
+        bool, typer.Option(help="Copy the source's videos (--no-videos: a state-only copy).")
+    ] = True,
     workers: WorkersOpt = 1,
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
@@ -258,13 +262,17 @@ def augment(
     Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
     continues an interrupted run of the same input and options."""
     from extractors.episode_features import Overrides
+    from pipelines.atomic import check_disjoint
     from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
+    from pipelines.dataset_io import open_dataset
 
     with user_errors():
         cfg = AugmentConfig(
             source=source,
             out=out,
+            feature_source=features,
+            videos=videos,
             concat_state=concat_state,
             as_environment_state=as_environment_state,
             episodes=parse_episode_spec(episodes),
@@ -276,7 +284,11 @@ def augment(
             ),
             allow_fidelity_error=allow_fidelity_error,
         )
-        report = augment_with_progress(cfg, run_augment)
+        check_disjoint(out, [source])  # before the progress bar: nothing starts
+        total = len(cfg.episodes or open_dataset(source).episodes)
+        report = run_with_progress(
+            "augment", total, lambda tick: run_augment(cfg, on_episodes=tick)
+        )
     if report.skipped:
         console.print(
             f"{out} is complete already for this input and options (--resume): nothing to do",
@@ -288,15 +300,6 @@ def augment(
     console.print(
         f"wrote {report.out}: {report.episodes} episodes augmented{fidelity}", markup=False
     )
-
-
-def augment_with_progress(cfg, run_augment):
-    from pipelines.dataset_io import open_dataset
-
-    total = len(cfg.episodes) if cfg.episodes else len(open_dataset(cfg.source).episodes)
-    with progress_bar() as bar:
-        task = bar.add_task("augment", total=total, status="")
-        return run_augment(cfg, on_episodes=lambda n: bar.update(task, advance=n))
 
 
 @app.command()
@@ -314,13 +317,18 @@ def card(
         if check:
             diff = check_card(path)
             if diff:
-                console.print(f"[bold red]card does not match the data[/] in {path}:")
+                console.print(
+                    f"card does not match the data in {path}:", style="bold red", markup=False
+                )
                 console.print("\n".join(diff[:40]), markup=False)
                 raise typer.Exit(code=1)
-            console.print(f"{path / 'README.md'} matches the data")
+            console.print(
+                f"{path / 'README.md'} matches the data (figures recomputed from the data)",
+                markup=False,
+            )
             return
-        console.print(f"wrote {write_card(path)}")
-    except DatasetError as exc:
+        console.print(f"wrote {write_card(path)}", markup=False)
+    except (DatasetError, ValueError) as exc:
         _fail(str(exc))
 
 
@@ -344,19 +352,35 @@ def view(
         Path | None,
         typer.Option(help="Labeled dataset: overlay these true actions on the predicted ones."),
     ] = None,
+    clip: Annotated[
+        str | None, typer.Option(help="Clip id to show (track outputs; default the first).")
+    ] = None,
+    backend: Annotated[
+        str | None, typer.Option(help="Tracker backend to show (track outputs).")
+    ] = None,
 ) -> None:
     """Show a dataset episode in Rerun: camera frames, named state/action series on the
     frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
-    run folder: per-episode success and door openness, and the run summary."""
+    run folder: per-episode success and door openness, and the run summary. For a track
+    output: a clip with its tracks (visible green, occluded red, short tails) beside the
+    simulator ground truth."""
     from contextlib import nullcontext
 
     from pipelines.dataset_io import DatasetError
-    from pipelines.view import ServeError, Sink, grpc_server, view_dataset, view_eval_run
+    from pipelines.view import (
+        ServeError,
+        Sink,
+        grpc_server,
+        view_dataset,
+        view_eval_run,
+        view_track_clip,
+    )
 
     if sum([rrd is not None, spawn, serve is not None]) != 1:
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
     is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
+    is_track = (path / "clips.parquet").exists()
     try:
         with grpc_server(serve, host) if serve is not None else nullcontext() as url:
             sink = Sink(rrd, spawn, url)
@@ -364,8 +388,12 @@ def view(
                 from pipelines.view import view_labeled
 
                 rows = view_labeled(path, episode, ground_truth, sink)
+            elif is_track:
+                rows = view_track_clip(path, clip, backend, sink)
+            elif is_run:
+                rows = view_eval_run(path, sink)
             else:
-                rows = view_eval_run(path, sink) if is_run else view_dataset(path, episode, sink)
+                rows = view_dataset(path, episode, sink)
             where = (
                 f"wrote {rrd}"
                 if rrd
@@ -374,7 +402,11 @@ def view(
             what = (
                 f"{max(rows.values(), default=0)} episodes"
                 if is_run and ground_truth is None
-                else f"episode {episode}, {max(rows.values(), default=0)} frames"
+                else (
+                    "one clip"
+                    if is_track and ground_truth is None
+                    else f"episode {episode}, {max(rows.values(), default=0)} frames"
+                )
             )
             console.print(f"{where}: {what}, {len(rows)} entities", markup=False)
             if serve is not None:
@@ -474,11 +506,18 @@ def eval_sim_cmd(
     shard_size: ShardSizeOpt = None,
     resume: ResumeOpt = False,
     success: Annotated[
-        str, typer.Option(help="Success criterion: env, any-door or all-doors.")
-    ] = "env",
+        str,
+        typer.Option(
+            help="Success criterion: target-door (the task's: target door >= threshold of its "
+            "range), any-door, all-doors, or env (robosuite's own, hinge > 0.3 rad)."
+        ),
+    ] = "target-door",
     threshold: Annotated[
-        float, typer.Option(help="Openness threshold of any-door/all-doors.")
+        float, typer.Option(help="Openness threshold in (0, 1] of the door criteria.")
     ] = 0.9,
+    placement: Annotated[
+        str, typer.Option(help="Door placement ranges: default or wide.")
+    ] = "default",
     videos: Annotated[int, typer.Option(min=0, help="Write videos of the first K episodes.")] = 0,
     rrd: Annotated[
         bool, typer.Option(help="Also write a Rerun recording of the rollouts.")
@@ -512,28 +551,28 @@ def eval_sim_cmd(
         ray_address=ray_address,
         resume=resume,
         shard_size=shard_size,
+        placement=placement,
     )
     try:
-        summary = eval_sim_with_progress(cfg, eval_sim)
+        summary = run_with_progress(
+            f"eval {cfg.policy}", cfg.episodes, lambda tick: eval_sim(cfg, on_episodes=tick)
+        )
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
     low, high = summary["success_rate_wilson95"]
-    console.print(
-        f"wrote {out}: {policy} success {summary['successes']}/{summary['episodes']} = "
-        f"{summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, {high:.1%}]), median steps {summary['steps_median']:.0f}"
+    progress = summary["progress"]
+    criterion = summary["criterion"] + (
+        f" >= {summary['threshold']}" if summary["threshold"] is not None else ""
     )
-
-
-def eval_sim_with_progress(cfg, run):
-    with progress_bar() as bar:
-        task = bar.add_task(f"eval {cfg.policy}", total=cfg.episodes, status="")
-        wins = [0]
-
-        def tick(episodes: int, successes: int) -> None:
-            wins[0] += successes
-            bar.update(task, advance=episodes, status=f"success {wins[0]}")
-
-        return run(cfg, on_episodes=tick)
+    console.print(
+        f"wrote {out}: {policy} success ({criterion}) {summary['successes']}/"
+        f"{summary['episodes']} = {summary['success_rate']:.1%} (Wilson 95% [{low:.1%}, "
+        f"{high:.1%}]), median steps {summary['steps_median']:.0f}; closed within 2 cm of the "
+        f"handle in {progress['closed_near_handle_episodes']}, median closest approach "
+        f"{progress['min_handle_distance_m_median'] * 100:.1f} cm, median max openness "
+        f"{progress['max_door_openness_median']:.2f}",
+        markup=False,
+    )
 
 
 @eval_app.command("offline")
@@ -543,16 +582,29 @@ def eval_offline_cmd(
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
     episodes: Annotated[str | None, typer.Option(help="Episodes to score, e.g. 15-19.")] = None,
     trust_remote_code: TrustRemoteCode = False,
+    allow_training_episodes: Annotated[
+        bool,
+        typer.Option(
+            help="Score episodes the checkpoint was trained on (flagged in the summary) "
+            "instead of refusing."
+        ),
+    ] = False,
 ) -> None:
-    """Score a policy's actions against recorded ones: per-dimension MSE and L1 in action
-    units, gripper open/close accuracy, errors by phase, and per-horizon chunk errors."""
+    """Score a policy's actions against recorded ones of held-out episodes (checked against
+    the checkpoint's train_config.json): one-step, whole-chunk-at-every-frame and open-loop
+    queue errors, per dimension in action units and normalised, gripper accuracy and balanced
+    accuracy, and the constant-predictor baseline beside each."""
     from evaluators.policies.registry import PolicySpecError
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
 
     cfg = OfflineEvalConfig(
-        policy=policy, dataset=dataset, out=out, episodes=parse_episode_spec(episodes)
+        policy=policy,
+        dataset=dataset,
+        out=out,
+        episodes=parse_episode_spec(episodes),
+        allow_training_episodes=allow_training_episodes,
     )
     try:
         with progress_bar() as bar:
@@ -561,28 +613,61 @@ def eval_offline_cmd(
             summary = eval_offline(cfg, on_episode=lambda ep: bar.update(task, advance=1))
     except (ValueError, FileExistsError, PolicySpecError) as exc:
         _fail(str(exc))
-    console.print(
-        f"wrote {out}: {policy} action MSE {summary['mse_mean']:.4g}, gripper accuracy "
-        f"{summary['gripper_accuracy']:.1%} over {len(summary['episodes'])} episodes"
-    )
+    console.print(offline_report(summary, out), markup=False)
+
+
+def offline_report(summary: dict, out: Path) -> str:
+    """The lines ``eval offline`` prints: each error under its name, beside the baseline."""
+    base = summary["baseline_constant"]
+    lines = [f"wrote {out}: {summary['policy']} over {len(summary['episodes'])} episodes"]
+    for name, e in summary["errors"].items():
+        balanced = e["gripper_balanced_accuracy"]
+        lines.append(
+            f"  {name}: nmse {e['nmse_mean']:.3g} (constant {base['nmse_mean']:.3g}), arm mse "
+            f"{e['arm_mse_mean']:.3g} (constant {base['arm_mse_mean']:.3g}), gripper accuracy "
+            f"{e['gripper_accuracy']:.1%} (constant {base['gripper_accuracy']:.1%}), balanced "
+            + (f"{balanced:.1%} (constant 50.0%)" if balanced is not None else "n/a")
+        )
+    held = summary["held_out"]
+    if held.get("checked") and not held["held_out"]:
+        lines.append(
+            f"  WARNING: scored episodes {held['scored_training_episodes']} are training episodes"
+        )
+    elif not held.get("checked"):
+        lines.append(f"  held-out not checked: {held['reason']}")
+    return "\n".join(lines)
 
 
 @eval_app.command("compare")
 def eval_compare_cmd(
     run_a: Annotated[Path, typer.Argument(help="First eval run folder.")],
     run_b: Annotated[Path, typer.Argument(help="Second eval run folder.")],
+    format: Annotated[str, typer.Option(help="table or json.")] = "table",
 ) -> None:
     """Paired comparison on shared seeds: success difference with Newcombe's 95% interval and
     the exact McNemar p-value; for offline runs, per-dimension error differences."""
     import json
 
-    from pipelines.evaluate import compare_runs
+    from rich.table import Table
+    from rich.text import Text
 
+    from pipelines.evaluate import compare_rows, compare_runs
+
+    if format not in ("table", "json"):
+        _fail(f"unknown format {format!r}; use table or json")
     try:
         result = compare_runs(run_a, run_b)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         _fail(str(exc))
-    typer.echo(json.dumps(result, indent=2))
+    if format == "json":
+        typer.echo(json.dumps(result, indent=2))
+        return
+    table = Table(title=f"eval compare ({result['kind']})")
+    table.add_column("figure")
+    table.add_column("value")
+    for figure, value in compare_rows(result):
+        table.add_row(Text(figure), Text(value))
+    console.print(table)
 
 
 @app.command()
@@ -839,11 +924,103 @@ def label_score_cmd(
 
 
 @app.command()
+def track(
+    source: Annotated[
+        Path,
+        typer.Argument(help="LeRobot dataset (v3.0 or v2.1) or a folder of mp4/mkv/webm files."),
+    ],
+    out: Annotated[Path, typer.Argument(help="Output folder (must not exist).")],
+    camera: Annotated[
+        str | None, typer.Option(help="Camera stream, e.g. agentview (default: the first).")
+    ] = None,
+    clip_seconds: Annotated[float, typer.Option(help="Clip length in seconds.")] = 4.5,
+    stride_seconds: Annotated[
+        float | None, typer.Option(help="Seconds between clip starts (default: clip length).")
+    ] = None,
+    min_seconds: Annotated[
+        float, typer.Option(help="Videos shorter than this give no clip (they are counted).")
+    ] = 4.0,
+    grid: Annotated[int, typer.Option(help="Queries: a grid x grid lattice on frame 0.")] = 20,
+    margin: Annotated[
+        float | None, typer.Option(help="Grid margin in pixels (default 5% of the short side).")
+    ] = None,
+    jitter: Annotated[
+        float, typer.Option(help="Jitter grid points by this fraction of a cell.")
+    ] = 0.0,
+    backend: Annotated[str, typer.Option(help="Tracker backend(s), comma-separated.")] = "lk",
+    ground_truth: Annotated[
+        str, typer.Option(help="auto (when extras/ holds simulator states), on or off.")
+    ] = "auto",
+    episodes: Annotated[
+        str | None, typer.Option(help="Episodes (or video numbers), e.g. 0,3,5-9.")
+    ] = None,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    shard_size: ShardSizeOpt = None,
+    resume: ResumeOpt = False,
+) -> None:
+    """Cut videos into clips, track a grid of points on each clip's first frame through it
+    (Track2Act style), keep first/last frames, and score each tracker against simulator
+    ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
+    corner of the top-left pixel."""
+    from labelers.tracking.registry import describe_backends
+    from pipelines.shards import ResumeError, ShardError
+    from pipelines.track import ClipSpec, TrackConfig
+    from pipelines.track import track as run_track
+
+    try:
+        cfg = TrackConfig(
+            source=source,
+            out=out,
+            camera=camera,
+            clips=ClipSpec(clip_seconds, stride_seconds, min_seconds),
+            grid=grid,
+            margin=margin,
+            jitter=jitter,
+            backends=tuple(b.strip() for b in backend.split(",") if b.strip()),
+            ground_truth=ground_truth,
+            episodes=parse_episode_spec(episodes),
+            shard_size=shard_size,
+            executor=executor_config(executor, workers, ray_address),
+            resume=resume,
+        )
+        with progress_bar() as bar:
+            task = bar.add_task("track", total=None, status="")
+            report = run_track(
+                cfg,
+                on_shard=lambda shard, summary, resumed: bar.update(
+                    task, advance=len(shard.items), status=f"{summary['clips']} clips"
+                ),
+            )
+    except (ValueError, FileExistsError, ResumeError, ShardError) as exc:
+        message = str(exc)
+        if "backend" in message:
+            message += f" ({describe_backends()})"
+        _fail(message)
+    if report.skipped:
+        console.print(f"{out} is complete already (--resume): nothing to do")
+        return
+    console.print(
+        f"wrote {report.out}: {report.clips} clips from {report.videos} videos "
+        f"({len(report.videos_without_clip)} too short for a clip)"
+    )
+    for name, m in report.metrics.items():
+        if "average_jaccard" in m:
+            console.print(
+                f"  {name}: AJ {m['average_jaccard']:.3f}  δ_avg {m['delta_avg']:.3f}  "
+                f"OA {m['occlusion_accuracy']:.3f}  ({m['frames_per_second']:.0f} frames/s)"
+            )
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path(
         "runs/demo"
     ),
-    episodes: Annotated[int, typer.Option(min=2, help="Episodes of the demo dataset.")] = 20,
+    episodes: Annotated[
+        int, typer.Option(min=6, help="Episodes of the demo dataset (the last 4 are held out).")
+    ] = 16,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 2,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = True,
 ) -> None:

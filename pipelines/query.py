@@ -10,7 +10,9 @@ Views, each with a ``dataset`` (or ``run``) column naming the folder it came fro
   the episode of an ``ep_meta.json`` is its folder's name (RoboCasa's ep_meta has no
   ``episode_index``), never a field inside it;
 - ``tasks``: ``task_index``, ``task``;
-- ``evals``: one row per evaluated episode of ``eval`` run folders (``episodes.parquet``).
+- ``evals``: one row per evaluated episode of ``eval`` run folders (``episodes.parquet``);
+- ``clips``, ``tracks``, ``track_metrics``: ``demoforge track`` output folders
+  (``clips.parquet``, ``tracks/*.parquet``, ``metrics.parquet``), with a ``run`` column.
 
 Datasets are untrusted input: nothing read from one is spliced into SQL unquoted. Files are
 opened by pyarrow and handed to DuckDB as Arrow relations, so DuckDB itself needs no file
@@ -58,6 +60,8 @@ def classify(path: Path) -> Source:
         return Source("dataset", path)
     if (path / "episodes.parquet").exists():
         return Source("eval", path)
+    if (path / "clips.parquet").exists() and (path / "tracks").is_dir():
+        return Source("track", path)
     raise QueryError(
         f"{path}: neither a LeRobot dataset (meta/info.json) nor an eval run (episodes.parquet)"
     )
@@ -252,6 +256,22 @@ DATASET_VIEWS: dict[str, Callable[[DatasetView], Relation | None]] = {
 EVAL_VIEWS: dict[str, Callable[[Path], Relation | None]] = {"evals": evals_relation}
 
 
+def _track_relation(path: Path, files: list[Path], what: str) -> Relation | None:
+    files = [f for f in files if f.exists()]
+    if not files:
+        return None
+    head = f"SELECT {sql_literal(path.name)} AS run, * FROM "
+    dataset = _parquet_dataset(files, what)
+    return Relation({"rel": dataset}, lambda rel: head + rel["rel"])
+
+
+TRACK_VIEWS: dict[str, Callable[[Path], Relation | None]] = {
+    "clips": lambda p: _track_relation(p, [p / "clips.parquet"], "clips"),
+    "tracks": lambda p: _track_relation(p, sorted((p / "tracks").glob("*.parquet")), "tracks"),
+    "track_metrics": lambda p: _track_relation(p, [p / "metrics.parquet"], "track metrics"),
+}
+
+
 # --- connection -------------------------------------------------------------------------
 
 
@@ -282,7 +302,8 @@ def _collect_views(sources: list[Source]) -> _Views:
             except DatasetError as exc:
                 raise QueryError(str(exc)) from exc
         else:
-            for name, build in EVAL_VIEWS.items():
+            builders = TRACK_VIEWS if source.kind == "track" else EVAL_VIEWS
+            for name, build in builders.items():
                 views.add(name, build(source.path))
     return views
 
