@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -17,7 +17,7 @@ from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS, DoorEnvConfig
 from pipelines.cards import write_card
 from pipelines.cli_types import cli_command
-from pipelines.dataset_io import write_dataset
+from pipelines.dataset_io import DatasetError, open_dataset, read_video_frames, write_dataset
 from pipelines.extras import episode_dir, write_dataset_meta, write_episode_extras
 from pipelines.merge import merge_frame_shards
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
@@ -110,35 +110,56 @@ def expert_rollout(env_cfg: DoorEnvConfig, seed: int, max_steps: int, settle_ste
 
 def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the expert episodes of the shard's seeds as a small v3.0 dataset (episodes
-    0..k-1, videos encoded by lerobot's writer) with their extras."""
-    rollouts: list[Rollout] = []
+    0..k-1, videos encoded by lerobot's writer) with their extras. Each video is decoded
+    back and compared with the rendered frames; a bad encode is redone once, then an error."""
+    rollouts = [expert_rollout(cfg.env, s, cfg.max_steps, cfg.settle_steps) for s in shard.items]
+    for local, rollout in enumerate(rollouts):
+        meta = episode_meta(rollout, local)
+        write_episode_extras(shard_dir / "extras", local, rollout.states, rollout.model_xml, meta)
     root = shard_dir / "dataset"  # lerobot's writer creates its root itself
-
-    def episodes() -> Iterator[tuple[list[dict], str]]:
-        for local, seed in enumerate(shard.items):
-            rollout = expert_rollout(cfg.env, seed, cfg.max_steps, cfg.settle_steps)
-            write_episode_extras(
-                shard_dir / "extras",
-                local,
-                rollout.states,
-                rollout.model_xml,
-                episode_meta(rollout, local),
-            )
-            rollouts.append(rollout)
-            yield rollout_frames(rollout, cfg.env), TASK
-
-    write_dataset(
-        root,
-        fps=cfg.env.control_freq,
-        features=dataset_features(cfg.env),
-        robot_type=ROBOT_TYPE,
-        episodes=episodes(),
-    )
+    for attempt in range(2):
+        shutil.rmtree(root, ignore_errors=True)
+        write_dataset(
+            root,
+            fps=cfg.env.control_freq,
+            features=dataset_features(cfg.env),
+            robot_type=ROBOT_TYPE,
+            episodes=((rollout_frames(r, cfg.env), TASK) for r in rollouts),
+        )
+        problem = video_problem(root, rollouts)
+        if problem is None:
+            break
+        if attempt == 1:
+            raise DatasetError(f"{problem} (after re-encoding once)")
     return {
         "episodes": len(rollouts),
         "frames": int(sum(r.steps for r in rollouts)),
         "successes": int(sum(r.success for r in rollouts)),
     }
+
+
+VIDEO_TOLERANCE = 20.0  # mean |decoded - rendered| in 8-bit levels; AV1 at crf 30 gives ~2-6
+
+
+def video_problem(root: Path, rollouts: list[Rollout]) -> str | None:
+    """What is wrong with the encoded videos of a dataset just written from ``rollouts``
+    (decoded frames far from the rendered ones: a corrupt encode), or None."""
+    view = open_dataset(root)
+    for local, rollout in enumerate(rollouts):
+        for cam, rendered in rollout.images.items():
+            path, start, stop = view.episode(local).videos[f"observation.images.{cam}"]
+            decoded = read_video_frames(path, start, stop)
+            n = min(len(decoded), len(rendered))
+            error = float(
+                np.abs(decoded[:n].astype(np.float32) - rendered[:n]).mean(axis=(1, 2, 3)).max()
+            )
+            if len(decoded) != len(rendered) or error > VIDEO_TOLERANCE:
+                return (
+                    f"{path}: episode of seed {rollout.seed}, camera {cam}: decoded video differs "
+                    f"from the rendered frames ({len(decoded)} vs {len(rendered)} frames, worst "
+                    f"frame mean error {error:.1f} levels)"
+                )
+    return None
 
 
 def episode_meta(rollout: Rollout, index: int) -> dict:
@@ -239,7 +260,7 @@ def collect(
     called as each shard finishes."""
     started = time.perf_counter()
     seeds = cfg.episode_seeds()
-    shard_size = cfg.shard_size or default_shard_size(len(seeds), max_size=50)
+    shard_size = cfg.shard_size or default_shard_size(len(seeds), max_size=20)
     fingerprint = {
         "step": "collect",
         **{k: v for k, v in asdict(cfg).items() if k not in ("out", "executor", "resume")},

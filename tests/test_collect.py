@@ -119,3 +119,32 @@ def test_copy_is_independent(door_dataset, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(door_dataset, copy)
     assert load_lerobot(copy).num_episodes == 3
+
+
+def test_encoded_videos_are_checked_against_the_rendered_frames(tmp_path):
+    """collect decodes every video it wrote: a faithful encode passes, frames that do not
+    match (a corrupt encode) are named with the file and the episode's seed."""
+    import dataclasses
+
+    from pipelines.collect import (
+        TASK,
+        dataset_features,
+        expert_rollout,
+        rollout_frames,
+        video_problem,
+    )
+    from pipelines.dataset_io import write_dataset
+
+    rollout = expert_rollout(SMALL_ENV, seed=3, max_steps=8, settle_steps=10)
+    root = tmp_path / "ds"
+    write_dataset(
+        root,
+        fps=SMALL_ENV.control_freq,
+        features=dataset_features(SMALL_ENV),
+        robot_type="panda",
+        episodes=[(rollout_frames(rollout, SMALL_ENV), TASK)],
+    )
+    assert video_problem(root, [rollout]) is None
+    images = {cam: 255 - frames for cam, frames in rollout.images.items()}
+    problem = video_problem(root, [dataclasses.replace(rollout, images=images)])
+    assert problem is not None and "seed 3" in problem and ".mp4" in problem
