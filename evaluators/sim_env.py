@@ -58,6 +58,7 @@ class DoorEnvConfig:
     horizon: int = 500
     robot: str = "Panda"
     placement: str = "default"  # a PLACEMENTS name: the door's x, y and yaw ranges
+    visual_shift: str = "none"  # evaluators.visual_shift.VISUAL_SHIFTS, applied at each reset
     env_name: str = field(default="Door", init=False)
 
     def __post_init__(self) -> None:
@@ -122,6 +123,7 @@ def make_door_env(cfg: DoorEnvConfig):
         ensure_valid_placement=True,
         reference_pos=env.table_offset,
     )
+    env.demoforge_visual_shift = cfg.visual_shift
     return env
 
 
@@ -129,7 +131,15 @@ def reset_door_env(env, seed: int) -> dict:
     """Reset with the door placement and robot noise drawn from ``seed`` (robosuite draws
     from numpy's global generator, so seeding it makes the episode reproducible)."""
     np.random.seed(seed)
-    return env.reset()
+    obs = env.reset()
+    shift = getattr(env, "demoforge_visual_shift", "none")
+    if shift != "none":
+        from evaluators.visual_shift import apply_visual_shift
+
+        apply_visual_shift(env, shift, seed)
+        env.sim.forward()  # camera poses are derived quantities
+        obs = env._get_observations(force_update=True)
+    return obs
 
 
 def robosuite_success(env) -> bool:
