@@ -314,19 +314,20 @@ def copy_extras(view: DatasetView, out: Path, episodes: list[int]) -> None:
 
 
 def replicate_dataset(source: Path, out: Path, copies: int) -> None:
-    """``copies`` copies of the dataset at ``source`` as one dataset at ``out``, aggregated
-    with lerobot's ``aggregate_datasets`` (videos concatenated by stream copy), with the
-    extras of every copy renumbered: big inputs for benchmarks and tests."""
-    from lerobot.datasets.aggregate import aggregate_datasets
+    """``copies`` copies of the dataset at ``source`` as one dataset at ``out`` (episodes of
+    copy i follow those of copy i-1), merged as shards are, with the extras of every copy
+    renumbered: big inputs for benchmarks and tests. (lerobot's ``aggregate_datasets`` does
+    the same but rewrites its growing output on every copy: minutes at 100 copies.)"""
+    import tempfile
 
     from pipelines.dataset_io import open_dataset
 
     view = open_dataset(source)
-    aggregate_datasets(
-        repo_ids=[f"local/copy{i}" for i in range(copies)],
-        aggr_repo_id=f"local/{Path(out).name}",
-        roots=[Path(source)] * copies,
-        aggr_root=Path(out),
-    )
-    episodes = [e.index for e in view.episodes]
-    copy_extras(view, out, episodes * copies)
+    with tempfile.TemporaryDirectory(dir=Path(out).parent, prefix=f".{Path(out).name}.work-") as t:
+        roots = []
+        for i in range(copies):
+            root = Path(t) / f"copy-{i:05d}"
+            shutil.copytree(source, root, ignore=shutil.ignore_patterns("extras", "README.md"))
+            roots.append(root)
+        merge_frame_shards(roots, Path(out))
+    copy_extras(view, out, [e.index for e in view.episodes] * copies)
