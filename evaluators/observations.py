@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evaluators.sim_env import STATE_NAMES, camera_frames, proprio_state
+from evaluators.sim_env import STATE_NAMES, camera_frames, mujoco_of, proprio_state
 from extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
 from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
 
@@ -115,7 +115,7 @@ class ObservationBuilder:
         self.last_proprio: np.ndarray | None = None
 
     def reset(self, env) -> None:
-        model, data = env.sim.model._model, env.sim.data._data
+        model, data = mujoco_of(env)
         doors = discover_doors(model)
         self.eef = find_eef(model)
         handles = np.stack([frame_pos(data, d.handle).copy() for d in doors])
@@ -132,7 +132,7 @@ class ObservationBuilder:
         values = dict(zip(STATE_NAMES, proprio, strict=True))
         out: dict = {}
         if self.spec.needs_handle:
-            features = handle_features(env.sim.data._data, self.door, self.eef).astype(np.float32)
+            features = handle_features(mujoco_of(env)[1], self.door, self.eef).astype(np.float32)
             values.update(zip(HANDLE_NAMES, features, strict=True))
             start = 0
             for key, names in HANDLE_FEATURE_NAMES.items():

@@ -21,6 +21,7 @@ from evaluators.sim_env import (
     DoorEnvConfig,
     door_placement,
     flat_state,
+    mujoco_of,
     reset_door_env,
     robosuite_success,
 )
@@ -169,7 +170,7 @@ def run_episode(
         spec or ObservationSpec(cameras=cfg.cameras, image_size=cfg.image_size)
     )
     build.reset(env)
-    model, data = env.sim.model._model, env.sim.data._data
+    model, data = mujoco_of(env)
     doors = discover_doors(model)
     target = build.door_index(doors)
     geoms = handle_geoms(model, doors[target])

@@ -138,7 +138,7 @@ def reset_door_env(env, seed: int) -> dict:
 
         apply_visual_shift(env, shift, seed)
         env.sim.forward()  # camera poses are derived quantities
-        obs = env._get_observations(force_update=True)
+        obs = observe(env)
     return obs
 
 
@@ -157,7 +157,7 @@ def proprio_state(env) -> np.ndarray:
     """
     import mujoco
 
-    model, data = env.sim.model._model, env.sim.data._data
+    model, data = mujoco_of(env)
     mujoco.mj_kinematics(model, data)
     robot = env.robots[0]
     eef_site = robot.eef_site_id["right"]
@@ -189,7 +189,19 @@ def door_placement(env) -> dict:
     """Where the door body ended up this episode: world position (m) and yaw (rad)."""
     import mujoco
 
-    model, data = env.sim.model._model, env.sim.data._data
+    model, data = mujoco_of(env)
     body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "Door_main")
     xmat = data.xmat[body].reshape(3, 3)
     return {"pos": data.xpos[body].tolist(), "yaw": float(np.arctan2(xmat[1, 0], xmat[0, 0]))}
+
+
+def mujoco_of(env) -> tuple:
+    """The raw ``(mujoco.MjModel, mujoco.MjData)`` under a robosuite env: the one place that
+    reaches into robosuite's wrappers for them."""
+    return env.sim.model._model, env.sim.data._data
+
+
+def observe(env) -> dict:
+    """robosuite's observations of the env's current state, recomputed (after a state was
+    set directly, e.g. a replayed one)."""
+    return env._get_observations(force_update=True)

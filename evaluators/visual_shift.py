@@ -16,6 +16,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from evaluators.sim_env import mujoco_of
+
 VISUAL_SHIFTS = ("none", "light", "camera", "texture")
 CAMERA_SHIFT_M = 0.03
 CAMERA_TURN_DEG = 4.0
@@ -70,4 +72,4 @@ def apply_visual_shift(env, kind: str, seed: int) -> None:
         raise ValueError(f"unknown visual shift {kind!r}; choose {', '.join(VISUAL_SHIFTS)}")
     if kind == "none":
         return
-    _SHIFTS[kind](env.sim.model._model, np.random.default_rng([seed, VISUAL_SHIFTS.index(kind)]))
+    _SHIFTS[kind](mujoco_of(env)[0], np.random.default_rng([seed, VISUAL_SHIFTS.index(kind)]))

@@ -523,7 +523,9 @@ class ActionSequencePolicy:
                 controller.update(force=True)
                 controller.reset_goal()
         self._t = 0
-        return env._get_observations(force_update=True)
+        from evaluators.sim_env import observe
+
+        return observe(env)
 
     def act(self, observation: dict) -> np.ndarray:
         t, self._t = self._t, self._t + 1

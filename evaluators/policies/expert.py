@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from evaluators.sim_env import mujoco_of
 from extractors.doors import Door, find_eef
 from extractors.doors import frame_body as frame_body_id
 from extractors.handle_features import (
@@ -79,7 +80,7 @@ class DoorExpert:
     def reset(self, env) -> None:
         from extractors.doors import discover_doors
 
-        self.model, self.data = env.sim.model._model, env.sim.data._data
+        self.model, self.data = mujoco_of(env)
         self.door = self._door_override or discover_doors(self.model)[0]
         self.eef = find_eef(self.model)
         self._finger_joint = mujoco.mj_name2id(

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from evaluators.sim_env import observe
+
 
 @dataclass(frozen=True)
 class RecordedEpisode:
@@ -45,7 +47,7 @@ class ReplayPolicy:
         env.sim.set_state_from_flattened(self.recorded.states[0])
         env.sim.forward()
         self._t = 0
-        return env._get_observations(force_update=True)
+        return observe(env)
 
     def act(self, observation: dict) -> np.ndarray:
         t, self._t = self._t, self._t + 1
