@@ -81,6 +81,20 @@ class DoorEnvConfig:
 
 
 def _quiet_robosuite() -> None:
+    """Import robosuite with its import-time warnings (no private macro file, no
+    robosuite_models, no mink) kept off stderr, where they break up the progress display;
+    an import error is still raised. Its later warnings are kept at ERROR."""
+    import sys
+
+    if "robosuite" not in sys.modules:
+        saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, 2)
+            import robosuite  # noqa: F401
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(devnull)
     for name in ("robosuite", "robosuite_logs"):
         logging.getLogger(name).setLevel(logging.ERROR)
 
