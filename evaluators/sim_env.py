@@ -219,3 +219,18 @@ def observe(env) -> dict:
     """robosuite's observations of the env's current state, recomputed (after a state was
     set directly, e.g. a replayed one)."""
     return env._get_observations(force_update=True)
+
+
+def reset_to_state(env, model_xml: str, state: np.ndarray) -> dict:
+    """Move the env to a saved episode: its model and one ``[time, qpos, qvel]`` state (as
+    robomimic's ``EnvBase.reset_to``); returns the observations there. The controllers are
+    refreshed: they cached the pose of the reset before the state was set, and without this
+    the first delta is applied to that stale pose and a replay is offset by ~5 mm."""
+    env.reset_from_xml_string(model_xml)
+    env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+    env.sim.forward()
+    for robot in env.robots:
+        for controller in robot.composite_controller.part_controllers.values():
+            controller.update(force=True)
+            controller.reset_goal()
+    return observe(env)

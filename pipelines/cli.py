@@ -699,8 +699,9 @@ def train(
         episodes=parse_episode_spec(episodes),
     )
     try:
-        with console.status(f"lerobot-train {policy}, {steps} steps"):
-            path = train_policy(cfg)
+        path = run_with_progress(
+            f"lerobot-train {policy}", steps, lambda tick: train_policy(cfg, tick)
+        )
     except (TrainError, FileExistsError) as exc:
         _fail(str(exc))
     console.print(f"wrote {path}")

@@ -502,36 +502,6 @@ def label(
 # --- scoring ------------------------------------------------------------------------------
 
 
-class ActionSequencePolicy:
-    """Open-loop execution of given actions (T, A) from a saved model XML and first state
-    ``[time, qpos, qvel]``; zeros after the last action."""
-
-    name = "actions"
-
-    def __init__(self, actions: np.ndarray, model_xml: str, initial_state: np.ndarray):
-        self.actions, self.model_xml, self.initial_state = actions, model_xml, initial_state
-        self._t = 0
-
-    def reset(self, env) -> dict:
-        env.reset_from_xml_string(self.model_xml)
-        env.sim.set_state_from_flattened(self.initial_state)
-        env.sim.forward()
-        # the controllers cached the pose of the reset before set_state; without this the
-        # first delta is applied to that stale pose and the whole replay is offset by ~5 mm
-        for robot in env.robots:
-            for controller in robot.composite_controller.part_controllers.values():
-                controller.update(force=True)
-                controller.reset_goal()
-        self._t = 0
-        from evaluators.sim_env import observe
-
-        return observe(env)
-
-    def act(self, observation: dict) -> np.ndarray:
-        t, self._t = self._t, self._t + 1
-        return self.actions[t] if t < len(self.actions) else np.zeros(self.actions.shape[1])
-
-
 _SIM_ENVS: dict = {}
 
 
@@ -544,7 +514,12 @@ def reexecute(args: tuple) -> dict:
     env_cfg, model_xml, initial_state, actions = args
     if env_cfg not in _SIM_ENVS:
         _SIM_ENVS[env_cfg] = make_door_env(env_cfg)
-    policy = ActionSequencePolicy(actions, model_xml, initial_state)
+    from evaluators.policies.replay import RecordedEpisode, ReplayPolicy
+
+    recorded = RecordedEpisode(
+        "labels", 0, np.asarray(actions), np.asarray(initial_state)[None], model_xml
+    )
+    policy = ReplayPolicy(recorded)
     steps = len(actions)
     rollout = run_episode(
         _SIM_ENVS[env_cfg], env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False

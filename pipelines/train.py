@@ -4,9 +4,12 @@ tiny CPU-sized ACT by default; the checkpoint it writes is what ``lerobot:PATH``
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,20 +81,38 @@ def train_command(cfg: TrainConfig, output_dir: Path) -> list[str]:
     return args
 
 
-def train_policy(cfg: TrainConfig) -> Path:
+_PROGRESS = re.compile(rb"(\d+)/(\d+) \[")  # tqdm's "Training: 151/1500 [" in the log
+
+
+def _steps_done(log: Path) -> int:
+    """The last step count lerobot-train's progress bar wrote to ``log``."""
+    tail = log.read_bytes()[-4096:] if log.exists() else b""
+    matches = _PROGRESS.findall(tail)
+    return int(matches[-1][0]) if matches else 0
+
+
+def train_policy(cfg: TrainConfig, on_steps: Callable[[int], None] | None = None) -> Path:
     """Run lerobot-train; returns the checkpoint folder ``cfg.out`` (config.json,
-    model.safetensors, pre/post-processors), written aside and renamed into place."""
+    model.safetensors, pre/post-processors), written aside and renamed into place.
+    ``on_steps(n)`` is told of every ``n`` optimiser steps done, read from its log."""
     with atomic_output_dir(Path(cfg.out)) as tmp:
         tmp.mkdir(parents=True)
-        env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "TQDM_DISABLE": "0"}
         log = tmp / "train_log.txt"  # lerobot-train's own output, live
         with open(log, "w") as out:
-            code = subprocess.run(
+            proc = subprocess.Popen(
                 train_command(cfg, tmp / "run"), env=env, stdout=out, stderr=subprocess.STDOUT
-            ).returncode
-        if code != 0:
-            tail = "\n".join(log.read_text().splitlines()[-25:])
-            raise TrainError(f"lerobot-train failed (exit {code}):\n{tail}")
+            )
+            reported = 0
+            while proc.poll() is None:
+                time.sleep(0.5)
+                done = _steps_done(log)
+                if on_steps and done > reported:
+                    on_steps(done - reported)
+                    reported = done
+        if proc.returncode != 0:
+            tail = "\n".join(log.read_text(errors="replace").splitlines()[-25:])
+            raise TrainError(f"lerobot-train failed (exit {proc.returncode}):\n{tail}")
         (tmp / "run" / CHECKPOINT).rename(tmp / "pretrained_model")
         shutil.rmtree(tmp / "run")
     return Path(cfg.out) / "pretrained_model"

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evaluators.sim_env import observe
+from evaluators.sim_env import reset_to_state
 
 
 @dataclass(frozen=True)
@@ -43,11 +43,8 @@ class ReplayPolicy:
         self._t = 0
 
     def reset(self, env) -> dict:
-        env.reset_from_xml_string(self.recorded.model_xml)
-        env.sim.set_state_from_flattened(self.recorded.states[0])
-        env.sim.forward()
         self._t = 0
-        return observe(env)
+        return reset_to_state(env, self.recorded.model_xml, self.recorded.states[0])
 
     def act(self, observation: dict) -> np.ndarray:
         t, self._t = self._t, self._t + 1
