@@ -58,10 +58,11 @@ class AugmentConfig:
     overrides: Overrides = field(default_factory=Overrides)
     allow_fidelity_error: bool = False
     videos: bool = True  # False: a video-less copy (state-only training sets)
+    feature_options: dict = field(default_factory=dict)  # options of other feature sources
 
     def source_options(self) -> dict:
         if self.feature_source != "handles":
-            return {}
+            return dict(self.feature_options)
         return {"overrides": self.overrides, "allow_fidelity_error": self.allow_fidelity_error}
 
 
@@ -239,7 +240,9 @@ def fingerprint_of(
     }
 
 
-def selected_episodes(view: DatasetView, wanted: list[int] | None) -> list[int]:
+def selected_episodes(
+    view: DatasetView, wanted: list[int] | None, needs_extras: bool = True
+) -> list[int]:
     all_episodes = [e.index for e in view.episodes]
     episodes = sorted(set(wanted)) if wanted else all_episodes
     missing = sorted(set(episodes) - set(all_episodes))
@@ -248,7 +251,7 @@ def selected_episodes(view: DatasetView, wanted: list[int] | None) -> list[int]:
             f"{view.root}: episodes {missing} do not exist (the dataset has episodes "
             f"{all_episodes[0]}-{all_episodes[-1]})"
         )
-    if not view.extras_dir.is_dir():
+    if needs_extras and not view.extras_dir.is_dir():
         raise DatasetError(
             f"{view.extras_dir}: no extras/ folder: the dataset has no saved simulator states to replay"
         )
@@ -258,7 +261,8 @@ def selected_episodes(view: DatasetView, wanted: list[int] | None) -> list[int]:
 def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None) -> AugmentReport:
     """Write ``cfg.out``: the source dataset plus the feature source's columns."""
     view = open_dataset(cfg.source)
-    episodes = selected_episodes(view, cfg.episodes)
+    source = make_feature_source(cfg.feature_source, **cfg.source_options())
+    episodes = selected_episodes(view, cfg.episodes, source.needs_extras)
     shard_size = cfg.shard_size or default_shard_size(len(episodes))
     shards = plan_shards(episodes, shard_size)
     job = AugmentJob(

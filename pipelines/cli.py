@@ -960,6 +960,13 @@ def track(
     ray_address: RayAddressOpt = None,
     shard_size: ShardSizeOpt = None,
     resume: ResumeOpt = False,
+    as_features: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write a copy of the dataset here with per-frame observation.tracks.<camera> "
+            "and observation.tracks_visible.<camera> of the first backend."
+        ),
+    ] = None,
 ) -> None:
     """Cut videos into clips, track a grid of points on each clip's first frame through it
     (Track2Act style), keep first/last frames, and score each tracker against simulator
@@ -1012,6 +1019,12 @@ def track(
                 f"  {name}: AJ {m['average_jaccard']:.3f}  δ_avg {m['delta_avg']:.3f}  "
                 f"OA {m['occlusion_accuracy']:.3f}  ({m['frames_per_second']:.0f} frames/s)"
             )
+    if as_features is not None:
+        from pipelines.track import write_track_features
+
+        with user_errors():
+            written = write_track_features(source, out, as_features, cfg.backends[0], cfg.executor)
+        console.print(f"wrote {written.out}: {written.episodes} episodes with track features")
 
 
 @app.command()

@@ -34,7 +34,7 @@ from pipelines.view import Sink, view_dataset
 
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
-ACT_STEPS = 3000  # lerobot-train steps of each ablation policy (about 60 s each here)
+ACT_STEPS = 1500  # lerobot-train steps of each ablation policy (about 30 s each here)
 ABLATION_EPISODES = 20  # sim seeds shared by both ablation policies
 TRACK_EPISODES = [0, 1, 2]
 

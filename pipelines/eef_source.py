@@ -22,6 +22,7 @@ EEF_POS = "observation.eef_pos"
 class EefFeatureSource:
     name: str = "eef"
     state_keys: tuple[str, ...] = (EEF_POS,)
+    needs_extras: bool = False
 
     def parameters(self) -> dict:
         return {}

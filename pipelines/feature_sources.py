@@ -56,10 +56,12 @@ class CardSection:
 class FeatureSource(Protocol):
     """``name``: the registry key. ``state_keys``: the columns that ``--concat-state`` appends
     to ``observation.state`` and ``--as-environment-state`` writes as
-    ``observation.environment_state``, in this order."""
+    ``observation.environment_state``, in this order. ``needs_extras``: whether the source reads
+    the saved simulator states (``extras/``), so that augment can refuse a dataset without."""
 
     name: str
     state_keys: tuple[str, ...]
+    needs_extras: bool  # reads the episodes' saved simulator states (extras/)
 
     def parameters(self) -> dict:
         """Every option that changes the output (fingerprint and provenance)."""
@@ -88,9 +90,16 @@ def _eef_source(**_options) -> FeatureSource:
     return EefFeatureSource()
 
 
+def _tracks_source(**options) -> FeatureSource:
+    from pipelines.tracks_source import TrackFeatureSource
+
+    return TrackFeatureSource(**options)
+
+
 FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {
     "handles": _handle_source,
     "eef": _eef_source,
+    "tracks": _tracks_source,
 }
 
 

@@ -60,6 +60,7 @@ class HandleFeatureSource:
     allow_fidelity_error: bool = False
     name: str = "handles"
     state_keys: tuple[str, ...] = tuple(HANDLE_FEATURE_NAMES)
+    needs_extras: bool = True
 
     def parameters(self) -> dict:
         return {

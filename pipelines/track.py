@@ -565,3 +565,29 @@ def track(
         metrics=summary["metrics"],
         skipped=not summaries,
     )
+
+
+def write_track_features(
+    source: Path, tracks_dir: Path, out: Path, backend: str, executor: ExecutorConfig, **kwargs
+):
+    """``--as-features``: a copy of the LeRobot dataset ``source`` with per-frame
+    ``observation.tracks.<camera>`` (2N: x, y per point) and ``observation.tracks_visible.
+    <camera>`` (N) from ``backend``'s tracks in ``tracks_dir``, through augment's feature
+    path (see ``pipelines.tracks_source``)."""
+    from pipelines.augment import AugmentConfig, augment
+
+    if not (Path(source) / "meta" / "info.json").exists():
+        raise TrackError(f"{source}: --as-features needs a LeRobot dataset, not a video folder")
+    clips = pq.read_table(Path(tracks_dir) / "clips.parquet", columns=["camera"])
+    cameras = sorted(set(clips["camera"].to_pylist()))
+    if len(cameras) != 1:
+        raise TrackError(f"{tracks_dir}: clips of cameras {cameras}: expected one")
+    options = {"tracks": str(tracks_dir), "camera": cameras[0], "backend": backend}
+    cfg = AugmentConfig(
+        source=Path(source),
+        out=Path(out),
+        feature_source="tracks",
+        feature_options=options,
+        executor=executor,
+    )
+    return augment(cfg, **kwargs)

@@ -205,3 +205,38 @@ def test_v21_source_gives_the_same_clips_and_ground_truth(tracked, tmp_path):
     assert ours[["gt_x", "gt_y", "gt_visible"]].equals(v3[["gt_x", "gt_y", "gt_visible"]])
     clip = pq.read_table(out / "clips.parquet").to_pylist()[0]
     assert (clip["episode"], clip["start_frame"], clip["end_frame"]) == (1, 0, 39)
+
+
+def test_tracks_as_per_frame_features_of_a_dataset_copy(tracked, door_dataset, tmp_path):
+    """--as-features: the tracks land in a LeRobot copy of the dataset, frame by frame, with
+    -1 / invisible outside the clips."""
+    import pyarrow.parquet as pq
+
+    from pipelines.dataset_io import load_lerobot, open_dataset
+    from pipelines.shards import ExecutorConfig
+    from pipelines.track import write_track_features
+
+    _, report = tracked
+    out = tmp_path / "with_tracks"
+    write_track_features(door_dataset, report.out, out, "lk", ExecutorConfig())
+    ds = load_lerobot(out)
+    key, seen = "observation.tracks.agentview", "observation.tracks_visible.agentview"
+    assert tuple(ds.meta.features[key]["shape"]) == (72,)
+    assert tuple(ds.meta.features[seen]["shape"]) == (36,)
+    view = open_dataset(out)
+    clip = pq.read_table(report.out / "clips.parquet").to_pylist()[0]
+    rows = pq.read_table(report.out / "tracks").to_pandas()
+    rows = rows[(rows.clip_id == clip["clip_id"]) & (rows.backend == "lk") & (rows.point_id == 4)]
+    positions = view.column(clip["episode"], key).reshape(
+        len(view.column(clip["episode"], seen)), -1, 2
+    )
+    for row in rows.itertuples():
+        t = clip["start_frame"] + row.frame
+        np.testing.assert_allclose(positions[t, 4], [row.x, row.y], atol=1e-4)
+    after = clip["end_frame"] + 1
+    if after < len(positions) and not any(
+        c["episode"] == clip["episode"] and c["start_frame"] >= after
+        for c in pq.read_table(report.out / "clips.parquet").to_pylist()
+    ):
+        assert (positions[after:] == -1).all()
+    assert key in ds.meta.stats
