@@ -48,7 +48,7 @@ from evaluators.stats import (
     paired_difference_interval,
     wilson_interval,
 )
-from pipelines.atomic import atomic_output_dir
+from pipelines.atomic import atomic_output_dir, check_disjoint
 from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
 from pipelines.recordings import merge_recordings
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
@@ -656,6 +656,7 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
     """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
     from pipelines.policy_io import make_policy
 
+    check_disjoint(Path(cfg.out), [Path(cfg.dataset)])
     view = open_dataset(cfg.dataset)
     episodes = cfg.episodes or [e.index for e in view.episodes]
     for ep in episodes:

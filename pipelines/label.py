@@ -496,6 +496,7 @@ def label(
         resume=cfg.resume,
         on_shard=on_shard,
         noun="episodes",
+        inputs=[Path(cfg.source), Path(cfg.idm)],
     )
 
 

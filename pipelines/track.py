@@ -555,6 +555,7 @@ def track(
         resume=cfg.resume,
         on_shard=on_shard,
         noun="episodes",
+        inputs=[Path(cfg.source)],
     )
     summary = json.loads((Path(cfg.out) / "summary.json").read_text(encoding="utf-8"))
     return TrackReport(
