@@ -8,7 +8,6 @@ demoforge step that writes the dataset).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import platform
 import re
@@ -91,21 +90,6 @@ def tool_versions() -> dict[str, str]:
 
 def command_line() -> str:
     return " ".join(shlex.quote(a) for a in ["demoforge", *sys.argv[1:]])
-
-
-def fingerprint(root: Path) -> str:
-    """A short content hash of a dataset's metadata and data files (not its videos)."""
-    digest = hashlib.sha256()
-    root = Path(root)
-    files = sorted(
-        list((root / "meta").rglob("*.json*")) + list((root / "data").rglob("*.parquet"))
-    )
-    for path in files:
-        if path.name in ("demoforge.json",):
-            continue
-        digest.update(str(path.relative_to(root)).encode())
-        digest.update(path.read_bytes())
-    return f"{root.name}@sha256:{digest.hexdigest()[:16]}"
 
 
 def read_card_meta(root: Path) -> CardMeta | None:

@@ -37,7 +37,12 @@ from pipelines.dataset_io import (
     write_frames_dataset,
 )
 from pipelines.extras import episode_dir
-from pipelines.feature_sources import EpisodeColumns, FeatureColumn, make_feature_source
+from pipelines.feature_sources import (
+    EpisodeColumns,
+    FeatureColumn,
+    FeatureSource,
+    make_feature_source,
+)
 from pipelines.merge import add_source_videos, copy_extras, merge_frame_shards
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
@@ -120,19 +125,19 @@ def _arrow(values: np.ndarray) -> pa.Array:
 
 
 def new_columns(
-    job: AugmentJob, result: EpisodeColumns, frames: pa.Table, features: dict
+    job: AugmentJob,
+    state_keys: tuple[str, ...],
+    result: EpisodeColumns,
+    frames: pa.Table,
+    features: dict,
 ) -> dict[str, FeatureColumn]:
-    """The columns to write for one episode: the source's, with its state keys also appended
-    to ``observation.state`` (``concat_state``) and/or written as one
+    """The columns to write for one episode: the source's, with its ``state_keys`` also
+    appended to ``observation.state`` (``concat_state``) and/or written as one
     ``observation.environment_state`` instead of separate keys (``as_environment_state``)."""
-    source = make_feature_source(job.feature_source, **job.options)
     columns = dict(result.columns)
-    has_state = "observation.state" in frames.column_names
-    state = _numpy(frames["observation.state"]) if has_state else None
-    state_names = list(features.get("observation.state", {}).get("names") or [])
-    parts = [columns[k] for k in source.state_keys if k in columns]
+    parts = [columns[k] for k in state_keys if k in columns]
     if job.as_environment_state:
-        for key in source.state_keys:
+        for key in state_keys:
             columns.pop(key, None)
         columns[ENVIRONMENT_STATE] = FeatureColumn(
             np.concatenate([c.values for c in parts], axis=1),
@@ -141,13 +146,15 @@ def new_columns(
                 "; ".join(c.doc.units for c in parts),
                 "LeRobot's slot for privileged object state: "
                 + ", ".join(
-                    k.removeprefix("observation.") for k in source.state_keys if k in result.columns
+                    k.removeprefix("observation.") for k in state_keys if k in result.columns
                 ),
             ),
         )
     if job.concat_state:
-        if state is None:
+        if "observation.state" not in frames.column_names:
             raise DatasetError("--concat-state: the dataset has no observation.state")
+        state = _numpy(frames["observation.state"])
+        state_names = list(features["observation.state"].get("names") or [])
         columns["observation.state"] = FeatureColumn(
             np.concatenate([state, *[c.values for c in parts]], axis=1),
             state_names + [n for c in parts for n in c.names],
@@ -167,7 +174,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     start = 0
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
         result = source.episode(view, episode, frames)
-        columns = new_columns(job, result, frames, features)
+        columns = new_columns(job, source.state_keys, result, frames, features)
         table = _episode_table(frames, features, columns, local, start)
         features.update({k: c.spec for k, c in columns.items()})
         changed = {*columns, "episode_index", "index"}
@@ -224,9 +231,12 @@ def augment_shard_input(job: AugmentJob, shard: Shard) -> str:
 
 
 def fingerprint_of(
-    cfg: AugmentConfig, view: DatasetView, episodes: list[int], shard_size: int
+    cfg: AugmentConfig,
+    source: FeatureSource,
+    view: DatasetView,
+    episodes: list[int],
+    shard_size: int,
 ) -> dict:
-    source = make_feature_source(cfg.feature_source, **cfg.source_options())
     return {
         "step": "augment",
         "input": fingerprint_dataset(view),
@@ -272,7 +282,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         cfg.concat_state,
         cfg.as_environment_state,
     )
-    fingerprint = fingerprint_of(cfg, view, episodes, shard_size)
+    fingerprint = fingerprint_of(cfg, source, view, episodes, shard_size)
     resumed = [0]
 
     def on_shard(shard: Shard, _summary: dict, was_resumed: bool) -> None:
@@ -286,7 +296,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         shards,
         augment_shard,
         job,
-        partial(_merge, cfg, view, episodes, fingerprint, time.perf_counter()),
+        partial(_merge, cfg, source, view, episodes, fingerprint, time.perf_counter()),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=on_shard,
@@ -302,6 +312,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
 
 def _merge(
     cfg: AugmentConfig,
+    source: FeatureSource,
     view: DatasetView,
     episodes: list[int],
     fingerprint: dict,
@@ -310,7 +321,6 @@ def _merge(
     tmp: Path,
 ) -> None:
     records = [r for _, _, summary in done for r in summary["records"]]
-    source = make_feature_source(cfg.feature_source, **cfg.source_options())
     source.check(records)
     merge_frame_shards([d for _, d, _ in done], tmp)
     if cfg.videos:

@@ -323,6 +323,24 @@ def fingerprint_dataset(view: DatasetView) -> str:
     return f"{view.root.name}@sha256:{digest.hexdigest()[:16]}"
 
 
+def dataset_fingerprint(root: Path) -> str:
+    """A content hash of a dataset's metadata and data files (not its videos), for provenance:
+    what exactly a step read."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    root = Path(root)
+    files = sorted(
+        list((root / "meta").rglob("*.json*")) + list((root / DATA_DIR).rglob("*.parquet"))
+    )
+    for path in files:
+        if path.name == "demoforge.json":
+            continue
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return f"{root.name}@sha256:{digest.hexdigest()[:16]}"
+
+
 def files_digest(paths: Iterable[Path]) -> str:
     """A hash of the names, sizes and modification times of ``paths`` (files or folders)."""
     import hashlib

@@ -96,10 +96,17 @@ def _tracks_source(**options) -> FeatureSource:
     return TrackFeatureSource(**options)
 
 
+def _labels_source(**options) -> FeatureSource:
+    from pipelines.labels_source import LabelFeatureSource
+
+    return LabelFeatureSource(**options)
+
+
 FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {
     "handles": _handle_source,
     "eef": _eef_source,
     "tracks": _tracks_source,
+    "labels": _labels_source,
 }
 
 

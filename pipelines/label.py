@@ -20,14 +20,20 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import FeatureDoc, ProvenanceStep, command_line, fingerprint, read_card_meta
+from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
 from pipelines.atomic import atomic_output_dir
 from pipelines.cards import write_card
-from pipelines.dataset_io import DatasetError, DatasetView, load_lerobot, open_dataset
+from pipelines.dataset_io import (
+    DatasetError,
+    DatasetView,
+    dataset_fingerprint,
+    load_lerobot,
+    open_dataset,
+)
+from pipelines.labels_source import ACTION_STD
 from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
 
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
-ACTION_STD = "action.std"
 
 
 class LabelError(ValueError):
@@ -117,7 +123,7 @@ def make_action_free(dataset: Path, out: Path) -> Path:
                     step="action-free",
                     command=command_line(),
                     parameters={"removed": ["action"], "ground_truth": str(GROUND_TRUTH)},
-                    input_fingerprint=fingerprint(dataset),
+                    input_fingerprint=dataset_fingerprint(dataset),
                 )
             )
         write_card(tmp, meta)
@@ -300,85 +306,28 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
     write_card(root, meta)
 
 
-def _rows_in_file_order(root: Path, episodes: list[int], lengths: list[int]) -> np.ndarray:
-    """For every data row of the dataset at ``root``, in file order, its position in the
-    concatenation of ``episodes`` (with ``lengths`` frames each) in that order."""
-    offsets = dict(zip(episodes, np.cumsum([0, *lengths[:-1]]), strict=True))
-    order = []
-    for path in sorted((root / "data").glob("*/*.parquet")):
-        table = pq.read_table(path, columns=["episode_index", "frame_index"])
-        start = np.array([offsets[e] for e in table["episode_index"].to_pylist()], dtype=np.int64)
-        order.append(start + table["frame_index"].to_numpy())
-    return np.concatenate(order)
-
-
-def _write_stats(
-    root: Path, arrays: dict[str, np.ndarray], episode_index: np.ndarray, features: dict
-) -> None:
-    """Stats of ``arrays`` (N, d) (rows in file order, ``episode_index`` (N,)) computed with
-    lerobot's own functions: per episode into the ``stats/KEY/STAT`` columns of
-    meta/episodes, aggregated into meta/stats.json."""
-    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
-
-    specs = {k: features[k] for k in arrays}
-    all_episode_stats = []
-    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
-        table = pq.read_table(path)
-        per_episode = [
-            compute_episode_stats({k: v[episode_index == ep] for k, v in arrays.items()}, specs)
-            for ep in table["episode_index"].to_pylist()
-        ]
-        all_episode_stats += per_episode
-        for key in arrays:
-            for stat in per_episode[0][key]:
-                name = f"stats/{key}/{stat}"
-                column = pa.array(
-                    [
-                        np.asarray(s[key][stat], dtype=np.float64).reshape(-1).tolist()
-                        for s in per_episode
-                    ]
-                )
-                if name in table.column_names:
-                    table = table.set_column(table.column_names.index(name), name, column)
-                else:
-                    table = table.append_column(name, column)
-        pq.write_table(table, path)
-    stats_path = root / "meta" / "stats.json"
-    global_stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
-    for key, value in aggregate_stats(all_episode_stats).items():
-        global_stats[key] = {s: np.asarray(v).tolist() for s, v in value.items()}
-    stats_path.write_text(json.dumps(global_stats, indent=4))
-
-
 def _merge_dataset(cfg: LabelConfig, loaded, done, tmp: Path) -> None:
-    """The source dataset plus ``action`` (and ``action.std``), with stats, extras and card."""
-    from lerobot.datasets.dataset_tools import add_features
+    """The source dataset plus ``action`` (and ``action.std``), written through augment's
+    feature path (videos copied, stats by lerobot's functions, extras kept), then the card."""
+    from pipelines.augment import AugmentConfig, augment
 
-    preds = _predictions(done)
-    episodes = sorted(preds)
-    lengths = [len(preds[e][0]) for e in episodes]
-    order = _rows_in_file_order(Path(cfg.source), episodes, lengths)
-    specs = _label_features(loaded.cfg.action_names, loaded.cfg.ensemble)
-    arrays = {"action": np.concatenate([preds[e][0] for e in episodes])[order]}
-    if ACTION_STD in specs:
-        arrays[ACTION_STD] = np.concatenate([preds[e][1] for e in episodes])[order]
-    add_features(
-        load_lerobot(cfg.source),
-        {k: (arrays[k], specs[k]) for k in specs},
-        output_dir=tmp,
-        repo_id=f"local/{Path(cfg.out).name}",
+    predictions = {
+        str(item): str(folder / f"item_{item:06d}.npz")
+        for shard, folder, _ in done
+        for item in shard.items
+    }
+    options = {
+        "predictions": predictions,
+        "names": list(loaded.cfg.action_names),
+        "ensemble": loaded.cfg.ensemble,
+    }
+    report = augment(
+        AugmentConfig(
+            source=Path(cfg.source), out=tmp, feature_source="labels", feature_options=options
+        )
     )
-    episode_index = np.concatenate(
-        [
-            pq.read_table(p, columns=["episode_index"])["episode_index"].to_numpy()
-            for p in sorted((tmp / "data").glob("*/*.parquet"))
-        ]
-    )
-    _write_stats(tmp, arrays, episode_index, specs)
-    extras = Path(cfg.source) / "extras"
-    if extras.is_dir():
-        shutil.copytree(extras, tmp / "extras")
-    _label_card(tmp, cfg, loaded, fingerprint(Path(cfg.source)), int(sum(lengths)))
+    frames = sum(r["frames"] for r in report.records)
+    _label_card(tmp, cfg, loaded, dataset_fingerprint(Path(cfg.source)), frames)
 
 
 def _merge_videos(cfg: LabelConfig, job: LabelJob, loaded, done, tmp: Path) -> None:
@@ -450,7 +399,7 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
                 f"the dataset has {cameras}"
             )
         job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, threads=cfg.threads)
-        return job, [e.index for e in view.episodes], fingerprint(source)
+        return job, [e.index for e in view.episodes], dataset_fingerprint(source)
     videos = tuple(sorted(p.name for p in source.glob("*.mp4"))) if source.is_dir() else ()
     if not videos:
         raise LabelError(f"{source}: neither a LeRobot dataset nor a folder of .mp4 files")

@@ -30,11 +30,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import command_line, fingerprint, tool_versions
+from data_cards.card import command_line, tool_versions
 from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from labelers.tracking.registry import BACKENDS, make_tracker
-from pipelines.dataset_io import DatasetError, open_dataset, read_video_frames
+from pipelines.dataset_io import DatasetError, dataset_fingerprint, open_dataset, read_video_frames
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
@@ -219,7 +219,7 @@ def plan_track(cfg: TrackConfig) -> TrackJob:
 def source_fingerprint(source: Path) -> str:
     """The dataset fingerprint, or for a video folder a hash of file names and sizes."""
     if (source / "meta" / "info.json").exists():
-        return fingerprint(source)
+        return dataset_fingerprint(source)
     digest = hashlib.sha256()
     for path in sorted(source.iterdir()):
         if path.suffix.lower() in VIDEO_SUFFIXES:

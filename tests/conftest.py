@@ -23,3 +23,15 @@ def door_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("collect") / "door"
     collect(CollectConfig(out=out, episodes=3, seed=0, max_steps=120, env=SMALL_ENV))
     return out
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch on one thread for a module: the test machines are shared, and one thread is much
+    faster than oversubscribed ones."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -30,13 +30,7 @@ from labelers.idm.model import Normalisation
 NAMES = ["dx", "dy", "gripper"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    # the test machines are shared: a single thread is much faster than oversubscribed ones
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cfg(**kw) -> IDMConfig:

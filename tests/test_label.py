@@ -9,7 +9,6 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from labelers.idm import IDMLoadError, TrainSettings, load_idm
@@ -34,13 +33,7 @@ runner = CliRunner()
 IN_DISTRIBUTION_R2_FLOOR = 0.3
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    # the test machines are shared: a single thread is much faster than oversubscribed ones
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

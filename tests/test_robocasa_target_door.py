@@ -21,37 +21,15 @@ from extractors.target_door import (
     finger_bodies,
     first_grasp_frame,
 )
+from tests.test_extractors import HINGE_CABINET
 
-# The cabinet of tests/test_extractors.py (left handle at world (0.47, 0.05, 1), right
+# The cabinet of tests/test_extractors.py without its drawer (left handle at world (0.47, 0.05, 1), right
 # handle at (0.47, -0.05, 1)), plus a two-finger gripper on the eef body as robosuite names
 # its joints (gripper0_right_finger_joint1/2: each finger slides 0..4 cm away from the
 # centre; the spread is 2 * (0.01 + q)).
-TWO_DOOR_CABINET = """
-<mujoco>
-  <compiler angle="radian"/>
-  <worldbody>
-    <body name="cab_1_main" pos="0.5 0 1">
-      <geom type="box" size="0.2 0.3 0.3" pos="0.2 0 0"/>
-      <body name="cab_1_leftdoor" pos="0 0.3 0">
-        <joint name="cab_1_leftdoorhinge" type="hinge" axis="0 0 1" range="-1.5708 0"/>
-        <geom type="box" size="0.01 0.15 0.3" pos="0 -0.15 0"/>
-        <body name="cab_1_leftdoor_handle_body" pos="-0.03 -0.25 0">
-          <geom name="cab_1_leftdoor_handle" type="capsule" size="0.01 0.05"/>
-        </body>
-      </body>
-      <body name="cab_1_rightdoor" pos="0 -0.3 0">
-        <joint name="cab_1_rightdoorhinge" type="hinge" axis="0 0 1" range="0 1.5708"/>
-        <geom type="box" size="0.01 0.15 0.3" pos="0 0.15 0"/>
-        <body name="cab_1_rightdoor_handle_body" pos="-0.03 0.25 0">
-          <geom name="cab_1_rightdoor_handle" type="capsule" size="0.01 0.05"/>
-        </body>
-      </body>
-    </body>
-    <body name="gripper0_right_eef" pos="0 0 1">
-      <joint name="eef_x" type="slide" axis="1 0 0"/>
-      <joint name="eef_y" type="slide" axis="0 1 0"/>
-      <geom type="sphere" size="0.02"/>
-      <body name="gripper0_right_leftfinger" pos="0 0.01 0">
+_DRAWER = '      <geom name="drawer_handle" type="box" size="0.01 0.05 0.01" pos="0 0 -0.4"/>\n'
+_EEF_GEOM = '      <geom type="sphere" size="0.02"/>\n'
+_FINGERS = """      <body name="gripper0_right_leftfinger" pos="0 0.01 0">
         <joint name="gripper0_right_finger_joint1" type="slide" axis="0 1 0" range="0 0.04"/>
         <geom type="box" size="0.005 0.005 0.02"/>
       </body>
@@ -59,10 +37,9 @@ TWO_DOOR_CABINET = """
         <joint name="gripper0_right_finger_joint2" type="slide" axis="0 1 0" range="-0.04 0"/>
         <geom type="box" size="0.005 0.005 0.02"/>
       </body>
-    </body>
-  </worldbody>
-</mujoco>
 """
+assert _DRAWER in HINGE_CABINET and _EEF_GEOM in HINGE_CABINET
+TWO_DOOR_CABINET = HINGE_CABINET.replace(_DRAWER, "").replace(_EEF_GEOM, _EEF_GEOM + _FINGERS)
 LEFT, RIGHT = "cab_1_leftdoorhinge", "cab_1_rightdoorhinge"
 FRAMES = 30
 START = (0.40, -0.08)  # 7.6 cm from the right handle, 14.8 cm from the left one
