@@ -6,6 +6,7 @@ and the camera frames, so that ``collect`` and ``eval sim`` can never disagree.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from dataclasses import asdict, dataclass, field
@@ -99,10 +100,53 @@ def _quiet_robosuite() -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
+def _render_in_own_context() -> None:
+    """Make robosuite's offscreen renderer use its own GL context (installed once).
+
+    robosuite's ``MjRenderContext`` makes its EGL context current only when it is created, and
+    its ``__del__`` frees its GL objects in whichever context is current, then calls
+    ``eglReleaseThread``. Every hard reset leaves the previous context in a reference cycle; when
+    the garbage collector frees it in the middle of an episode, the live context is released and
+    every later frame of that episode is read with no context current: uninitialised memory
+    (noise, or a stale frame). Here rendering and reading make their own context current first,
+    and a context is freed inside itself.
+    """
+    from robosuite.utils import binding_utils
+
+    context_class = binding_utils.MjRenderContext
+    if getattr(context_class, "_demoforge_own_context", False):
+        return
+    render, read_pixels, delete = (
+        context_class.render,
+        context_class.read_pixels,
+        context_class.__del__,
+    )
+
+    def render_current(self, *args, **kwargs):
+        self.gl_ctx.make_current()
+        return render(self, *args, **kwargs)
+
+    def read_pixels_current(self, *args, **kwargs):
+        self.gl_ctx.make_current()
+        return read_pixels(self, *args, **kwargs)
+
+    def delete_in_own_context(self):
+        if getattr(getattr(self, "gl_ctx", None), "_context", None):
+            with contextlib.suppress(Exception):  # at exit the EGL display is already gone
+                self.gl_ctx.make_current()
+        delete(self)
+
+    context_class.render, context_class.read_pixels = render_current, read_pixels_current
+    context_class.__del__ = delete_in_own_context
+    context_class._demoforge_own_context = True
+
+
 def make_door_env(cfg: DoorEnvConfig):
     """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller."""
     _quiet_robosuite()
     import robosuite
+
+    _render_in_own_context()
     from robosuite.controllers import load_composite_controller_config
     from robosuite.utils.placement_samplers import UniformRandomSampler
 

@@ -4,6 +4,7 @@ a LeRobot v3.0 dataset with RoboCasa-style ``extras/`` (saved states, model, epi
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import time
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from pipelines.extras import episode_dir, write_dataset_meta, write_episode_extr
 from pipelines.merge import merge_frame_shards
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
+LOG = logging.getLogger(__name__)
 TASK = "open the door"
 ROBOT_TYPE = "panda"
 
@@ -98,11 +100,15 @@ def rollout_frames(rollout: Rollout, cfg: DoorEnvConfig) -> list[dict]:
 _WORKER_ENVS: dict[DoorEnvConfig, object] = {}  # per process: the env is built once
 
 
-def expert_rollout(env_cfg: DoorEnvConfig, seed: int, max_steps: int, settle_steps: int) -> Rollout:
-    """One scripted-expert episode with ``seed``."""
+def expert_rollout(
+    env_cfg: DoorEnvConfig, seed: int, max_steps: int, settle_steps: int, fresh_env: bool = False
+) -> Rollout:
+    """One scripted-expert episode with ``seed`` (on a newly built env if ``fresh_env``)."""
     from evaluators.policies.expert import DoorExpert
     from evaluators.sim_env import make_door_env
 
+    if fresh_env and env_cfg in _WORKER_ENVS:
+        _WORKER_ENVS.pop(env_cfg).close()
     if env_cfg not in _WORKER_ENVS:
         _WORKER_ENVS[env_cfg] = make_door_env(env_cfg)
     return run_episode(_WORKER_ENVS[env_cfg], env_cfg, DoorExpert(), seed, max_steps, settle_steps)
@@ -111,26 +117,21 @@ def expert_rollout(env_cfg: DoorEnvConfig, seed: int, max_steps: int, settle_ste
 def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the expert episodes of the shard's seeds as a small v3.0 dataset (episodes
     0..k-1, videos encoded by lerobot's writer) with their extras. Each video is decoded
-    back and compared with the rendered frames; a bad encode is redone once, then an error."""
-    rollouts = [expert_rollout(cfg.env, s, cfg.max_steps, cfg.settle_steps) for s in shard.items]
-    for local, rollout in enumerate(rollouts):
-        meta = episode_meta(rollout, local)
-        write_episode_extras(shard_dir / "extras", local, rollout.states, rollout.model_xml, meta)
-    root = shard_dir / "dataset"  # lerobot's writer creates its root itself
+    back and compared with the rendered frames. A mismatch (a corrupt render or encode) is
+    redone once from a new env and renderer with a single-threaded encoder, then an error."""
+    problem = None
     for attempt in range(2):
-        shutil.rmtree(root, ignore_errors=True)
-        write_dataset(
-            root,
-            fps=cfg.env.control_freq,
-            features=dataset_features(cfg.env),
-            robot_type=ROBOT_TYPE,
-            episodes=((rollout_frames(r, cfg.env), TASK) for r in rollouts),
-        )
-        problem = video_problem(root, rollouts)
+        rollouts = [
+            expert_rollout(cfg.env, s, cfg.max_steps, cfg.settle_steps, fresh_env=attempt > 0)
+            for s in shard.items
+        ]
+        _write_shard(cfg, rollouts, shard_dir, encoder_threads=1 if attempt else None)
+        problem = video_problem(shard_dir / "dataset", rollouts)
         if problem is None:
             break
-        if attempt == 1:
-            raise DatasetError(f"{problem} (after re-encoding once)")
+        LOG.warning("%s; recording the shard's episodes again", problem)
+    else:
+        raise DatasetError(f"{problem} (after recording and encoding again)")
     return {
         "episodes": len(rollouts),
         "frames": int(sum(r.steps for r in rollouts)),
@@ -138,26 +139,48 @@ def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     }
 
 
+def _write_shard(
+    cfg: CollectConfig, rollouts: list[Rollout], shard_dir: Path, encoder_threads: int | None
+) -> None:
+    """The rollouts as ``shard_dir/dataset`` (episodes 0..k-1) and ``shard_dir/extras``."""
+    for local, rollout in enumerate(rollouts):
+        meta = episode_meta(rollout, local)
+        write_episode_extras(shard_dir / "extras", local, rollout.states, rollout.model_xml, meta)
+    root = shard_dir / "dataset"  # lerobot's writer creates its root itself
+    shutil.rmtree(root, ignore_errors=True)
+    write_dataset(
+        root,
+        fps=cfg.env.control_freq,
+        features=dataset_features(cfg.env),
+        robot_type=ROBOT_TYPE,
+        episodes=((rollout_frames(r, cfg.env), TASK) for r in rollouts),
+        encoder_threads=encoder_threads,
+    )
+
+
 VIDEO_TOLERANCE = 20.0  # mean |decoded - rendered| in 8-bit levels; AV1 at crf 30 gives ~2-6
 
 
 def video_problem(root: Path, rollouts: list[Rollout]) -> str | None:
     """What is wrong with the encoded videos of a dataset just written from ``rollouts``
-    (decoded frames far from the rendered ones: a corrupt encode), or None."""
+    (decoded frames far from the rendered ones: a corrupt render or encode), or None.
+    The message names the file, the episode's seed, the camera and the worst frame."""
     view = open_dataset(root)
     for local, rollout in enumerate(rollouts):
         for cam, rendered in rollout.images.items():
             path, start, stop = view.episode(local).videos[f"observation.images.{cam}"]
             decoded = read_video_frames(path, start, stop)
             n = min(len(decoded), len(rendered))
-            error = float(
-                np.abs(decoded[:n].astype(np.float32) - rendered[:n]).mean(axis=(1, 2, 3)).max()
-            )
-            if len(decoded) != len(rendered) or error > VIDEO_TOLERANCE:
+            errors = np.abs(decoded[:n].astype(np.float32) - rendered[:n]).mean(axis=(1, 2, 3))
+            worst = int(errors.argmax())
+            if len(decoded) != len(rendered) or errors[worst] > VIDEO_TOLERANCE:
                 return (
                     f"{path}: episode of seed {rollout.seed}, camera {cam}: decoded video differs "
-                    f"from the rendered frames ({len(decoded)} vs {len(rendered)} frames, worst "
-                    f"frame mean error {error:.1f} levels)"
+                    f"from the rendered frames ({len(decoded)} vs {len(rendered)} frames; worst: "
+                    f"frame {worst}, mean error {errors[worst]:.1f} levels, rendered mean/std "
+                    f"{rendered[worst].mean():.1f}/{rendered[worst].std():.1f}, decoded "
+                    f"{decoded[worst].mean():.1f}/{decoded[worst].std():.1f}; "
+                    f"{int((errors > VIDEO_TOLERANCE).sum())} frame(s) over {VIDEO_TOLERANCE:.0f})"
                 )
     return None
 

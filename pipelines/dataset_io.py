@@ -396,9 +396,11 @@ def write_dataset(
     robot_type: str,
     episodes: Iterable[tuple[list[dict], str]],
     on_episode: Callable[[int], None] | None = None,
+    encoder_threads: int | None = None,
 ) -> None:
     """Write a v3.0 dataset through lerobot's writer. ``episodes`` yields ``(frames, task)``;
-    each frame maps feature key to its value for that frame."""
+    each frame maps feature key to its value for that frame. ``encoder_threads``: the video
+    encoder's threads (None: the codec decides)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     dataset = LeRobotDataset.create(
@@ -409,6 +411,7 @@ def write_dataset(
         robot_type=robot_type,
         use_videos=True,
         video_backend=VIDEO_BACKEND,
+        encoder_threads=encoder_threads,
     )
     try:
         for index, (frames, task) in enumerate(episodes):

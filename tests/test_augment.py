@@ -105,7 +105,7 @@ def test_v21_input_becomes_v30_output(door_dataset, tmp_path):
     report = augment(AugmentConfig(source=v21, out=out, episodes=[0, 2]))
     assert sorted(p.relative_to(v21) for p in v21.rglob("*")) == before  # input untouched
     ds = load_lerobot(out)
-    assert ds.meta.info["codebase_version"] == "v3.0"
+    assert ds.meta.info.codebase_version == "v3.0"
     assert ds.num_episodes == 2
     for key in NEW_FEATURES:
         assert key in ds.meta.stats

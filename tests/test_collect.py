@@ -148,3 +148,47 @@ def test_encoded_videos_are_checked_against_the_rendered_frames(tmp_path):
     images = {cam: 255 - frames for cam, frames in rollout.images.items()}
     problem = video_problem(root, [dataclasses.replace(rollout, images=images)])
     assert problem is not None and "seed 3" in problem and ".mp4" in problem
+
+
+def test_a_corrupt_recording_is_recorded_again_from_a_new_env(tmp_path, monkeypatch, caplog):
+    """A render glitch (a noise frame) in the first recording of a shard is caught by the
+    decode check and the shard is recorded again from a new env: the output matches the
+    simulator, the retry is logged with the frame, and a second glitch is an error."""
+    import dataclasses
+    import logging
+
+    import pipelines.collect as collect_module
+    from pipelines.dataset_io import open_dataset, read_video_frames
+    from pipelines.shards import ShardError
+
+    real_rollout, glitches = collect_module.expert_rollout, []
+
+    def glitching_rollout(*args, **kwargs):
+        rollout = real_rollout(*args, **kwargs)
+        if len(glitches) < glitches_wanted:
+            glitches.append(kwargs.get("fresh_env", False))
+            noise = np.random.default_rng(0).integers(0, 256, rollout.images["agentview"][5].shape)
+            images = rollout.images["agentview"].copy()
+            images[5] = noise.astype(np.uint8)
+            rollout = dataclasses.replace(rollout, images={"agentview": images})
+        return rollout
+
+    monkeypatch.setattr(collect_module, "expert_rollout", glitching_rollout)
+    glitches_wanted = 1
+    out = tmp_path / "door"
+    with caplog.at_level(logging.WARNING, logger="pipelines.collect"):
+        collect(CollectConfig(out=out, episodes=1, seed=4, max_steps=12, env=SMALL_ENV))
+    assert glitches == [False]
+    assert "frame 5" in caplog.text and "seed 4" in caplog.text
+    clean = real_rollout(SMALL_ENV, 4, 12, 10).images["agentview"]
+    path, start, stop = open_dataset(out).episode(0).videos["observation.images.agentview"]
+    decoded = read_video_frames(path, start, stop).astype(np.float32)
+    assert np.abs(decoded - clean).mean(axis=(1, 2, 3)).max() < collect_module.VIDEO_TOLERANCE
+
+    glitches.clear()
+    glitches_wanted = 2
+    with pytest.raises(ShardError, match="seed 4.*frame 5.*recording and encoding again"):
+        collect(
+            CollectConfig(out=tmp_path / "bad", episodes=1, seed=4, max_steps=12, env=SMALL_ENV)
+        )
+    assert glitches == [False, True] and not (tmp_path / "bad").exists()
