@@ -60,19 +60,17 @@ def _video_shape(view: DatasetView, key: str) -> tuple[int, ...] | None:
         return (int(stream.codec_context.height), int(stream.codec_context.width), 3)
 
 
-def _last_frames(tables: list[pa.Table], key: str) -> dict[int, object]:
-    """``{episode_index: value of key at its last frame}`` over the data tables."""
-    last: dict[int, tuple[int, object]] = {}
-    for table in tables:
-        if key not in table.column_names:
-            continue
-        episodes = table["episode_index"].to_pylist()
-        frames = table["frame_index"].to_pylist()
-        values = table[key].to_pylist()
-        for ep, frame, value in zip(episodes, frames, values, strict=True):
-            if ep not in last or frame > last[ep][0]:
-                last[ep] = (frame, value)
-    return {ep: value for ep, (_, value) in last.items()}
+def _update_last_frames(last: dict[int, tuple[int, object]], table: pa.Table, key: str) -> None:
+    """Fold one data table into ``last``: ``{episode_index: (frame_index, value of key)}`` at
+    the latest frame seen so far of each episode."""
+    if key not in table.column_names:
+        return
+    episodes = table["episode_index"].to_pylist()
+    frames = table["frame_index"].to_pylist()
+    values = table[key].to_pylist()
+    for ep, frame, value in zip(episodes, frames, values, strict=True):
+        if ep not in last or frame > last[ep][0]:
+            last[ep] = (frame, value)
 
 
 def _flag(value) -> bool:
@@ -95,40 +93,51 @@ def _ep_meta_successes(view: DatasetView, episodes: list[int]) -> tuple[int, int
     return sum(flags), len(flags)
 
 
+SUCCESS_SOURCES = (
+    ("openness", "observation.door_openness", lambda v: _flag(v) >= SUCCESS_OPENNESS),
+    ("next.success", "next.success", _flag),
+)
+
+
 def read_data_facts(root: Path) -> DataFacts:
-    """Episodes, frames, feature shapes and success flags recomputed from the data files."""
+    """Episodes, frames, feature shapes and success flags recomputed from the data files,
+    read one file at a time."""
     view = open_dataset(root)
     files = sorted((Path(root) / "data").rglob("*.parquet"))
     if not files:
         raise DatasetError(f"{Path(root) / 'data'}: no data files")
-    tables = [_read_table(p) for p in files]
-    for path, table in zip(files, tables, strict=True):
+    episodes: set[int] = set()
+    frames = 0
+    column_shapes: dict[str, set] = {}
+    last: dict[str, dict[int, tuple[int, object]]] = {key: {} for _, key, _ in SUCCESS_SOURCES}
+    for path in files:
+        table = _read_table(path)
         for column in ("episode_index", "frame_index"):
             if column not in table.column_names:
                 raise DatasetError(f"{path}: no {column} column")
-    episodes = sorted({ep for t in tables for ep in t["episode_index"].to_pylist()})
+        episodes.update(pc.unique(table["episode_index"]).to_pylist())
+        frames += table.num_rows
+        for key in table.column_names:
+            column_shapes.setdefault(key, set()).add(_column_shape(table[key]))
+        for _, key, _ in SUCCESS_SOURCES:
+            _update_last_frames(last[key], table, key)
     shapes: dict[str, tuple[int, ...]] = {}
     for key, spec in view.features.items():
         if spec.get("dtype") == "video":
             shape = _video_shape(view, key)
-        elif any(key in t.column_names for t in tables):
-            found = {_column_shape(t[key]) for t in tables if key in t.column_names}
+        elif key in column_shapes:
+            found = column_shapes[key]
             shape = found.pop() if len(found) == 1 else (-1,)
         else:
             shape = (0,)  # a feature the info states and no data file holds
         if shape is not None:
             shapes[key] = shape
     successes: dict[str, tuple[int, int]] = {}
-    if (ep_meta := _ep_meta_successes(view, episodes)) is not None:
+    if (ep_meta := _ep_meta_successes(view, sorted(episodes))) is not None:
         successes["ep_meta"] = ep_meta
-    for source, key, test in (
-        ("openness", "observation.door_openness", lambda v: _flag(v) >= SUCCESS_OPENNESS),
-        ("next.success", "next.success", _flag),
-    ):
-        last = _last_frames(tables, key)
-        if last:
-            successes[source] = (sum(test(v) for v in last.values()), len(last))
-    frames = sum(t.num_rows for t in tables)
+    for source, key, test in SUCCESS_SOURCES:
+        if last[key]:
+            successes[source] = (sum(test(v) for _, v in last[key].values()), len(last[key]))
     return DataFacts(len(episodes), frames, shapes, successes)
 
 

@@ -35,6 +35,9 @@ class DatasetError(ValueError):
     """A dataset on disk is missing files or has files that cannot be read."""
 
 
+VIDEO_LOCATION_FIELDS = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+
+
 @dataclass
 class EpisodeRecord:
     """One episode as listed in the dataset's metadata.
@@ -50,11 +53,11 @@ class EpisodeRecord:
     videos: dict[str, tuple[Path, float, float]] = field(default_factory=dict)
 
 
-def _read_parquet(path: Path, what: str) -> pa.Table:
+def _read_parquet(path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
     if not path.exists():
         raise DatasetError(f"{path}: {what}: file is missing")
     try:
-        return pq.read_table(path)
+        return pq.read_table(path, columns=columns)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(f"{path}: {what}: cannot read parquet: {exc}") from exc
 
@@ -130,9 +133,13 @@ class DatasetView:
         files = episode_meta_files(self.root)
         if not files:
             raise DatasetError(f"{self.root / 'meta' / 'episodes'}: no episode metadata files")
+        # only the columns listed here: the per-episode stats are most of the table
+        columns = ["episode_index", "length", "tasks", "data/chunk_index", "data/file_index"]
+        for key in self.video_keys:
+            columns += [f"videos/{key}/{n}" for n in VIDEO_LOCATION_FIELDS]
         out = []
         for path in files:
-            for row in _read_parquet(path, "episode metadata").to_pylist():
+            for row in _read_parquet(path, "episode metadata", columns).to_pylist():
                 data_path = self.root / self.info["data_path"].format(
                     chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]
                 )

@@ -32,7 +32,9 @@ def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
     lerobot's ``aggregate_datasets(..., concatenate_data=False, concatenate_videos=False)``
     does: episodes, frame indices and tasks renumbered in shard order, each shard's data and
     video files moved into place (none rewritten beyond the index columns), per-episode
-    metadata offset, stats combined with lerobot's ``aggregate_stats``.
+    metadata offset, stats combined with lerobot's ``aggregate_stats``: per shard from its
+    per-episode stats, then over the shards (exact: counts, weighted means, parallel variance
+    and count-weighted quantiles all compose), so memory follows the shard size.
 
     Done here with pyarrow rather than by ``aggregate_datasets`` itself, which loads every
     shard's metadata through HF ``datasets`` (about 1.5 s per shard, measured): with 64
@@ -42,7 +44,7 @@ def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
 
     infos = [read_info(r) for r in shard_roots]
     tasks = _merged_tasks(shard_roots)
-    episodes_tables = []
+    episodes_tables, shard_stats = [], []
     state = {"episodes": 0, "frames": 0, "data_file": 0, "video_file": {}}
     for root, info in zip(shard_roots, infos, strict=True):
         task_map = _task_map(root, tasks)
@@ -58,11 +60,13 @@ def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
             data_map[_chunk_file(path)] = (chunk, file)
             state["data_file"] += 1
         video_map = _move_videos(root, info, Path(out), state)
-        episodes_tables.append(_offset_episodes(meta, state, task_map, tasks, data_map, video_map))
+        episodes = _offset_episodes(meta, state, task_map, tasks, data_map, video_map)
+        episodes_tables.append(episodes)
+        shard_stats.append(aggregate_stats(stats_from_episode_rows(episodes)))
         state["episodes"] += info["total_episodes"]
         state["frames"] += info["total_frames"]
-    episodes = _write_merged_meta(Path(out), infos[0], tasks, episodes_tables, state)
-    write_stats(aggregate_stats(stats_from_episode_rows(episodes)), Path(out))
+    _write_merged_meta(Path(out), infos[0], tasks, episodes_tables, state)
+    write_stats(aggregate_stats(shard_stats), Path(out))
 
 
 def _chunk_file(path: Path) -> tuple[int, int]:
@@ -173,7 +177,7 @@ def _task_stat(ids: np.ndarray, stat: str) -> float:
 
 def _write_merged_meta(
     out: Path, info: dict, tasks: list[str], episodes: list[pa.Table], state: dict
-) -> pa.Table:
+) -> None:
     import pandas as pd
     from lerobot.datasets.io_utils import write_tasks
 
@@ -187,7 +191,6 @@ def _write_merged_meta(
     merged = {**info, "total_episodes": state["episodes"], "total_frames": state["frames"]}
     merged.update(total_tasks=len(tasks), splits={"train": f"0:{state['episodes']}"})
     write_info(out, merged)
-    return table
 
 
 def _source_video_rows(view: DatasetView, out: Path, episodes: list[int]) -> list[dict]:
