@@ -110,7 +110,12 @@ def expert_rollout(
     if fresh_env and env_cfg in _WORKER_ENVS:
         _WORKER_ENVS.pop(env_cfg).close()
     if env_cfg not in _WORKER_ENVS:
-        _WORKER_ENVS[env_cfg] = make_door_env(env_cfg)
+        env = make_door_env(env_cfg)
+        # A soft reset re-samples the door pose into the same model: states, frames and model
+        # XML equal a hard reset's (measured), without rebuilding the model and its renderer
+        # (~0.7 s an episode). Visual shifts edit the model, so they keep the hard reset.
+        env.hard_reset = env_cfg.visual_shift != "none"
+        _WORKER_ENVS[env_cfg] = env
     return run_episode(_WORKER_ENVS[env_cfg], env_cfg, DoorExpert(), seed, max_steps, settle_steps)
 
 

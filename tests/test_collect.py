@@ -192,3 +192,23 @@ def test_a_corrupt_recording_is_recorded_again_from_a_new_env(tmp_path, monkeypa
             CollectConfig(out=tmp_path / "bad", episodes=1, seed=4, max_steps=12, env=SMALL_ENV)
         )
     assert glitches == [False, True] and not (tmp_path / "bad").exists()
+
+
+def test_soft_reset_episodes_equal_hard_reset_episodes():
+    """collect resets softly (the door pose re-sampled into the same model): two seeds in a
+    row give the states, frames and model XML that hard resets give."""
+    from evaluators.policies.expert import DoorExpert
+    from evaluators.rollout import run_episode
+    from evaluators.sim_env import make_door_env
+    from pipelines.collect import _WORKER_ENVS, expert_rollout
+
+    hard_env = make_door_env(SMALL_ENV)
+    assert hard_env.hard_reset
+    for seed in (5, 6):
+        soft = expert_rollout(SMALL_ENV, seed, max_steps=8, settle_steps=10)
+        assert not _WORKER_ENVS[SMALL_ENV].hard_reset
+        hard = run_episode(hard_env, SMALL_ENV, DoorExpert(), seed, 8, 10)
+        assert soft.placement == hard.placement and soft.model_xml == hard.model_xml
+        np.testing.assert_array_equal(soft.states, hard.states)
+        np.testing.assert_array_equal(soft.images["agentview"], hard.images["agentview"])
+    hard_env.close()
