@@ -208,8 +208,9 @@ def test_unmatched_training_names_are_refused(copy, door_dataset, tmp_path):
         make_policy(f"lerobot:{copy}")
 
 
-def test_declared_input_the_model_ignores_is_reported(checkpoint, copy, recwarn):
+def test_declared_input_the_model_ignores_is_reported(checkpoint, copy, recwarn, capfd):
     assert make_policy(f"lerobot:{checkpoint}").unconsumed_inputs == []
+    assert "Loading weights" not in capfd.readouterr().out  # lerobot's print, kept quiet
     assert not [w for w in recwarn if issubclass(w.category, InputNotConsumedWarning)]
 
     def declare(config):

@@ -19,6 +19,8 @@ model does not consume (ACT reads only ``observation.state``, images and
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import warnings
 from pathlib import Path
@@ -239,8 +241,9 @@ class LeRobotPolicy:
         )
         self.observation_spec()  # fail on inputs the env cannot provide, before loading weights
         check_weights(self.path / "model.safetensors")
-        try:
-            self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
+        try:  # lerobot prints "Loading weights from local directory" into the progress display
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg)
         except Exception as exc:  # weights that do not fit the config
             raise CheckpointError(f"{self.path / 'model.safetensors'}: cannot load: {exc}") from exc
         self.policy.eval()
