@@ -704,7 +704,7 @@ class LabelStageConfig:
     idm: Path | None = None
     steps: int = 1500
     lr: float = 1e-3
-    image_size: int = 32
+    image_size: int = 48  # held-out R2 mean 0.62 at 48 px vs 0.40 at 32 (demo data, 1500 steps)
     held_episodes: int = 4
     seed: int = 1000
     shifts: tuple[str, ...] = ("none", "camera")
