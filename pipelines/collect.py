@@ -126,9 +126,11 @@ def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     redone once from a new env and renderer with a single-threaded encoder, then an error."""
     problem = None
     for attempt in range(2):
-        rollouts = [
-            expert_rollout(cfg.env, s, cfg.max_steps, cfg.settle_steps, fresh_env=attempt > 0)
-            for s in shard.items
+        rollouts = [  # a retry builds the env anew once, before its first episode
+            expert_rollout(
+                cfg.env, seed, cfg.max_steps, cfg.settle_steps, fresh_env=attempt > 0 and i == 0
+            )
+            for i, seed in enumerate(shard.items)
         ]
         _write_shard(cfg, rollouts, shard_dir, encoder_threads=1 if attempt else None)
         problem = video_problem(shard_dir / "dataset", rollouts)

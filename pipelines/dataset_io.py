@@ -35,9 +35,6 @@ class DatasetError(ValueError):
     """A dataset on disk is missing files or has files that cannot be read."""
 
 
-VIDEO_LOCATION_FIELDS = ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
-
-
 @dataclass
 class EpisodeRecord:
     """One episode as listed in the dataset's metadata.
@@ -136,7 +133,8 @@ class DatasetView:
         # only the columns listed here: the per-episode stats are most of the table
         columns = ["episode_index", "length", "tasks", "data/chunk_index", "data/file_index"]
         for key in self.video_keys:
-            columns += [f"videos/{key}/{n}" for n in VIDEO_LOCATION_FIELDS]
+            columns += [f"videos/{key}/{n}" for n in ("chunk_index", "file_index")]
+            columns += [f"videos/{key}/{n}" for n in ("from_timestamp", "to_timestamp")]
         out = []
         for path in files:
             for row in _read_parquet(path, "episode metadata", columns).to_pylist():
