@@ -76,10 +76,12 @@ def user_errors() -> Iterator[None]:
         _fail(str(exc))
 
 
-def executor_config(kind: str, workers: int, ray_address: str | None):
+def executor_config(kind: str, workers: int, ray_address: str | None, gpus_per_shard: float = 0.0):
     from pipelines.shards import ExecutorConfig
 
-    return ExecutorConfig(kind=kind, workers=workers, ray_address=ray_address)
+    return ExecutorConfig(
+        kind=kind, workers=workers, ray_address=ray_address, gpus_per_shard=gpus_per_shard
+    )
 
 
 WorkersOpt = Annotated[
@@ -828,10 +830,10 @@ def label_cmd(
     camera: Annotated[
         str | None, typer.Option(help="Source camera (must be the model's; default: it).")
     ] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Shards run in parallel.")] = 1,
-    executor: Annotated[str, typer.Option(help="local or ray.")] = "local",
-    ray_address: Annotated[str | None, typer.Option(help="Ray cluster address.")] = None,
-    resume: Annotated[bool, typer.Option(help="Reuse finished shards of the same run.")] = False,
+    workers: WorkersOpt = 1,
+    executor: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+    resume: ResumeOpt = False,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
     shard_size: Annotated[int, typer.Option(min=1, help="Episodes per shard.")] = 4,
     threads: Annotated[
@@ -843,7 +845,7 @@ def label_cmd(
     (ensemble spread, K > 1), provenance and the model's validation metrics on the card."""
     from labelers.idm import IDMLoadError
     from pipelines.label import LabelConfig, label
-    from pipelines.shards import ExecutorConfig, ResumeError, ShardError
+    from pipelines.shards import ResumeError, ShardError
 
     try:
         gpus = 0.0 if device == "cpu" else float(executor == "ray" and _cuda_available())
@@ -853,7 +855,7 @@ def label_cmd(
             idm=idm,
             camera=camera,
             device=_parse_device(device),
-            executor=ExecutorConfig(executor, workers, ray_address, gpus),
+            executor=executor_config(executor, workers, ray_address, gpus),
             resume=resume,
             shard_size=shard_size,
             threads=threads,
