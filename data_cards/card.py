@@ -21,6 +21,8 @@ from pathlib import Path
 import jinja2
 import yaml
 
+from evaluators.criteria import DEFAULT_THRESHOLD
+
 CARD_META = Path("meta") / "demoforge.json"
 _TEMPLATE = Path(__file__).parent / "templates" / "dataset_card.md"
 _TRACKED_PACKAGES = ("demoforge", "lerobot", "robosuite", "mujoco", "numpy", "torch")
@@ -101,7 +103,7 @@ def write_card_meta(root: Path, meta: CardMeta) -> None:
     (Path(root) / CARD_META).write_text(meta.to_json(), encoding="utf-8")
 
 
-SUCCESS_OPENNESS = 0.9  # the task's success: target door >= 0.9 of its hinge range
+SUCCESS_OPENNESS = DEFAULT_THRESHOLD  # the task's success: target door >= 0.9 of its range
 SUCCESS_SOURCES = {
     "ep_meta": "`success` in extras/episode_*/ep_meta.json",
     "openness": f"`observation.door_openness` >= {SUCCESS_OPENNESS} at the last frame",

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -16,6 +15,7 @@ from evaluators.criteria import (
     get_criterion,
 )
 from evaluators.observations import ObservationBuilder, ObservationSpec
+from evaluators.policies.base import Policy
 from evaluators.progress import first_close_near_handle, handle_distance, handle_geoms
 from evaluators.sim_env import (
     DoorEnvConfig,
@@ -29,14 +29,6 @@ from extractors.doors import discover_doors
 from extractors.handle_features import door_openness
 
 SUCCESS_OPENNESS = DEFAULT_THRESHOLD  # the task's success: target door >= 0.9 of its range
-
-
-class Policy(Protocol):
-    name: str
-
-    def reset(self, env) -> dict | None: ...
-
-    def act(self, observation: dict) -> np.ndarray: ...
 
 
 @dataclass
@@ -67,7 +59,6 @@ class Rollout:
     openness_all: np.ndarray | None = None
     handle_distance: np.ndarray | None = None
     target_door: int = 0
-    criterion: str = DEFAULT_CRITERION
     threshold: float = DEFAULT_THRESHOLD
     meta: dict = field(default_factory=dict)
 
@@ -119,7 +110,7 @@ class _Recorder:
         self.env_success.append(status.env_success)
         self.flags.append(success)
 
-    def rollout(self, seed, target, model_xml, placement, criterion, threshold, start) -> Rollout:
+    def rollout(self, seed, target, model_xml, placement, threshold, start) -> Rollout:
         openness_all = np.stack(self.openness)
         return Rollout(
             seed=seed,
@@ -137,7 +128,6 @@ class _Recorder:
             openness_all=openness_all,
             handle_distance=np.asarray(self.distance),
             target_door=target,
-            criterion=criterion,
             threshold=threshold,
         )
 
@@ -191,4 +181,4 @@ def run_episode(
         if settled >= settle_steps:
             break
     rec.states.append(flat_state(env))
-    return rec.rollout(seed, target, model_xml, placement, success, threshold, start)
+    return rec.rollout(seed, target, model_xml, placement, threshold, start)

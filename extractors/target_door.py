@@ -38,12 +38,11 @@ RULE_FRAME0 = "nearest handle at frame 0"
 
 @dataclass(frozen=True)
 class TargetChoice:
-    """The target door (index into ``doors``), the rule that chose it (a short categorical
-    string, countable over episodes) and the frame its distance was measured at, if any."""
+    """The target door (index into ``doors``) and the rule that chose it (a short categorical
+    string, countable over episodes)."""
 
     index: int
     rule: str
-    frame: int | None = None
 
 
 def finger_bodies(model: mujoco.MjModel, eef_body: int | None = None) -> list[int]:
@@ -126,5 +125,5 @@ def choose_target_door(
             return TargetChoice(candidates[int(np.argmax(change))], prefix + RULE_OPENED)
     if grasp_frame is not None:
         index = _nearest(candidates, handle_pos, eef_pos, grasp_frame)
-        return TargetChoice(index, prefix + RULE_GRASP, grasp_frame)
-    return TargetChoice(_nearest(candidates, handle_pos, eef_pos, 0), prefix + RULE_FRAME0, 0)
+        return TargetChoice(index, prefix + RULE_GRASP)
+    return TargetChoice(_nearest(candidates, handle_pos, eef_pos, 0), prefix + RULE_FRAME0)

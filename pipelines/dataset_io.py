@@ -59,12 +59,14 @@ def _read_parquet(path: Path, what: str, columns: list[str] | None = None) -> pa
         raise DatasetError(f"{path}: {what}: cannot read parquet: {exc}") from exc
 
 
-def _read_jsonl(path: Path) -> list[dict]:
+def read_jsonl(path: Path) -> list[dict]:
     if not path.exists():
         raise DatasetError(f"{path}: file is missing")
-    return [
-        json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()
-    ]
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+        return [json.loads(line) for line in lines if line.strip()]
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: invalid JSON: {exc}") from exc
 
 
 class DatasetView:
@@ -105,11 +107,8 @@ class DatasetView:
     @cached_property
     def tasks(self) -> dict[int, str]:
         if self.version.startswith("v3"):
-            table = _read_parquet(self.root / TASKS_PATH, "tasks").to_pandas()
-            if "task" not in table.columns:
-                table = table.reset_index().rename(columns={"index": "task"})
-            return {int(i): str(t) for i, t in zip(table["task_index"], table["task"], strict=True)}
-        rows = _read_jsonl(self.root / "meta" / "tasks.jsonl")
+            return read_tasks(self.root)
+        rows = read_jsonl(self.root / "meta" / "tasks.jsonl")
         return {int(r["task_index"]): str(r["task"]) for r in rows}
 
     @cached_property
@@ -168,7 +167,7 @@ class DatasetView:
     def _episodes_v2(self) -> list[EpisodeRecord]:
         chunks_size = int(self.info.get("chunks_size", 1000))
         out = []
-        for row in _read_jsonl(self.root / "meta" / "episodes.jsonl"):
+        for row in read_jsonl(self.root / "meta" / "episodes.jsonl"):
             index = int(row["episode_index"])
             chunk = index // chunks_size
             data_path = self.root / self.info["data_path"].format(
@@ -283,6 +282,15 @@ def data_files(root: Path) -> list[Path]:
 def episode_meta_files(root: Path) -> list[Path]:
     """The v3.0 episode metadata parquet files of a dataset, in chunk/file order."""
     return sorted((Path(root) / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
+
+
+def read_tasks(root: Path) -> dict[int, str]:
+    """``{task_index: task}`` of a v3.0 dataset's ``meta/tasks.parquet`` (lerobot writes the
+    task string as the pandas index)."""
+    table = _read_parquet(Path(root) / TASKS_PATH, "tasks").to_pandas()
+    if "task" not in table.columns:
+        table = table.reset_index().rename(columns={"index": "task"})
+    return {int(i): str(t) for i, t in zip(table["task_index"], table["task"], strict=True)}
 
 
 def read_info(root: Path) -> dict:

@@ -27,6 +27,7 @@ from pipelines.dataset_io import (
     DatasetError,
     DatasetView,
     dataset_fingerprint,
+    episode_meta_files,
     load_lerobot,
     open_dataset,
 )
@@ -82,7 +83,7 @@ def read_ground_truth(path: Path) -> tuple[dict[int, np.ndarray], list[str]]:
 
 def _drop_episode_stats(root: Path, key: str) -> None:
     """Remove the per-episode ``stats/KEY/...`` columns lerobot copied for a removed feature."""
-    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+    for path in episode_meta_files(root):
         table = pq.read_table(path)
         drop = [c for c in table.column_names if c.startswith(f"stats/{key}/")]
         if drop:
@@ -188,23 +189,22 @@ def read_mp4(path: Path) -> tuple[np.ndarray, float]:
     return np.stack(frames), fps
 
 
-def _item_frames(job: LabelJob, item: int) -> np.ndarray:
+def _item_frames(job: LabelJob, view: DatasetView | None, item: int) -> np.ndarray:
     if job.videos:
         return read_mp4(Path(job.source) / job.videos[item])[0]
     from pipelines.idm import episode_frames
 
-    view = open_dataset(job.source)
     return episode_frames(view, item, job.camera, _model(job).cfg.image_size)
 
 
-def _item_states(job: LabelJob, item: int) -> np.ndarray | None:
-    """``observation.state`` (T, S) of an episode for a ``--with-state`` model, else None."""
+def _checked_state_view(job: LabelJob, view: DatasetView | None) -> DatasetView | None:
+    """``view`` when the model is a ``--with-state`` one (its ``observation.state`` names
+    checked against the model's), None for a frames-only model."""
     cfg = _model(job).cfg
     if not cfg.state_dim:
         return None
     from pipelines.idm import feature_names
 
-    view = None if job.videos else open_dataset(job.source)
     if view is None or "observation.state" not in view.features:
         raise LabelError(f"{job.source}: the model {job.idm} needs observation.state; none here")
     names = feature_names(view, "observation.state")
@@ -212,7 +212,7 @@ def _item_states(job: LabelJob, item: int) -> np.ndarray | None:
         raise LabelError(
             f"{job.source}: observation.state names {names} differ from the model's {cfg.state_names}"
         )
-    return view.column(item, "observation.state")
+    return view
 
 
 def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
@@ -225,12 +225,14 @@ def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
 
         torch.set_num_threads(job.threads)
     loaded = _model(job)
+    view = None if job.videos else open_dataset(job.source)
+    state_view = _checked_state_view(job, view)
     frames_total = 0
     for item in shard.items:
-        frames = _item_frames(job, item)
+        frames = _item_frames(job, view, item)
         what = job.videos[item] if job.videos else f"episode {item}"
+        states = state_view.column(item, "observation.state") if state_view else None
         try:
-            states = _item_states(job, item)
             mean, std = label_video(
                 loaded.models, loaded.cfg, frames, states, job.device, job.batch
             )
@@ -306,7 +308,7 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
     write_card(root, meta)
 
 
-def _merge_dataset(cfg: LabelConfig, loaded, done, tmp: Path) -> None:
+def _merge_dataset(cfg: LabelConfig, loaded, source_fp: str, done, tmp: Path) -> None:
     """The source dataset plus ``action`` (and ``action.std``), written through augment's
     feature path (videos copied, stats by lerobot's functions, extras kept), then the card."""
     from pipelines.augment import AugmentConfig, augment
@@ -327,7 +329,7 @@ def _merge_dataset(cfg: LabelConfig, loaded, done, tmp: Path) -> None:
         )
     )
     frames = sum(r["frames"] for r in report.records)
-    _label_card(tmp, cfg, loaded, dataset_fingerprint(Path(cfg.source)), frames)
+    _label_card(tmp, cfg, loaded, source_fp, frames)
 
 
 def _merge_videos(cfg: LabelConfig, job: LabelJob, loaded, done, tmp: Path) -> None:
@@ -432,7 +434,7 @@ def label(
         if job.videos:
             _merge_videos(cfg, job, loaded, done, tmp)
         else:
-            _merge_dataset(cfg, loaded, done, tmp)
+            _merge_dataset(cfg, loaded, source_fp, done, tmp)
 
     return run_sharded(
         Path(cfg.out),
@@ -492,25 +494,32 @@ class ScoreConfig:
     seed: int = 0
 
 
-def bootstrap_interval(
-    per_episode: list[tuple[np.ndarray, np.ndarray]], fn: Callable, draws: int, seed: int
-) -> tuple[float, float] | None:
-    """95% percentile interval of ``fn(pred, true)`` over episodes resampled with
-    replacement; ``per_episode``: (pred (T, A), true (T, A)) pairs. None for one episode."""
-    if len(per_episode) < 2:
-        return None
+def bootstrap_intervals(
+    per_episode: list[tuple[np.ndarray, np.ndarray]],
+    figures: Callable[[np.ndarray, np.ndarray], dict[str, float | None]],
+    draws: int,
+    seed: int,
+) -> dict[str, tuple[float, float] | None]:
+    """95% percentile interval of each of ``figures(pred, true)`` (name -> value or None)
+    over episodes resampled with replacement, every figure from the same draws;
+    ``per_episode``: (pred (T, A), true (T, A)) pairs. All None for one episode."""
     rng = np.random.default_rng(seed)
-    values = []
-    for _ in range(draws):
+    values: dict[str, list[float]] = {}
+    for _ in range(draws if len(per_episode) >= 2 else 0):
         pick = rng.integers(len(per_episode), size=len(per_episode))
         pred = np.concatenate([per_episode[i][0] for i in pick])
         true = np.concatenate([per_episode[i][1] for i in pick])
-        value = fn(pred, true)
-        if value is not None:
-            values.append(value)
-    if not values:
-        return None
-    return float(np.percentile(values, 2.5)), float(np.percentile(values, 97.5))
+        for name, value in figures(pred, true).items():
+            values.setdefault(name, [])
+            if value is not None:
+                values[name].append(value)
+    names = figures(*per_episode[0]).keys() if per_episode else []
+    return {
+        name: (float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5)))
+        if (v := values.get(name))
+        else None
+        for name in names
+    }
 
 
 def _paired_actions(view: DatasetView, gt: dict[int, np.ndarray], names: list[str], where: str):
@@ -577,15 +586,13 @@ def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[
                 f"{view.root}: episode {keys[i][0]}: re-executing {keys[i][1]} actions failed: {result}"
             )
         results[keys[i]] = result
-    has_eef = (
-        "observation.state" in view.features
-        and (view.features["observation.state"].get("names") or [""])[0] == "eef_pos_x"
-    )
+    from pipelines.handle_source import recorded_eef
+
     out = {}
     for e in pairs:
-        original = (
-            view.column(e, "observation.state")[:, :3] if has_eef else results[(e, "true")]["eef"]
-        )
+        original = recorded_eef(view, view.frames(e))
+        if original is None:
+            original = results[(e, "true")]["eef"]
         row = {}
         for kind in ("labeled", "true", "zero"):
             r = results[(e, kind)]
@@ -651,19 +658,12 @@ def score_labels(cfg: ScoreConfig) -> dict:
         np.concatenate([t for _, t in pairs.values()]),
         names,
     )
-    episodes = list(pairs.values())
-    intervals = {
-        f"r2/{n}": bootstrap_interval(
-            episodes,
-            lambda p, t, i=i: action_metrics(p, t, names)["r2"][names[i]],
-            cfg.bootstrap,
-            cfg.seed,
-        )
-        for i, n in enumerate(names)
-    }
-    intervals["mse_mean"] = bootstrap_interval(
-        episodes, lambda p, t: float(((p - t) ** 2).mean()), cfg.bootstrap, cfg.seed
-    )
+
+    def figures(pred: np.ndarray, true: np.ndarray) -> dict[str, float | None]:
+        r2 = action_metrics(pred, true, names)["r2"]
+        return {**{f"r2/{n}": r2[n] for n in names}, "mse_mean": float(((pred - true) ** 2).mean())}
+
+    intervals = bootstrap_intervals(list(pairs.values()), figures, cfg.bootstrap, cfg.seed)
     summary = {
         "policy": "idm labels",
         "labeled": str(cfg.labeled),

@@ -4,7 +4,7 @@ augment's feature path like every other per-frame feature."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
@@ -27,7 +27,6 @@ class LabelFeatureSource:
     name: str = "labels"
     state_keys: tuple[str, ...] = ()
     needs_extras: bool = False
-    _docs: dict = field(default_factory=dict, repr=False)
 
     def parameters(self) -> dict:
         return {"names": list(self.names), "ensemble": self.ensemble}

@@ -13,13 +13,14 @@ import pyarrow.parquet as pq
 
 from pipelines.dataset_io import (
     EPISODES_DIR,
-    TASKS_PATH,
     VIDEOS_DIR,
     DatasetView,
     data_files,
     episode_meta_files,
     read_info,
+    read_jsonl,
     read_stats,
+    read_tasks,
     stats_from_episode_rows,
     v3_info,
     write_info,
@@ -43,11 +44,12 @@ def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
     from lerobot.datasets.io_utils import write_stats, write_table_one_row_group_per_episode
 
     infos = [read_info(r) for r in shard_roots]
-    tasks = _merged_tasks(shard_roots)
+    shard_tasks = [[t for _, t in sorted(read_tasks(r).items())] for r in shard_roots]
+    tasks = _merged_tasks(shard_tasks)
     episodes_tables, shard_stats = [], []
     state = {"episodes": 0, "frames": 0, "data_file": 0, "video_file": {}}
-    for root, info in zip(shard_roots, infos, strict=True):
-        task_map = _task_map(root, tasks)
+    for root, info, own_tasks in zip(shard_roots, infos, shard_tasks, strict=True):
+        task_map = _task_map(own_tasks, tasks)
         meta = pa.concat_tables([pq.read_table(p) for p in episode_meta_files(root)])
         data_map = {}
         for path in data_files(root):
@@ -73,26 +75,18 @@ def _chunk_file(path: Path) -> tuple[int, int]:
     return int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1])
 
 
-def _merged_tasks(shard_roots: list[Path]) -> list[str]:
+def _merged_tasks(shard_tasks: list[list[str]]) -> list[str]:
     """Every task string of the shards, in order of first appearance."""
     seen: dict[str, None] = {}
-    for root in shard_roots:
-        for task in _tasks_of(root):
+    for tasks in shard_tasks:
+        for task in tasks:
             seen.setdefault(task, None)
     return list(seen)
 
 
-def _tasks_of(root: Path) -> list[str]:
-    """A shard's task strings by task_index."""
-    table = pq.read_table(Path(root) / TASKS_PATH).to_pandas()
-    if "task" not in table.columns:
-        table = table.reset_index().rename(columns={"index": "task"})
-    return [str(t) for _, t in sorted(zip(table["task_index"], table["task"], strict=True))]
-
-
-def _task_map(root: Path, tasks: list[str]) -> np.ndarray:
+def _task_map(shard_tasks: list[str], tasks: list[str]) -> np.ndarray:
     """shard task_index -> merged task_index."""
-    return np.array([tasks.index(t) for t in _tasks_of(root)], dtype=np.int64)
+    return np.array([tasks.index(t) for t in shard_tasks], dtype=np.int64)
 
 
 def _offset_columns(table: pa.Table, state: dict, task_map: np.ndarray) -> pa.Table:
@@ -242,17 +236,15 @@ def _legacy_video_stats(view: DatasetView) -> dict[int, dict]:
     path = view.root / "meta" / "episodes_stats.jsonl"
     if not path.exists():
         return {}
-    out = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
-        if line.strip():
-            row = json.loads(line)
-            out[int(row["episode_index"])] = {
-                f"stats/{k}/{s}": np.asarray(v).tolist()
-                for k, stat in row["stats"].items()
-                if k in view.video_keys
-                for s, v in stat.items()
-            }
-    return out
+    return {
+        int(row["episode_index"]): {
+            f"stats/{k}/{s}": np.asarray(v).tolist()
+            for k, stat in row["stats"].items()
+            if k in view.video_keys
+            for s, v in stat.items()
+        }
+        for row in read_jsonl(path)
+    }
 
 
 def add_source_videos(view: DatasetView, out: Path, episodes: list[int]) -> None:

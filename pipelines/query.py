@@ -295,8 +295,6 @@ def _collect_views(sources: list[Source]) -> _Views:
                     views.add(name, build(dataset))
             except QueryError:
                 raise
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise QueryError(f"{info}: invalid JSON: {exc}") from exc
             except KeyError as exc:
                 raise QueryError(f"{info}: missing field {exc}") from exc
             except DatasetError as exc:

@@ -33,7 +33,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipelines.atomic import OutputExistsError, check_disjoint, remove_leftovers
+from pipelines.atomic import (
+    OutputExistsError,
+    check_disjoint,
+    remove_leftovers,
+    write_text_atomic,
+)
 
 RUN_FILE = "run.json"
 DONE_FILE = "done.json"
@@ -150,9 +155,7 @@ def _prepare_partial(partial: Path, fingerprint: dict, resume: bool) -> None:
 
 
 def _write_json(path: Path, value: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(value, indent=2, sort_keys=True, default=str))
 
 
 def read_done(shard_dir: Path, digest: str, input_digest: str | None) -> dict | None:

@@ -34,7 +34,13 @@ from data_cards.card import command_line, tool_versions
 from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from labelers.tracking.registry import BACKENDS, make_tracker
-from pipelines.dataset_io import DatasetError, dataset_fingerprint, open_dataset, read_video_frames
+from pipelines.dataset_io import (
+    DatasetError,
+    DatasetView,
+    dataset_fingerprint,
+    open_dataset,
+    read_video_frames,
+)
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
@@ -266,12 +272,12 @@ def _read_video(job: TrackJob, video: VideoItem) -> np.ndarray:
 class _GroundTruth:
     """Renders ground truth for the clips of one episode (model loaded once)."""
 
-    def __init__(self, job: TrackJob, episode: int, width: int, height: int):
+    def __init__(self, job: TrackJob, view: DatasetView, episode: int, width: int, height: int):
         from extractors.gt_tracks import SceneRenderer, focal_length
         from extractors.replay import check_states, qpos_of
         from extractors.scene import load_model
 
-        extras = open_dataset(job.source).extras(episode)
+        extras = view.extras(episode)
         model = load_model(extras.model_path, kinematic=False)  # meshes: occlusion needs them
         check_states(extras.states, model, f"{extras.model_path.parent} (episode {episode})")
         self.qpos = qpos_of(extras.states, model)
@@ -374,6 +380,7 @@ def run_track_shard(job: TrackJob, shard: Shard, shard_dir: Path) -> dict:
     """Shard worker: every clip of the shard's videos, written into ``shard_dir``."""
     trackers = [make_tracker(name) for name in job.backends]
     clip_rows, tables, metric_rows, without_clip = [], [], [], []
+    view = open_dataset(job.source) if job.ground_truth else None
     for episode in shard.items:
         video = job.videos[episode]
         windows = cut_clips(video.frames, video.fps, job.clips)
@@ -381,9 +388,7 @@ def run_track_shard(job: TrackJob, shard: Shard, shard_dir: Path) -> dict:
             without_clip.append(episode)
             continue
         frames = _read_video(job, video)
-        gt_source = (
-            _GroundTruth(job, episode, video.width, video.height) if job.ground_truth else None
-        )
+        gt_source = _GroundTruth(job, view, episode, video.width, video.height) if view else None
         try:
             for window in windows:
                 row, clip_tables, rows = _track_clip(

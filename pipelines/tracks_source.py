@@ -9,6 +9,7 @@ no clip has positions -1 and visibility 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -41,11 +42,7 @@ class TrackFeatureSource:
 
     def episode(self, view: DatasetView, episode: int, frames: pa.Table) -> EpisodeColumns:
         """(T, 2N) positions and (T, N) visibility of the clips of ``episode``."""
-        clips = pq.read_table(Path(self.tracks) / "clips.parquet").to_pylist()
-        clips = sorted(
-            (c for c in clips if c["episode"] == episode and c["camera"] == self.camera),
-            key=lambda c: c["start_frame"],
-        )
+        clips = self._camera_clips.get(episode, [])
         rows = self._rows([c["clip_id"] for c in clips])
         n = int(pc.max(rows["point_id"]).as_py()) + 1 if rows.num_rows else 0
         if not clips or n == 0:
@@ -75,6 +72,16 @@ class TrackFeatureSource:
             },
             {"clips": len(clips), "points": n},
         )
+
+    @cached_property
+    def _camera_clips(self) -> dict[int, list[dict]]:
+        """``{episode: its clips of the camera by start frame}`` from clips.parquet (read once
+        per source: a source serves every episode of a shard)."""
+        clips: dict[int, list[dict]] = {}
+        for clip in pq.read_table(Path(self.tracks) / "clips.parquet").to_pylist():
+            if clip["camera"] == self.camera:
+                clips.setdefault(clip["episode"], []).append(clip)
+        return {e: sorted(c, key=lambda c: c["start_frame"]) for e, c in clips.items()}
 
     def _rows(self, clip_ids: list[str]) -> pa.Table:
         dataset = pads.dataset(str(Path(self.tracks) / "tracks"), format="parquet")

@@ -59,14 +59,6 @@ class Configured(Protocol):
     config: Any
 
 
-CAPABILITIES: dict[str, type] = {
-    "needs_sim": SimReader,
-    "observation_spec": DeclaresObservations,
-    "predict_chunk, chunk_stride": Chunking,
-    "config": Configured,
-}
-
-
 def needs_sim(policy: Policy) -> bool:
     """Whether ``policy`` reads the simulator (so offline scoring replays saved states)."""
     return isinstance(policy, SimReader) and bool(policy.needs_sim)

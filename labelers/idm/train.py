@@ -87,16 +87,18 @@ class _Windows:
 
 
 def validate(
-    model: InverseDynamicsModel, cfg: IDMConfig, episodes: list[Episode], device: torch.device
+    models: list[InverseDynamicsModel],
+    cfg: IDMConfig,
+    episodes: list[Episode],
+    device: torch.device,
 ) -> dict:
-    """Metrics (see ``action_metrics``) of the model's labels of every transition of
+    """Metrics (see ``action_metrics``) of the models' (mean) labels of every transition of
     ``episodes`` (each episode's last frame, which has no next frame, is left out)."""
     predicted, true = [], []
     for ep in episodes:
-        mean, _ = label_video([model], cfg, ep.frames, ep.states, device)
+        mean, _ = label_video(models, cfg, ep.frames, ep.states, device)
         predicted.append(mean[:-1])
         true.append(ep.actions[:-1])
-    model.train()
     return action_metrics(np.concatenate(predicted), np.concatenate(true), cfg.action_names)
 
 
@@ -163,7 +165,8 @@ def train_member(
             "lr": sched.get_last_lr()[0],
         }
         if step % settings.val_every == 0 or step == settings.steps:
-            metrics = validate(model, cfg, val, device)
+            metrics = validate([model], cfg, val, device)
+            model.train()
             row.update(
                 val_mse=metrics["mse_mean"],
                 val_r2=metrics["r2"],
@@ -204,14 +207,10 @@ def train_idm(
         members.append(best)
         log += rows
     models = [load_state(cfg, s, device) for s in states]
-    predicted, true = [], []
-    for ep in val:
-        predicted.append(label_video(models, cfg, ep.frames, ep.states, device)[0][:-1])
-        true.append(ep.actions[:-1])
-    true_all = np.concatenate(true)
+    true_all = np.concatenate([ep.actions[:-1] for ep in val])
     constant = np.broadcast_to(np.asarray(cfg.normalisation.action_mean), true_all.shape)
     metrics = {
-        "ensemble": action_metrics(np.concatenate(predicted), true_all, cfg.action_names),
+        "ensemble": validate(models, cfg, val, device),
         "members": members,
         "constant_mean": action_metrics(constant, true_all, cfg.action_names),
         "train_episodes": [ep.index for ep in train],

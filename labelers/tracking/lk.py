@@ -30,11 +30,6 @@ from labelers.tracking.base import Tracker, check_clip
 CV_OFFSET = 0.5  # OpenCV puts (0, 0) at the centre of the top-left pixel; we put it at its corner
 
 
-def gray_frames(video: np.ndarray) -> list[np.ndarray]:
-    """(T, H, W, 3) uint8 RGB -> T (H, W) uint8 grayscale frames."""
-    return [cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in video]
-
-
 def inside(points: np.ndarray, width: int, height: int) -> np.ndarray:
     """(N,) bool: points (N, 2) pixel (x, y) (our convention) inside the image."""
     return (
