@@ -25,9 +25,9 @@ from rich.text import Text  # noqa: E402
 
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
-from pipelines.cli_types import parse_cameras, parse_episode_spec  # noqa: E402
+from pipelines.cli_types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
 from pipelines.feature_sources import FEATURE_SOURCES  # noqa: E402
-from pipelines.progress import console, progress_bar, run_with_progress  # noqa: E402
+from pipelines.progress import console, loss_ticker, progress_bar, run_with_progress  # noqa: E402
 
 FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
@@ -149,6 +149,14 @@ def collect(
     visual_shift: Annotated[
         str, typer.Option(help="Rendering shift: none, light, camera or texture.")
     ] = "none",
+    drop_failed: Annotated[
+        bool,
+        typer.Option(
+            "--drop-failed/--keep-failed",
+            help="Leave failed expert episodes out of the dataset (kept by default; the card "
+            "counts them either way). Seeds stay those of the episodes' ep_meta.",
+        ),
+    ] = False,
 ) -> None:
     """Record scripted-expert demonstrations of a door task as a LeRobot v3.0 dataset with
     RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card.
@@ -184,6 +192,7 @@ def collect(
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
             shard_size=shard_size,
+            drop_failed=drop_failed,
         )
         report = run_with_progress(
             "collect", cfg.episodes, lambda tick: run_collect(cfg, on_episodes=tick)
@@ -201,7 +210,7 @@ def collect(
         return
     console.print(
         f"wrote {report.out}: {report.episodes} episodes, {report.frames} frames, "
-        f"expert success {report.success_rate:.1%} ({report.successes}/{report.episodes})",
+        f"{report.describe()}",
         markup=False,
     )
 
@@ -672,41 +681,121 @@ def eval_compare_cmd(
     console.print(table)
 
 
+def _preset_help() -> str:
+    from pipelines.train import PRESETS
+
+    return "; ".join(
+        f"{name}: {p.policy}, {p.steps} steps, batch {p.batch_size} ({p.doc})"
+        for name, p in PRESETS.items()
+    )
+
+
+def parse_policy_options(items: list[str]) -> dict:
+    """``["optimizer_lr=3e-4", "use_vae=false"]`` -> ``{"optimizer_lr": 3e-4, "use_vae":
+    False}``: values parse as JSON (numbers, true/false, null, lists), else stay strings."""
+    import json
+
+    options = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            _fail(f"bad --policy-option {item!r}: expected KEY=VALUE, e.g. optimizer_lr=3e-4")
+        try:
+            options[key.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            options[key.strip()] = text
+    return options
+
+
 @app.command()
 def train(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset to train on.")],
     out: Annotated[
         Path, typer.Argument(help="Folder to write; the checkpoint lands in OUT/pretrained_model.")
     ],
+    preset: Annotated[str, typer.Option(help="Training recipe.")] = "tiny-act",
     policy: Annotated[
-        str, typer.Option(help="LeRobot policy type (act gets a tiny CPU config).")
-    ] = "act",
-    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 200,
-    batch_size: Annotated[int, typer.Option(min=1)] = 8,
+        str | None, typer.Option(help="LeRobot policy type (default: the preset's).")
+    ] = None,
+    steps: Annotated[
+        int | None, typer.Option(min=1, help="Optimiser steps (default: the preset's).")
+    ] = None,
+    batch_size: Annotated[
+        int | None, typer.Option(min=1, help="Batch size (default: the preset's).")
+    ] = None,
+    lr: Annotated[
+        float | None, typer.Option(min=0, help="Learning rate (policy.optimizer_lr).")
+    ] = None,
+    chunk_size: Annotated[
+        int | None, typer.Option(min=1, help="Actions predicted per call.")
+    ] = None,
+    n_action_steps: Annotated[
+        int | None, typer.Option(min=1, help="Actions executed per call (<= chunk size).")
+    ] = None,
+    dim_model: Annotated[int | None, typer.Option(min=1, help="Transformer width (ACT).")] = None,
+    vae: Annotated[bool | None, typer.Option(help="ACT's VAE objective.")] = None,
+    policy_option: Annotated[
+        list[str] | None,
+        typer.Option(help="Any field of the policy's lerobot config, KEY=VALUE (repeatable)."),
+    ] = None,
+    threads: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="torch threads of the training process. One is fastest on a shared machine "
+            "(0.13 s a tiny-ACT step, against 1-2 s with every thread); two one-thread "
+            "trainings can run side by side on two cores.",
+        ),
+    ] = 1,
     seed: Annotated[int, typer.Option()] = 0,
     episodes: Annotated[str | None, typer.Option(help="Training episodes, e.g. 0-15.")] = None,
 ) -> None:
-    """Train a LeRobot policy with lerobot-train itself, offline on the CPU (no hub, no
-    wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model.
-    lerobot-train's log is written to OUT/train_log.txt as it runs."""
-    from pipelines.train import TrainConfig, TrainError, train_policy
+    """Train a LeRobot policy with lerobot-train itself, offline on the CPU.
 
-    cfg = TrainConfig(
-        dataset=dataset,
-        out=out,
-        policy=policy,
-        steps=steps,
-        batch_size=batch_size,
-        seed=seed,
-        episodes=parse_episode_spec(episodes),
+    No hub, no wandb, no pretrained backbone; evaluate the result with
+    lerobot:OUT/pretrained_model. lerobot-train's log is written to OUT/train_log.txt as it
+    runs. Options given explicitly override the preset's."""
+    from pipelines.train import (
+        PRESETS,
+        TrainConfig,
+        TrainError,
+        checked_policy_kwargs,
+        train_policy,
     )
+
+    named = {
+        "optimizer_lr": lr,
+        "chunk_size": chunk_size,
+        "n_action_steps": n_action_steps,
+        "dim_model": dim_model,
+        "use_vae": vae,
+    }
+    kwargs = {k: v for k, v in named.items() if v is not None}
+    kwargs |= parse_policy_options(policy_option or [])
+    with user_errors():
+        if preset not in PRESETS:
+            raise SpecError(f"unknown preset {preset!r}; choose {', '.join(PRESETS)}")
+        cfg = TrainConfig(
+            dataset=dataset,
+            out=out,
+            preset=preset,
+            policy=policy,
+            steps=steps,
+            batch_size=batch_size,
+            seed=seed,
+            episodes=parse_episode_spec(episodes),
+            threads=threads,
+            policy_kwargs=kwargs,
+        )
+        policy_type, total, _, resolved = cfg.resolved()
+        checked_policy_kwargs(policy_type, resolved)
     try:
         path = run_with_progress(
-            f"lerobot-train {policy}", steps, lambda tick: train_policy(cfg, tick)
+            f"lerobot-train {policy_type}", total, lambda tick: train_policy(cfg, loss_ticker(tick))
         )
     except (TrainError, FileExistsError) as exc:
         _fail(str(exc))
-    console.print(f"wrote {path}")
+    console.print(f"wrote {path}", markup=False)
 
 
 idm_app = typer.Typer(help="Inverse-dynamics models (UniPi): train on episodes with actions.")
@@ -727,9 +816,18 @@ def idm_train_cmd(
         str | None, typer.Option(help="Camera to learn from (default: the only one).")
     ] = None,
     frame_gap: Annotated[int, typer.Option(min=1, help="k: the model sees (o_t, o_t+k).")] = 1,
+    episodes: Annotated[
+        str | None,
+        typer.Option(
+            help="Episodes to learn from, e.g. 0-17 (default: all); leave failed or action-free "
+            "ones out here."
+        ),
+    ] = None,
     val_episodes: Annotated[
         str | None,
-        typer.Option(help="Held-out validation episodes, e.g. 16-19 (default: last 20%)."),
+        typer.Option(
+            help="Held-out validation episodes among them, e.g. 16-19 (default: the last 20%)."
+        ),
     ] = None,
     steps: Annotated[int, typer.Option(min=1, help="Optimiser steps per ensemble member.")] = 2000,
     batch: Annotated[int, typer.Option(min=1, help="Transitions per batch.")] = 32,
@@ -770,17 +868,19 @@ def idm_train_cmd(
         ensemble=ensemble,
         device=_parse_device(device),
     )
-    cfg = IDMTrainConfig(
-        dataset=dataset,
-        out=out,
-        camera=camera,
-        frame_gap=frame_gap,
-        val_episodes=parse_episode_spec(val_episodes),
-        image_size=image_size,
-        channels=channels,
-        with_state=with_state,
-        settings=settings,
-    )
+    with user_errors():
+        cfg = IDMTrainConfig(
+            dataset=dataset,
+            out=out,
+            camera=camera,
+            frame_gap=frame_gap,
+            val_episodes=parse_episode_spec(val_episodes),
+            image_size=image_size,
+            channels=channels,
+            with_state=with_state,
+            settings=settings,
+            episodes=parse_episode_spec(episodes),
+        )
     try:
         with progress_bar() as bar:
             task = bar.add_task("idm train", total=steps * ensemble, status="")
@@ -839,6 +939,13 @@ def label_cmd(
     threads: Annotated[
         int, typer.Option(min=0, help="torch CPU threads per worker (0: torch's default).")
     ] = 0,
+    annotated: Annotated[
+        str | None,
+        typer.Option(
+            help="Episodes that keep their recorded actions (from SOURCE's ground_truth/) "
+            "instead of labels, e.g. 0-17: annotated + labeled data for training a policy."
+        ),
+    ] = None,
 ) -> None:
     """Predict the action of every frame transition of every video and write a LeRobot v3.0
     dataset (videos copied) with action (the training dataset's names and order), action.std
@@ -859,6 +966,7 @@ def label_cmd(
             resume=resume,
             shard_size=shard_size,
             threads=threads,
+            annotated=parse_episode_spec(annotated) or [],
         )
         with progress_bar() as bar:
             task = bar.add_task("label", total=None, status="")
@@ -894,6 +1002,12 @@ def label_score_cmd(
         bool, typer.Option(help="Also execute labeled, true and zero actions in simulation.")
     ] = False,
     workers: Annotated[int, typer.Option(min=1, help="Processes for --sim.")] = 1,
+    episodes: Annotated[
+        str | None,
+        typer.Option(
+            help="Episodes to score, e.g. 18-36 (default: all): leave out annotated or failed ones."
+        ),
+    ] = None,
 ) -> None:
     """Per-dimension R², MSE and gripper accuracy against the true actions; with --sim, success
     and end-effector error of the labels executed open-loop from each episode's saved initial
@@ -904,7 +1018,10 @@ def label_score_cmd(
     out = out or labeled.with_name(f"{labeled.name}_score")
     try:
         with console.status("scoring labels" + (" (simulating)" if sim else "")):
-            summary = score_labels(ScoreConfig(labeled, ground_truth, out, sim, workers))
+            cfg = ScoreConfig(
+                labeled, ground_truth, out, sim, workers, episodes=parse_episode_spec(episodes)
+            )
+            summary = score_labels(cfg)
     except (ValueError, FileExistsError) as exc:
         _fail(str(exc))
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in summary["r2"].items() if v is not None)

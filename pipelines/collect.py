@@ -39,6 +39,7 @@ class CollectConfig:
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     resume: bool = False
     shard_size: int | None = None
+    drop_failed: bool = False  # leave failed expert episodes out of the dataset
 
     def episode_seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.episodes)]
@@ -51,10 +52,25 @@ class CollectReport:
     frames: int
     successes: int
     skipped: bool = False
+    dropped: int = 0  # failed episodes left out (--drop-failed)
+
+    @property
+    def attempted(self) -> int:
+        return self.episodes + self.dropped
 
     @property
     def success_rate(self) -> float:
-        return self.successes / max(self.episodes, 1)
+        return self.successes / max(self.attempted, 1)
+
+    def describe(self) -> str:
+        """``"expert success 91.7% (55/60), 5 failed episodes dropped"``."""
+        failed = self.attempted - self.successes
+        kept = (
+            f"{self.dropped} failed episodes dropped"
+            if self.dropped
+            else (f"{failed} failed episodes kept" if failed else "no failed episode")
+        )
+        return f"expert success {self.success_rate:.1%} ({self.successes}/{self.attempted}), {kept}"
 
 
 def dataset_features(cfg: DoorEnvConfig) -> dict[str, dict]:
@@ -124,14 +140,17 @@ def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     0..k-1, videos encoded by lerobot's writer) with their extras. Each video is decoded
     back and compared with the rendered frames. A mismatch (a corrupt render or encode) is
     redone once from a new env and renderer with a single-threaded encoder, then an error."""
-    problem = None
+    problem, recorded = None, []
     for attempt in range(2):
-        rollouts = [  # a retry builds the env anew once, before its first episode
+        recorded = [  # a retry builds the env anew once, before its first episode
             expert_rollout(
                 cfg.env, seed, cfg.max_steps, cfg.settle_steps, fresh_env=attempt > 0 and i == 0
             )
             for i, seed in enumerate(shard.items)
         ]
+        rollouts = [r for r in recorded if r.success or not cfg.drop_failed]
+        if not rollouts:
+            break
         _write_shard(cfg, rollouts, shard_dir, encoder_threads=1 if attempt else None)
         problem = video_problem(shard_dir / "dataset", rollouts)
         if problem is None:
@@ -142,7 +161,8 @@ def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     return {
         "episodes": len(rollouts),
         "frames": int(sum(r.steps for r in rollouts)),
-        "successes": int(sum(r.success for r in rollouts)),
+        "successes": int(sum(r.success for r in recorded)),
+        "dropped": len(recorded) - len(rollouts),
     }
 
 
@@ -220,6 +240,8 @@ def collect_command(cfg: CollectConfig) -> str:
         settle_steps=cfg.settle_steps,
         placement=env.placement,
         use_latch=env.use_latch,
+        visual_shift=None if env.visual_shift == "none" else env.visual_shift,
+        drop_failed=cfg.drop_failed,
         shard_size=cfg.shard_size,
     )
 
@@ -263,7 +285,10 @@ def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None =
             "The expert reads the handle and hinge from the simulator (privileged information).",
         ],
         summary_extra={
-            "expert success rate": f"{report.success_rate:.1%} ({report.successes}/{report.episodes})"
+            "expert success rate": f"{report.success_rate:.1%} ({report.successes}/{report.attempted})",
+            "failed expert episodes": f"{report.dropped} dropped (--drop-failed)"
+            if cfg.drop_failed
+            else f"{report.attempted - report.successes} kept",
         },
         provenance=[
             ProvenanceStep(
@@ -306,7 +331,11 @@ def collect(
         lambda done, tmp: _merge(cfg, done, tmp, time.perf_counter() - started),
         executor=cfg.executor,
         resume=cfg.resume,
-        on_shard=(lambda _s, summary, _r: on_episodes(summary["episodes"], summary["successes"]))
+        on_shard=(
+            lambda _s, summary, _r: on_episodes(
+                summary["episodes"] + summary.get("dropped", 0), summary["successes"]
+            )
+        )
         if on_episodes
         else None,
         noun="seeds",
@@ -317,14 +346,21 @@ def collect(
         frames=sum(s["frames"] for s in summaries),
         successes=sum(s["successes"] for s in summaries),
         skipped=not summaries,
+        dropped=sum(s.get("dropped", 0) for s in summaries),
     )
 
 
 def _merge(
     cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path, seconds: float
 ) -> None:
-    """Shard datasets -> one dataset (videos concatenated by stream copy), extras renumbered."""
-    merge_frame_shards([d / "dataset" for _, d, _ in done], tmp)
+    """Shard datasets -> one dataset (videos concatenated by stream copy), extras renumbered.
+    Shards whose every episode was dropped (--drop-failed) hold no dataset."""
+    kept = [(s, d, summary) for s, d, summary in done if summary["episodes"]]
+    if not kept:
+        raise DatasetError(
+            f"{cfg.out}: every expert episode failed and --drop-failed leaves none to write"
+        )
+    merge_frame_shards([d / "dataset" for _, d, _ in kept], tmp)
     extras, offset = tmp / "extras", 0
     for _, shard_dir, summary in done:
         for local in range(summary["episodes"]):
@@ -349,5 +385,6 @@ def _merge(
         episodes=offset,
         frames=sum(s["frames"] for _, _, s in done),
         successes=sum(s["successes"] for _, _, s in done),
+        dropped=sum(s.get("dropped", 0) for _, _, s in done),
     )
     write_card(tmp, card_meta(cfg, report, seconds))

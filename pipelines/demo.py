@@ -30,12 +30,14 @@ from pipelines.evaluate import (
 from pipelines.progress import console, run_with_progress, wide_console
 from pipelines.query import format_table, query
 from pipelines.shards import ExecutorConfig
+from pipelines.train import TrainConfig, train_side_by_side
 from pipelines.view import Sink, view_dataset
 
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
-ACT_STEPS = 1500  # lerobot-train steps of each ablation policy (about 30 s each here)
-ABLATION_EPISODES = 20  # sim seeds shared by both ablation policies
+PRESET = "door-state"  # the ablation's training recipe (pipelines.train.PRESETS)
+ABLATION_COLLECT = 60  # expert seeds of the ablation's state-only dataset (failures dropped)
+ABLATION_SEEDS = 30  # sim seeds shared by both ablation policies
 TRACK_EPISODES = [0, 1, 2]
 
 
@@ -74,7 +76,7 @@ def run_demo(
     augmented = dataset_stages(stages, out, dataset, executor)
     held_out = list(range(max(episodes - 4, 1), episodes))
     evaluate_stages(stages, out, augmented, held_out, workers)
-    ablation_stages(stages, out, dataset, held_out, executor)
+    ablation_stages(stages, out, executor)
     track_stage(stages, out, dataset, executor)
     label_demo_stage(stages, out, dataset, workers)
     print_summary(stages.results)
@@ -94,8 +96,7 @@ def collect_stage(stages: Stages, out: Path, episodes: int, executor: ExecutorCo
     stages.done(
         "collect",
         report.out,
-        f"expert success {report.success_rate:.0%} ({report.successes}/{report.episodes}), "
-        f"{report.frames} frames, {PLACEMENT} door placement",
+        f"{report.describe()}, {report.frames} frames, {PLACEMENT} door placement",
     )
     return report.out
 
@@ -192,52 +193,53 @@ def evaluate_stages(
     stages.done("eval offline expert", runs / "offline_expert", _offline_figure(offline))
 
 
-def ablation_stages(
-    stages: Stages, out: Path, dataset: Path, held_out: list[int], executor: ExecutorConfig
-) -> None:
-    """The same tiny ACT, trained by lerobot-train with the same budget and seed on the same
-    episodes, once with the 11 handle features as observation.environment_state and once with
-    the end-effector position there instead (no door information), scored on the same seeds."""
-    from pipelines.train import TrainConfig, train_policy
-
-    runs, train_episodes = out / "eval", [e for e in range(held_out[0])]
-    summaries = {}
-    for arm, source in (("handles", "handles"), ("blind", "eef")):
-        arm_dataset = out / f"door_demo_{arm}_state"
+def ablation_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
+    """Does the handle augmentation change a policy? The ``door-state`` recipe (a small
+    state-only ACT) trained by lerobot-train on the same expert episodes (failures dropped)
+    with the same seed, once with the 11 handle features as observation.environment_state and
+    once blind (the end-effector position there instead), side by side on one thread each, and
+    scored on the same wide-placement seeds: McNemar on the paired outcomes."""
+    dataset = out / "door_state"
+    cfg = CollectConfig(
+        out=dataset,
+        episodes=ABLATION_COLLECT,
+        seed=0,
+        env=DoorEnvConfig(placement=PLACEMENT, cameras=()),
+        executor=executor,
+        drop_failed=True,
+    )
+    report = run_with_progress("collect (state)", cfg.episodes, lambda t: collect(cfg, t))
+    stages.done("collect (state only)", dataset, report.describe())
+    arms = {"handles": "handles", "blind": "eef"}
+    for arm, source in arms.items():
         augment(
             AugmentConfig(
                 source=dataset,
-                out=arm_dataset,
+                out=out / f"door_state_{arm}",
                 feature_source=source,
                 as_environment_state=True,
                 videos=False,
                 executor=executor,
             )
         )
-        with console.status(f"lerobot-train: tiny ACT ({arm}), {ACT_STEPS} steps"):
-            ckpt = train_policy(
-                TrainConfig(
-                    arm_dataset, out / f"act_{arm}", steps=ACT_STEPS, episodes=train_episodes
-                )
-            )
-        cfg = SimEvalConfig(
-            policy=f"lerobot:{ckpt}",
+    checkpoints = train_side_by_side(
+        {
+            arm: TrainConfig(out / f"door_state_{arm}", out / f"act_{arm}", preset=PRESET)
+            for arm in arms
+        }
+    )
+    runs = out / "eval"
+    for arm in arms:
+        sim = SimEvalConfig(
+            policy=f"lerobot:{checkpoints[arm]}",
             out=runs / f"sim_act_{arm}",
-            episodes=ABLATION_EPISODES,
+            episodes=ABLATION_SEEDS,
             max_steps=200,
             workers=executor.workers,
             placement=PLACEMENT,
-            dataset=arm_dataset,
+            dataset=out / f"door_state_{arm}",
         )
-        summaries[arm] = _sim(cfg)
-        offline = eval_offline(
-            OfflineEvalConfig(f"lerobot:{ckpt}", arm_dataset, runs / f"offline_act_{arm}", held_out)
-        )
-        stages.done(
-            f"ACT {arm} (lerobot-train)",
-            cfg.out,
-            _sim_figure(summaries[arm]) + "; offline " + _offline_figure(offline),
-        )
+        stages.done(f"ACT {arm} ({PRESET})", sim.out, _sim_figure(_sim(sim)))
     compared = compare_runs(runs / "sim_act_handles", runs / "sim_act_blind")
     stages.done(
         "ablation: handle features", runs, _compare_figure(compared, "with handles", "blind")

@@ -30,6 +30,7 @@ class IDMTrainConfig:
     channels: int = 32
     with_state: bool = False
     settings: TrainSettings = field(default_factory=TrainSettings)
+    episodes: list[int] | None = None  # the episodes to learn from (None: every episode)
 
 
 def feature_names(view: DatasetView, key: str) -> list[str]:
@@ -77,9 +78,17 @@ def load_episode(
     return Episode(episode, frames, actions, states)
 
 
-def split_episodes(view: DatasetView, val: list[int] | None) -> tuple[list[int], list[int]]:
-    """Training and validation episode indices; default validation: the last 20% (>= 1)."""
+def split_episodes(
+    view: DatasetView, val: list[int] | None, among: list[int] | None = None
+) -> tuple[list[int], list[int]]:
+    """Training and validation episode indices, both among ``among`` (default: every
+    episode); default validation: the last 20% (>= 1) of them."""
     episodes = [e.index for e in view.episodes]
+    if among is not None:
+        missing = sorted(set(among) - set(episodes))
+        if missing:
+            raise DatasetError(f"{view.root}: episodes {missing} do not exist")
+        episodes = sorted(set(among))
     if len(episodes) < 2:
         raise DatasetError(f"{view.root}: need at least 2 episodes (training and validation)")
     if val is None:
@@ -101,7 +110,7 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
     if cfg.with_state and "observation.state" not in view.features:
         raise DatasetError(f"{cfg.dataset}: --with-state needs observation.state")
     camera = pick_camera(view, cfg.camera)
-    train_ids, val_ids = split_episodes(view, cfg.val_episodes)
+    train_ids, val_ids = split_episodes(view, cfg.val_episodes, cfg.episodes)
     device = resolve_device(cfg.settings.device)
     settings = TrainSettings(**{**asdict(cfg.settings), "device": str(device)})
     load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731

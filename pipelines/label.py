@@ -146,6 +146,7 @@ class LabelJob:
     videos: tuple[str, ...] = ()
     batch: int = 256
     threads: int = 0  # torch CPU threads in the worker; 0 keeps torch's default
+    annotated: tuple[int, ...] = ()  # episodes that keep their recorded (ground-truth) actions
 
 
 @dataclass
@@ -159,6 +160,9 @@ class LabelConfig:
     resume: bool = False
     shard_size: int = 4
     threads: int = 0
+    # Episodes that keep their recorded actions (read from the source's ground_truth/)
+    # instead of labels: the annotated part of a UniPi-style mix of annotated + labeled data.
+    annotated: list[int] = field(default_factory=list)
 
 
 _MODELS: dict[tuple[str, str], object] = {}
@@ -228,7 +232,13 @@ def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
     view = None if job.videos else open_dataset(job.source)
     state_view = _checked_state_view(job, view)
     frames_total = 0
+    truth = read_ground_truth(Path(job.source))[0] if set(shard.items) & set(job.annotated) else {}
     for item in shard.items:
+        if item in job.annotated:
+            actions = truth[item].astype(np.float32)
+            np.savez(shard_dir / f"item_{item:06d}.npz", action=actions, std=0 * actions)
+            frames_total += len(actions)
+            continue
         frames = _item_frames(job, view, item)
         what = job.videos[item] if job.videos else f"episode {item}"
         states = state_view.column(item, "observation.state") if state_view else None
@@ -260,6 +270,10 @@ def _label_features(names: list[str], ensemble: int) -> dict[str, dict]:
     return features
 
 
+def _spec(episodes: list[int]) -> str:
+    return ",".join(map(str, sorted(episodes)))
+
+
 def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: int) -> None:
     meta = read_card_meta(cfg.source) if (Path(cfg.source) / "meta").is_dir() else None
     from data_cards.card import CardMeta
@@ -280,6 +294,11 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
     meta.limitations.append(
         "`action` is a model's label, not a recorded command; see the IDM's validation "
         "metrics in the provenance."
+        + (
+            f" Episodes {_spec(cfg.annotated)} are annotated: they keep their recorded actions."
+            if cfg.annotated
+            else ""
+        )
     )
     figures = {
         "idm validation r2": {
@@ -300,6 +319,7 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
                 "image_size": loaded.cfg.image_size,
                 "ensemble": loaded.cfg.ensemble,
                 "combine": "mean of every window covering a transition, then over members",
+                "annotated": sorted(cfg.annotated),
             },
             input_fingerprint=source_fp,
             figures=figures,
@@ -400,14 +420,38 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
                 f"{source}: no camera {camera!r} (the model {cfg.idm} was trained on it); "
                 f"the dataset has {cameras}"
             )
-        job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, threads=cfg.threads)
-        return job, [e.index for e in view.episodes], dataset_fingerprint(source)
+        episodes = [e.index for e in view.episodes]
+        _check_annotated(cfg, source, episodes)
+        job = LabelJob(
+            str(source),
+            str(cfg.idm),
+            camera,
+            cfg.device,
+            threads=cfg.threads,
+            annotated=tuple(cfg.annotated),
+        )
+        return job, episodes, dataset_fingerprint(source)
+    if cfg.annotated:
+        raise LabelError(f"{source}: --annotated needs a dataset source with ground_truth/")
     videos = tuple(sorted(p.name for p in source.glob("*.mp4"))) if source.is_dir() else ()
     if not videos:
         raise LabelError(f"{source}: neither a LeRobot dataset nor a folder of .mp4 files")
     sizes = {name: (source / name).stat().st_size for name in videos}
     job = LabelJob(str(source), str(cfg.idm), camera, cfg.device, videos, threads=cfg.threads)
     return job, list(range(len(videos))), json.dumps(sizes, sort_keys=True)
+
+
+def _check_annotated(cfg: LabelConfig, source: Path, episodes: list[int]) -> None:
+    """The annotated episodes exist and have ground-truth actions of their length."""
+    if not cfg.annotated:
+        return
+    missing = sorted(set(cfg.annotated) - set(episodes))
+    if missing:
+        raise LabelError(f"{source}: --annotated episodes {missing} do not exist")
+    truth, _ = read_ground_truth(source)
+    lacking = sorted(set(cfg.annotated) - set(truth))
+    if lacking:
+        raise LabelError(f"{source / GROUND_TRUTH}: no actions of annotated episodes {lacking}")
 
 
 def label(
@@ -428,7 +472,13 @@ def label(
     shards = plan_shards(items, cfg.shard_size)
     if on_plan:
         on_plan(len(shards))
-    fp = {"source": source_fp, "idm": _model_digest(cfg.idm), "camera": job.camera, "kind": "label"}
+    fp = {
+        "source": source_fp,
+        "idm": _model_digest(cfg.idm),
+        "camera": job.camera,
+        "kind": "label",
+        "annotated": sorted(cfg.annotated),
+    }
 
     def merge(done, tmp: Path) -> None:
         if job.videos:
@@ -492,6 +542,7 @@ class ScoreConfig:
     workers: int = 1
     bootstrap: int = 1000
     seed: int = 0
+    episodes: list[int] | None = None  # the episodes to score (None: every labeled one)
 
 
 def bootstrap_intervals(
@@ -631,15 +682,49 @@ def _sim_summary(sim: dict[int, dict]) -> dict:
     return summary
 
 
+def _diagnostic_columns(diagnostics: dict) -> dict:
+    """Flat per-episode columns of ``labelers.idm.metrics.label_diagnostics``."""
+    row = {f"gripper_switch/{k}": v for k, v in diagnostics["gripper_switch"].items()}
+    for phase, figures in diagnostics["phases"].items():
+        row[f"{phase}/frames"] = figures["frames"]
+        row[f"{phase}/arm_mse"] = figures["arm_mse"]
+        row.update({f"{phase}/bias/{k}": v for k, v in figures["bias"].items()})
+    return row
+
+
+def _diagnostic_summary(rows: list[dict]) -> dict:
+    """Means over episodes of the per-phase arm MSE and the gripper switch offset: where
+    the labels go wrong (approach vs grasp; closing early or late)."""
+    summary = {}
+    for key in ("approach/arm_mse", "grasp/arm_mse", "gripper_switch/offset_frames"):
+        values = [r[key] for r in rows if r.get(key) is not None]
+        summary[key] = float(np.mean(values)) if values else None
+    offsets = [r.get("gripper_switch/offset_frames") for r in rows]
+    summary["gripper_never_closed_episodes"] = sum(
+        r.get("gripper_switch/labeled") is None and r.get("gripper_switch/true") is not None
+        for r in rows
+    )
+    summary["gripper_switch_abs_offset_max"] = max(
+        (abs(o) for o in offsets if o is not None), default=None
+    )
+    return summary
+
+
 def score_labels(cfg: ScoreConfig) -> dict:
     """Score ``cfg.labeled`` against ``cfg.ground_truth`` (and in simulation with ``sim``);
     writes ``score.parquet`` (one row per episode; also as ``episodes.parquet`` so that
     ``demoforge query`` reads the folder as an eval run) and ``summary.json``."""
     from labelers.idm import action_metrics
+    from labelers.idm.metrics import label_diagnostics
 
     view = open_dataset(cfg.labeled)
     gt, names = read_ground_truth(cfg.ground_truth)
     pairs = _paired_actions(view, gt, names, str(cfg.ground_truth))
+    if cfg.episodes is not None:
+        missing = sorted(set(cfg.episodes) - set(pairs))
+        if missing:
+            raise LabelError(f"{cfg.labeled}: no labeled episodes {missing} to score")
+        pairs = {e: pairs[e] for e in sorted(set(cfg.episodes))}
     rows = []
     for e, (pred, true) in pairs.items():
         m = action_metrics(pred, true, names)
@@ -652,6 +737,7 @@ def score_labels(cfg: ScoreConfig) -> dict:
         row.update({f"r2/{k}": v for k, v in m["r2"].items()})
         row.update({f"mse/{k}": v for k, v in m["mse"].items()})
         row["gripper_accuracy"] = m["gripper_accuracy"]
+        row.update(_diagnostic_columns(label_diagnostics(pred, true, names)))
         rows.append(row)
     pooled = action_metrics(
         np.concatenate([p for p, _ in pairs.values()]),
@@ -675,13 +761,15 @@ def score_labels(cfg: ScoreConfig) -> dict:
             for k in ("r2", "mse", "r2_mean", "r2_min", "mse_mean", "gripper_accuracy", "frames")
         },
         "bootstrap95_over_episodes": intervals,
+        "diagnostics": _diagnostic_summary(rows),
     }
     if cfg.sim:
         sim = _sim_scores(view, pairs, gt, cfg.workers)
         for row in rows:
             row.update(sim[row["episode"]])
         summary["sim"] = _sim_summary(sim)
-    table = pa.Table.from_pylist(rows)
+    keys = list(dict.fromkeys(k for row in rows for k in row))  # episodes may lack a phase
+    table = pa.table({k: [row.get(k) for row in rows] for k in keys})
     with atomic_output_dir(Path(cfg.out)) as tmp:
         tmp.mkdir(parents=True)
         pq.write_table(table, tmp / "score.parquet")

@@ -32,15 +32,22 @@ def progress_bar() -> Progress:
 
 
 def run_with_progress[T](description: str, total: int | None, run: Callable[..., T]) -> T:
-    """``run(tick)`` under a progress bar, where ``tick(n, successes=None)`` advances it by
-    ``n`` items (and counts successes when given): the one bar of collect, augment, eval."""
+    """``run(tick)`` under a progress bar, where ``tick(n, successes=None, status=None)``
+    advances it by ``n`` items (and counts successes, or shows ``status``, when given): the
+    one bar of collect, augment, eval and train."""
     with progress_bar() as bar:
         task = bar.add_task(description, total=total, status="")
         wins: list[int] = []
 
-        def tick(n: int, successes: int | None = None) -> None:
+        def tick(n: int, successes: int | None = None, status: str | None = None) -> None:
             if successes is not None:
                 wins.append(successes)
-            bar.update(task, advance=n, status=f"success {sum(wins)}" if wins else "")
+            text = status if status is not None else (f"success {sum(wins)}" if wins else "")
+            bar.update(task, advance=n, status=text)
 
         return run(tick)
+
+
+def loss_ticker(tick: Callable[..., None]) -> Callable[[int, float | None], None]:
+    """A training callback ``(steps, loss)`` that advances ``tick`` and shows the loss."""
+    return lambda n, loss: tick(n, status=f"loss {loss:.4f}" if loss is not None else "")

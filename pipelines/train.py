@@ -1,5 +1,9 @@
-"""``demoforge train``: LeRobot's own ``lerobot-train`` on a demoforge dataset, offline, with a
-tiny CPU-sized ACT by default; the checkpoint it writes is what ``lerobot:PATH`` loads."""
+"""``demoforge train``: LeRobot's own ``lerobot-train`` on a demoforge dataset, offline, on the
+CPU with one torch thread by default; the checkpoint it writes is what ``lerobot:PATH`` loads.
+
+A preset holds a measured recipe (policy type, its options, steps, batch); options given
+explicitly override it, and any other field of the policy's lerobot config passes through as
+``policy_kwargs``."""
 
 from __future__ import annotations
 
@@ -16,18 +20,46 @@ from pathlib import Path
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import VIDEO_BACKEND
 
-TINY_ACT = {
-    "chunk_size": 10,
-    "n_action_steps": 10,
+CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
+NO_NETWORK = {"pretrained_backbone_weights": None}  # never fetch ImageNet weights
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A training recipe: lerobot policy type, its config fields, steps and batch size."""
+
+    policy: str
+    policy_kwargs: dict
+    steps: int
+    batch_size: int
+    doc: str
+
+
+_TINY_ACT = {
     "dim_model": 64,
     "n_heads": 2,
     "dim_feedforward": 128,
     "n_encoder_layers": 1,
     "n_decoder_layers": 1,
     "use_vae": False,
-    "pretrained_backbone_weights": None,  # no network: never fetch ImageNet weights
 }
-CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
+PRESETS: dict[str, Preset] = {
+    "tiny-act": Preset(
+        "act",
+        {**_TINY_ACT, "chunk_size": 10, "n_action_steps": 10},
+        steps=200,
+        batch_size=8,
+        doc="a CPU-sized ACT for smoke tests (ACT's default lr 1e-5: learns little)",
+    ),
+    "door-state": Preset(
+        "act",
+        {**_TINY_ACT, "chunk_size": 10, "n_action_steps": 1, "optimizer_lr": 3e-4},
+        steps=1250,
+        batch_size=64,
+        doc="state-only ACT for Door (measured: opens wide-placement doors with handle "
+        "features as observation.environment_state, ~3 min on one CPU thread)",
+    ),
+}
 
 
 class TrainError(RuntimeError):
@@ -38,12 +70,58 @@ class TrainError(RuntimeError):
 class TrainConfig:
     dataset: Path
     out: Path
-    policy: str = "act"
-    steps: int = 200
-    batch_size: int = 8
+    preset: str = "tiny-act"
+    policy: str | None = None  # None: the preset's
+    steps: int | None = None
+    batch_size: int | None = None
     seed: int = 0
     episodes: list[int] | None = None  # None: every episode
-    policy_kwargs: dict = field(default_factory=dict)
+    threads: int = 1  # torch threads of the training process
+    policy_kwargs: dict = field(default_factory=dict)  # over the preset's
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose {', '.join(PRESETS)}")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+    def resolved(self) -> tuple[str, int, int, dict]:
+        """(policy type, steps, batch size, policy config fields) after the preset."""
+        preset = PRESETS[self.preset]
+        policy = self.policy or preset.policy
+        kwargs = preset.policy_kwargs if policy == preset.policy else {}
+        return (
+            policy,
+            self.steps or preset.steps,
+            self.batch_size or preset.batch_size,
+            {**NO_NETWORK, **kwargs, **self.policy_kwargs},
+        )
+
+
+def policy_fields(policy: str) -> set[str]:
+    """The fields of lerobot's config class of ``policy`` (e.g. ``act``, ``diffusion``)."""
+    import dataclasses
+
+    import lerobot.policies  # noqa: F401  (registers the policy configs)
+    from lerobot.configs.policies import PreTrainedConfig
+
+    known = PreTrainedConfig.get_known_choices()
+    if policy not in known:
+        raise ValueError(f"unknown lerobot policy {policy!r}; choose {', '.join(sorted(known))}")
+    return {f.name for f in dataclasses.fields(PreTrainedConfig.get_choice_class(policy))}
+
+
+def checked_policy_kwargs(policy: str, kwargs: dict) -> dict:
+    """``kwargs`` without the no-network defaults the policy lacks; an unknown field is an
+    error naming it (before lerobot-train starts)."""
+    fields = policy_fields(policy)
+    unknown = sorted(set(kwargs) - fields - set(NO_NETWORK))
+    if unknown:
+        raise ValueError(
+            f"{policy} has no option {', '.join(unknown)} (lerobot's {policy} config fields: "
+            f"{', '.join(sorted(fields))})"
+        )
+    return {k: v for k, v in kwargs.items() if k in fields}
 
 
 def _value(value) -> str:
@@ -57,20 +135,21 @@ def _value(value) -> str:
 def train_command(cfg: TrainConfig, output_dir: Path) -> list[str]:
     """The ``lerobot-train`` command line for ``cfg`` (offline, CPU, no hub, no wandb)."""
     root = Path(cfg.dataset).resolve()
-    kwargs = {**(TINY_ACT if cfg.policy == "act" else {}), **cfg.policy_kwargs}
+    policy, steps, batch_size, kwargs = cfg.resolved()
+    kwargs = checked_policy_kwargs(policy, kwargs)
     args = [
         str(Path(sys.executable).with_name("lerobot-train")),
-        f"--policy.type={cfg.policy}",
+        f"--policy.type={policy}",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
         f"--dataset.repo_id=local/{root.name}",
         f"--dataset.root={root}",
         f"--dataset.video_backend={VIDEO_BACKEND}",
         "--wandb.enable=false",
-        f"--steps={cfg.steps}",
-        f"--batch_size={cfg.batch_size}",
-        f"--save_freq={cfg.steps}",
-        f"--log_freq={max(cfg.steps // 10, 1)}",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        f"--log_freq={max(steps // 20, 1)}",
         f"--seed={cfg.seed}",
         "--num_workers=0",
         f"--output_dir={output_dir}",
@@ -82,22 +161,39 @@ def train_command(cfg: TrainConfig, output_dir: Path) -> list[str]:
 
 
 _PROGRESS = re.compile(rb"(\d+)/(\d+) \[")  # tqdm's "Training: 151/1500 [" in the log
+_LOSS = re.compile(rb"\bloss:([-+0-9.eE]+)")  # lerobot's "step:100 ... loss:0.345 ..."
 
 
-def _steps_done(log: Path) -> int:
-    """The last step count lerobot-train's progress bar wrote to ``log``."""
-    tail = log.read_bytes()[-4096:] if log.exists() else b""
-    matches = _PROGRESS.findall(tail)
-    return int(matches[-1][0]) if matches else 0
+def read_log_progress(log: Path) -> tuple[int, float | None]:
+    """(steps done, last logged training loss or None) from lerobot-train's log."""
+    tail = log.read_bytes()[-8192:] if log.exists() else b""
+    steps = _PROGRESS.findall(tail)
+    losses = _LOSS.findall(tail)
+    return (int(steps[-1][0]) if steps else 0, float(losses[-1]) if losses else None)
 
 
-def train_policy(cfg: TrainConfig, on_steps: Callable[[int], None] | None = None) -> Path:
-    """Run lerobot-train; returns the checkpoint folder ``cfg.out`` (config.json,
-    model.safetensors, pre/post-processors), written aside and renamed into place.
-    ``on_steps(n)`` is told of every ``n`` optimiser steps done, read from its log."""
+def thread_env(threads: int) -> dict[str, str]:
+    """Environment that holds torch and its BLAS to ``threads`` threads (a shared machine is
+    much slower with every thread: 0.13 s a tiny-ACT step with one, 1-2 s with all)."""
+    n = str(threads)
+    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n}
+
+
+def train_policy(
+    cfg: TrainConfig, on_steps: Callable[[int, float | None], None] | None = None
+) -> Path:
+    """Run lerobot-train; returns the checkpoint folder ``cfg.out/pretrained_model``
+    (config.json, model.safetensors, pre/post-processors), written aside and renamed into
+    place. ``on_steps(n, loss)`` is told of every ``n`` steps done and the last logged loss."""
     with atomic_output_dir(Path(cfg.out)) as tmp:
         tmp.mkdir(parents=True)
-        env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "TQDM_DISABLE": "0"}
+        env = {
+            **os.environ,
+            **thread_env(cfg.threads),
+            "HF_HUB_OFFLINE": "1",
+            "WANDB_MODE": "disabled",
+            "TQDM_DISABLE": "0",
+        }
         log = tmp / "train_log.txt"  # lerobot-train's own output, live
         with open(log, "w") as out:
             proc = subprocess.Popen(
@@ -106,9 +202,9 @@ def train_policy(cfg: TrainConfig, on_steps: Callable[[int], None] | None = None
             reported = 0
             while proc.poll() is None:
                 time.sleep(0.5)
-                done = _steps_done(log)
+                done, loss = read_log_progress(log)
                 if on_steps and done > reported:
-                    on_steps(done - reported)
+                    on_steps(done - reported, loss)
                     reported = done
         if proc.returncode != 0:
             tail = "\n".join(log.read_text(errors="replace").splitlines()[-25:])
@@ -116,3 +212,22 @@ def train_policy(cfg: TrainConfig, on_steps: Callable[[int], None] | None = None
         (tmp / "run" / CHECKPOINT).rename(tmp / "pretrained_model")
         shutil.rmtree(tmp / "run")
     return Path(cfg.out) / "pretrained_model"
+
+
+def train_side_by_side(configs: dict[str, TrainConfig]) -> dict[str, Path]:
+    """lerobot-train for each config at once (one thread each), under one progress bar per
+    run; returns each run's checkpoint folder."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipelines.progress import progress_bar
+
+    with progress_bar() as bar, ThreadPoolExecutor(len(configs)) as pool:
+        futures = {}
+        for name, cfg in configs.items():
+            task = bar.add_task(f"lerobot-train {name}", total=cfg.resolved()[1], status="")
+
+            def on_steps(n: int, loss: float | None, task=task) -> None:
+                bar.update(task, advance=n, status=f"loss {loss:.4f}" if loss else "")
+
+            futures[name] = pool.submit(train_policy, cfg, on_steps)
+        return {name: future.result() for name, future in futures.items()}

@@ -195,3 +195,23 @@ def test_label_video_with_a_frame_gap_covers_every_frame():
     # the mean over members of each member's window average
     singles = [label_video([m], cfg, frames)[0] for m in models]
     np.testing.assert_allclose(mean, np.mean(singles, axis=0), rtol=1e-5, atol=1e-6)
+
+
+def test_label_diagnostics_split_phases_at_the_true_grasp():
+    from labelers.idm.metrics import label_diagnostics
+
+    names = ["dx", "dy", "gripper"]
+    true = np.zeros((10, 3))
+    true[6:, 2] = 1.0  # closes at frame 6
+    predicted = true.copy()
+    predicted[:6, 0] = 0.5  # approach: dx biased by +0.5
+    predicted[:, 2] = -1.0
+    predicted[8:, 2] = 1.0  # the labels close 2 frames late
+    d = label_diagnostics(predicted, true, names)
+    assert d["gripper_switch"] == {"true": 6, "labeled": 8, "offset_frames": 2}
+    assert d["phases"]["approach"]["frames"] == 6 and d["phases"]["grasp"]["frames"] == 4
+    assert d["phases"]["approach"]["bias"]["dx"] == pytest.approx(0.5)
+    assert d["phases"]["approach"]["arm_mse"] == pytest.approx(0.125)  # 0.25 over dx, dy
+    assert d["phases"]["grasp"]["arm_mse"] == 0.0
+    never = label_diagnostics(np.full((4, 3), -1.0), np.full((4, 3), -1.0), names)
+    assert never["gripper_switch"]["offset_frames"] is None and "grasp" not in never["phases"]

@@ -25,6 +25,7 @@ from pipelines.label import (
     read_ground_truth,
     score_labels,
 )
+from pipelines.label_downstream import label_usefulness
 from pipelines.shards import ShardError
 
 runner = CliRunner()
@@ -286,3 +287,48 @@ def test_two_workers_label_exactly_as_one(labeled, action_free, idm_model, tmp_p
             np.testing.assert_allclose(
                 one.column(ep.index, key), two.column(ep.index, key), rtol=1e-5, atol=1e-6
             )
+
+
+def test_annotated_episodes_keep_their_true_actions(action_free, idm_model, tmp_path):
+    """label --annotated: the listed episodes carry the recorded actions, the rest labels."""
+    out = tmp_path / "mixed"
+    label(LabelConfig(action_free, out, idm_model[0], shard_size=2, annotated=[0, 2]))
+    truth, _ = read_ground_truth(action_free)
+    view = open_dataset(out)
+    for episode in (0, 2):
+        np.testing.assert_allclose(view.column(episode, "action"), truth[episode], atol=1e-6)
+    assert np.abs(view.column(1, "action") - truth[1]).max() > 1e-3  # a label, not the truth
+    assert "Episodes 0,2 are annotated" in (out / "README.md").read_text()
+    with pytest.raises(LabelError, match=r"annotated episodes \[7\] do not exist"):
+        label(LabelConfig(action_free, tmp_path / "bad", idm_model[0], annotated=[7]))
+
+
+def test_idm_learns_only_from_the_chosen_episodes(door_dataset, tmp_path):
+    settings = TrainSettings(steps=2, batch=4, val_every=1, device="cpu")
+    cfg = IDMTrainConfig(
+        door_dataset, tmp_path / "m", image_size=16, channels=4, settings=settings, episodes=[1, 2]
+    )
+    metrics = train_on_dataset(cfg)
+    assert metrics["train_episodes"] == [1] and metrics["val_episodes"] == [2]
+    bad = IDMTrainConfig(door_dataset, tmp_path / "n", settings=settings, episodes=[0, 9])
+    with pytest.raises(ValueError, match=r"episodes \[9\] do not exist"):
+        train_on_dataset(bad)
+
+
+def test_score_leaves_episodes_out_and_reports_where_labels_go_wrong(
+    labeled, action_free, tmp_path
+):
+    summary = score_labels(ScoreConfig(labeled, action_free, tmp_path / "s", episodes=[1, 2]))
+    assert summary["episodes"] == 2
+    rows = pq.read_table(tmp_path / "s" / "score.parquet").to_pylist()
+    assert [r["episode"] for r in rows] == [1, 2]
+    for row in rows:  # every expert episode closes the gripper: both phases exist
+        assert row["approach/frames"] + row["grasp/frames"] == row["frames"]
+        assert row["gripper_switch/true"] == row["approach/frames"]
+    assert summary["diagnostics"]["approach/arm_mse"] is not None
+
+
+def test_label_usefulness_is_undefined_when_more_true_data_does_not_help():
+    assert label_usefulness(0.2, 0.5, 0.6) == pytest.approx(0.75)
+    assert label_usefulness(0.4, 0.2, 0.6) == pytest.approx(-1.0)
+    assert label_usefulness(0.5, 0.7, 0.5) is None
