@@ -989,6 +989,17 @@ def _cuda_available() -> bool:
     return torch.cuda.is_available()
 
 
+def labeling_idm(labeled: Path) -> Path:
+    """The IDM folder that the card of ``labeled`` says labeled it."""
+    from pipelines.cards import read_card_meta
+
+    meta = read_card_meta(labeled)
+    steps = [p for p in (meta.provenance if meta else []) if p.step == "label"]
+    if not steps or not steps[-1].parameters.get("idm"):
+        raise SpecError(f"{labeled}: the card names no IDM that labeled it; pass --idm MODEL")
+    return Path(steps[-1].parameters["idm"])
+
+
 @label_app.command("score")
 def label_score_cmd(
     labeled: Annotated[Path, typer.Argument(help="Dataset written by label.")],
@@ -1008,6 +1019,17 @@ def label_score_cmd(
             help="Episodes to score, e.g. 18-36 (default: all): leave out annotated or failed ones."
         ),
     ] = None,
+    follow: Annotated[
+        bool,
+        typer.Option(
+            help="With --sim: also execute each video with the IDM closed-loop (UniPi): at every "
+            "step it sees the live frame and the video's next frame."
+        ),
+    ] = False,
+    idm: Annotated[
+        Path | None,
+        typer.Option(help="IDM for --follow (default: the one the card says labeled LABELED)."),
+    ] = None,
 ) -> None:
     """Per-dimension R², MSE and gripper accuracy against the true actions; with --sim, success
     and end-effector error of the labels executed open-loop from each episode's saved initial
@@ -1018,8 +1040,16 @@ def label_score_cmd(
     out = out or labeled.with_name(f"{labeled.name}_score")
     try:
         with console.status("scoring labels" + (" (simulating)" if sim else "")):
+            if follow and not sim:
+                raise SpecError("--follow executes videos in simulation: add --sim")
             cfg = ScoreConfig(
-                labeled, ground_truth, out, sim, workers, episodes=parse_episode_spec(episodes)
+                labeled,
+                ground_truth,
+                out,
+                sim,
+                workers,
+                episodes=parse_episode_spec(episodes),
+                follow_idm=(idm or labeling_idm(labeled)) if follow else None,
             )
             summary = score_labels(cfg)
     except (ValueError, FileExistsError) as exc:
@@ -1031,15 +1061,12 @@ def label_score_cmd(
     )
     if sim:
         s = summary["sim"]
+        names = {"labeled": "labels", "true": "true actions", "zero": "zero actions"}
+        names |= {"follow": "video followed by the IDM"} if follow else {}
         console.print(
-            "re-execution success: labels {}/{}, true actions {}/{}, zero actions {}/{}".format(
-                s["labeled"]["successes"],
-                s["episodes"],
-                s["true"]["successes"],
-                s["episodes"],
-                s["zero"]["successes"],
-                s["episodes"],
-            )
+            "re-execution success: "
+            + ", ".join(f"{n} {s[k]['successes']}/{s['episodes']}" for k, n in names.items()),
+            markup=False,
         )
 
 

@@ -284,6 +284,13 @@ def _label_figure(score: dict) -> str:
     for name in ("labeled", "true", "zero"):
         if name in sim:
             parts.append(f"re-executed {name} actions {sim[name]['success_rate']:.0%}")
+    if "follow" in sim:
+        parts.append(
+            f"video followed by the IDM {sim['follow']['success_rate']:.0%} "
+            f"({sim['follow_over_true']:.2f}x the true actions)"
+            if sim.get("follow_over_true") is not None
+            else f"video followed by the IDM {sim['follow']['success_rate']:.0%}"
+        )
     return ", ".join(parts)
 
 

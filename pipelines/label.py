@@ -543,6 +543,7 @@ class ScoreConfig:
     bootstrap: int = 1000
     seed: int = 0
     episodes: list[int] | None = None  # the episodes to score (None: every labeled one)
+    follow_idm: Path | None = None  # with sim: also follow each video with this IDM
 
 
 def bootstrap_intervals(
@@ -609,11 +610,14 @@ def _sim_env_config(view: DatasetView):
     )
 
 
-def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[int, dict]:
+def _sim_scores(
+    view: DatasetView, pairs: dict, gt: dict, workers: int, follow_idm: Path | None = None
+) -> dict[int, dict]:
     """Per episode with saved states: labeled, true and zero actions executed open-loop from
-    the initial state; success and mean / final eef distance (m) to the original episode."""
+    the initial state (and, with ``follow_idm``, the video followed by that IDM closed-loop);
+    success and mean / final eef distance (m) to the original episode."""
     from extractors.scene import read_model_xml
-    from pipelines.shards import LocalExecutor
+    from pipelines.label_follow import follow_episode, follow_jobs
 
     if not view.extras_dir.is_dir():
         raise LabelError(f"{view.extras_dir}: --sim needs extras/ with the saved initial states")
@@ -630,13 +634,43 @@ def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[
         ):
             jobs.append((env_cfg, xml, extras.states[0], np.asarray(actions, dtype=np.float64)))
             keys.append((e, kind))
+    results = _run_sim_jobs(view, reexecute, jobs, keys, workers)
+    kinds = ["labeled", "true", "zero"]
+    if follow_idm is not None:
+        follow_cfg = _follow_env_config(view, env_cfg, follow_idm)
+        jobs = follow_jobs(view, list(pairs), follow_idm, follow_cfg)
+        results |= _run_sim_jobs(
+            view, follow_episode, jobs, [(e, "follow") for e in pairs], workers
+        )
+        kinds.append("follow")
+    return _sim_rows(view, pairs, results, kinds)
+
+
+def _follow_env_config(view: DatasetView, env_cfg, idm: Path):
+    """``env_cfg`` rendering the IDM's camera at the dataset's video resolution."""
+    from dataclasses import replace
+
+    from labelers.idm import load_idm
+
+    camera = load_idm(Path(idm)).cfg.camera
+    size = int(view.features[f"observation.images.{camera}"]["shape"][0])
+    return replace(env_cfg, cameras=(camera,), image_size=size)
+
+
+def _run_sim_jobs(view: DatasetView, fn, jobs: list, keys: list, workers: int) -> dict:
+    from pipelines.shards import LocalExecutor
+
     results = {}
-    for i, result in LocalExecutor(workers).imap_unordered(reexecute, jobs):
+    for i, result in LocalExecutor(workers).imap_unordered(fn, jobs):
         if isinstance(result, BaseException):
             raise LabelError(
-                f"{view.root}: episode {keys[i][0]}: re-executing {keys[i][1]} actions failed: {result}"
+                f"{view.root}: episode {keys[i][0]}: executing {keys[i][1]} actions failed: {result}"
             )
         results[keys[i]] = result
+    return results
+
+
+def _sim_rows(view: DatasetView, pairs: dict, results: dict, kinds: list[str]) -> dict[int, dict]:
     from pipelines.handle_source import recorded_eef
 
     out = {}
@@ -645,9 +679,10 @@ def _sim_scores(view: DatasetView, pairs: dict, gt: dict, workers: int) -> dict[
         if original is None:
             original = results[(e, "true")]["eef"]
         row = {}
-        for kind in ("labeled", "true", "zero"):
+        for kind in kinds:
             r = results[(e, kind)]
-            dist = np.linalg.norm(r["eef"] - original, axis=1)
+            n = min(len(r["eef"]), len(original))
+            dist = np.linalg.norm(r["eef"][:n] - original[:n], axis=1)
             row[f"sim_success/{kind}"] = bool(r["success"])
             row[f"sim_eef_error_mean_m/{kind}"] = float(dist.mean())
             row[f"sim_eef_error_final_m/{kind}"] = float(dist[-1])
@@ -661,7 +696,12 @@ def _sim_summary(sim: dict[int, dict]) -> dict:
 
     n = len(sim)
     summary = {"episodes": n}
-    for kind in ("labeled", "true", "zero"):
+    kinds = [
+        k
+        for k in ("labeled", "true", "zero", "follow")
+        if f"sim_success/{k}" in next(iter(sim.values()))
+    ]
+    for kind in kinds:
         wins = sum(row[f"sim_success/{kind}"] for row in sim.values())
         interval = wilson_interval(wins, n)
         summary[kind] = {
@@ -676,9 +716,10 @@ def _sim_summary(sim: dict[int, dict]) -> dict:
             ),
         }
     true_rate = summary["true"]["success_rate"]
-    summary["labeled_over_true"] = (
-        summary["labeled"]["success_rate"] / true_rate if true_rate else None
-    )
+    for kind in ("labeled", "follow"):
+        if kind in summary:
+            rate = summary[kind]["success_rate"]
+            summary[f"{kind}_over_true"] = rate / true_rate if true_rate else None
     return summary
 
 
@@ -764,7 +805,7 @@ def score_labels(cfg: ScoreConfig) -> dict:
         "diagnostics": _diagnostic_summary(rows),
     }
     if cfg.sim:
-        sim = _sim_scores(view, pairs, gt, cfg.workers)
+        sim = _sim_scores(view, pairs, gt, cfg.workers, cfg.follow_idm)
         for row in rows:
             row.update(sim[row["episode"]])
         summary["sim"] = _sim_summary(sim)
@@ -834,7 +875,15 @@ def label_stage(cfg: LabelStageConfig) -> dict:
             shutil.rmtree(raw, ignore_errors=True)
         labeled = out / f"labeled_{shift}"
         label(LabelConfig(held, labeled, idm, executor=ExecutorConfig(workers=cfg.workers)))
+        follow = idm if shift == "none" else None  # the live frames are the unshifted env's
         scores[shift] = score_labels(
-            ScoreConfig(labeled, held, out / f"score_{shift}", sim=True, workers=cfg.workers)
+            ScoreConfig(
+                labeled,
+                held,
+                out / f"score_{shift}",
+                sim=True,
+                workers=cfg.workers,
+                follow_idm=follow,
+            )
         )
     return {"idm": str(idm), "validation": load_idm(idm).metrics, "scores": scores}

@@ -332,3 +332,42 @@ def test_label_usefulness_is_undefined_when_more_true_data_does_not_help():
     assert label_usefulness(0.2, 0.5, 0.6) == pytest.approx(0.75)
     assert label_usefulness(0.4, 0.2, 0.6) == pytest.approx(-1.0)
     assert label_usefulness(0.5, 0.7, 0.5) is None
+
+
+def test_follow_executes_the_video_closed_loop_from_the_matching_view(
+    labeled, action_free, idm_model, tmp_path
+):
+    """--follow: the IDM's live frame at the saved initial state is the video's first frame
+    (same camera, size and orientation), and the followed run is scored beside the bounds."""
+    from evaluators.rollout import run_episode
+    from evaluators.sim_env import make_door_env
+    from pipelines.label import _follow_env_config, _sim_env_config
+    from pipelines.label_follow import FollowPolicy, follow_jobs
+
+    view = open_dataset(labeled)
+    env_cfg = _follow_env_config(view, _sim_env_config(view), idm_model[0])
+    ((_, idm, camera, video, xml, state),) = follow_jobs(view, [0], idm_model[0], env_cfg)
+    seen = []
+
+    class Recording(FollowPolicy):
+        def act(self, observation):
+            seen.append(observation[f"observation.images.{camera}"])
+            return super().act(observation)
+
+    env = make_door_env(env_cfg)
+    policy = Recording(load_idm(idm_model[0]), camera, video, xml, state)
+    run_episode(env, env_cfg, policy, 0, 1, settle_steps=2, keep_images=False)
+    env.close()
+    assert seen[0].shape == video[0].shape
+    assert np.abs(seen[0].astype(float) - video[0]).mean() < 20  # codec noise only
+
+    summary = score_labels(
+        ScoreConfig(labeled, action_free, tmp_path / "s", sim=True, episodes=[0], follow_idm=idm)
+    )
+    assert set(summary["sim"]) >= {"labeled", "true", "zero", "follow", "follow_over_true"}
+    row = pq.read_table(tmp_path / "s" / "score.parquet").to_pylist()[0]
+    assert np.isfinite(row["sim_eef_error_mean_m/follow"])
+    result = runner.invoke(
+        app, ["label", "score", str(labeled), "--ground-truth", str(action_free), "--follow"]
+    )
+    assert result.exit_code == 2 and "add --sim" in result.output
