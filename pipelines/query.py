@@ -135,8 +135,21 @@ def frames_relation(view: DatasetView) -> Relation:
     return Relation({"rel": dataset}, lambda rel: head + rel["rel"])
 
 
+def _without_empty_dicts(value: object) -> object:
+    """``value`` with every empty JSON object (``{}``, at any depth) replaced by None: an
+    empty dict has no Arrow struct type DuckDB reads, and as JSON text it would be the
+    string ``"{}"`` rather than NULL."""
+    if isinstance(value, dict):
+        return {k: _without_empty_dicts(v) for k, v in value.items()} or None
+    if isinstance(value, list):
+        return [_without_empty_dicts(v) for v in value]
+    return value
+
+
 def _json_safe_column(values: list) -> pa.Array:
-    """``values`` as an Arrow column DuckDB can read; mixed or empty-struct values as JSON text."""
+    """``values`` as an Arrow column DuckDB can read: empty objects as NULL, mixed values as
+    JSON text."""
+    values = [_without_empty_dicts(v) for v in values]
 
     def has_empty_struct(t: pa.DataType) -> bool:
         if pa.types.is_struct(t):

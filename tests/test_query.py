@@ -84,3 +84,25 @@ def test_cli_formats(door_dataset, tmp_path):
     assert pq.read_table(out).column("length").to_pylist() == lengths
     bad = runner.invoke(app, ["query", str(door_dataset), "-q", "SELEC"])
     assert bad.exit_code == 2 and "SQL error" in bad.output
+
+
+def test_empty_ep_meta_objects_are_null(tmp_path):
+    """RoboCasa's ep_meta.json has empty objects (``gen_textures``, ``cam_configs``): NULL in
+    the episodes view, not the string "{}"; nested empty objects are NULL too."""
+    from tests.robocasa_layout import write_robocasa_dataset
+
+    root = write_robocasa_dataset(tmp_path / "robocasa")
+    path = root / "extras" / "episode_000001" / "ep_meta.json"
+    meta = json.loads(path.read_text())
+    meta["cam_configs"] = {"robot0_agentview_left": {}, "fov": 60}
+    path.write_text(json.dumps(meta))
+    rows = query(
+        [root],
+        "SELECT episode_index, gen_textures IS NULL AS no_textures, cam_configs, "
+        "fixture_refs.fxtr AS fxtr, typeof(gen_textures) AS kind FROM episodes ORDER BY 1",
+    ).to_pylist()
+    assert [r["no_textures"] for r in rows] == [True, True]
+    assert rows[0]["cam_configs"] is None
+    assert rows[1]["cam_configs"] == {"robot0_agentview_left": None, "fov": 60}
+    assert [r["fxtr"] for r in rows] == ["cab_1", "cab_1"]
+    assert "{}" not in json.dumps(rows)
