@@ -120,7 +120,8 @@ class DataFacts:
     """What the data itself says, recomputed by reading it (not ``info.json``).
 
     feature_shapes: per feature, the shape found in the data files (parquet list lengths,
-    video frame height x width x 3). successes: per ``SUCCESS_SOURCES`` key present in the
+    video frame height x width x 3). feature_dtypes: per numeric column, its element dtype
+    in the data files (``float32``, ``float64``, ``int64``, ``bool``, ...). successes: per ``SUCCESS_SOURCES`` key present in the
     data, (episodes flagged successful, episodes with the flag).
     """
 
@@ -128,6 +129,7 @@ class DataFacts:
     frames: int
     feature_shapes: dict[str, tuple[int, ...]]
     successes: dict[str, tuple[int, int]] = field(default_factory=dict)
+    feature_dtypes: dict[str, str] = field(default_factory=dict)  # numeric columns' dtypes
 
     def success_text(self) -> str:
         return "; ".join(
@@ -135,6 +137,7 @@ class DataFacts:
         )
 
 
+NUMERIC_DTYPES = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "bool")
 _FRACTION = re.compile(r"\((\d+)\s*/\s*(\d+)\)")
 _PERCENT = re.compile(r"([0-9.]+)\s*%")
 
@@ -166,6 +169,12 @@ def fact_problems(info: dict, meta: CardMeta | None, facts: DataFacts) -> list[s
             problems.append(
                 f"feature {key}: the card states shape {list(stated)}, "
                 f"the data has {list(facts.feature_shapes[key])}"
+            )
+    for key, spec in info.get("features", {}).items():
+        found = facts.feature_dtypes.get(key)
+        if found is not None and spec.get("dtype") in NUMERIC_DTYPES and spec["dtype"] != found:
+            problems.append(
+                f"feature {key}: the card states dtype {spec['dtype']}, the data has {found}"
             )
     for key, text in (meta.summary_extra if meta else {}).items():
         if "success" in key.lower():

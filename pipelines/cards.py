@@ -49,6 +49,18 @@ def _column_shape(column: pa.ChunkedArray) -> tuple[int, ...] | None:
     return None
 
 
+def _column_dtype(column_type: pa.DataType) -> str | None:
+    """The element dtype of a scalar or list column as info.json names it, or None for
+    anything not numeric."""
+    if pa.types.is_list(column_type) or pa.types.is_fixed_size_list(column_type):
+        column_type = column_type.value_type
+    if pa.types.is_boolean(column_type):
+        return "bool"
+    if pa.types.is_integer(column_type) or pa.types.is_floating(column_type):
+        return column_type.to_pandas_dtype().__name__
+    return None
+
+
 def _video_shape(view: DatasetView, key: str) -> tuple[int, ...] | None:
     import av
 
@@ -73,8 +85,12 @@ def _update_last_frames(last: dict[int, tuple[int, object]], table: pa.Table, ke
             last[ep] = (frame, value)
 
 
+def _first(value) -> float:
+    return float(np.asarray(value, dtype=float).reshape(-1)[0])
+
+
 def _flag(value) -> bool:
-    return bool(np.asarray(value, dtype=float).reshape(-1)[0])
+    return bool(_first(value))
 
 
 def _ep_meta_successes(view: DatasetView, episodes: list[int]) -> tuple[int, int] | None:
@@ -94,7 +110,7 @@ def _ep_meta_successes(view: DatasetView, episodes: list[int]) -> tuple[int, int
 
 
 SUCCESS_SOURCES = (
-    ("openness", "observation.door_openness", lambda v: _flag(v) >= SUCCESS_OPENNESS),
+    ("openness", "observation.door_openness", lambda v: _first(v) >= SUCCESS_OPENNESS),
     ("next.success", "next.success", _flag),
 )
 
@@ -109,6 +125,7 @@ def read_data_facts(root: Path) -> DataFacts:
     episodes: set[int] = set()
     frames = 0
     column_shapes: dict[str, set] = {}
+    column_dtypes: dict[str, set] = {}
     last: dict[str, dict[int, tuple[int, object]]] = {key: {} for _, key, _ in SUCCESS_SOURCES}
     for path in files:
         table = _read_table(path)
@@ -119,6 +136,7 @@ def read_data_facts(root: Path) -> DataFacts:
         frames += table.num_rows
         for key in table.column_names:
             column_shapes.setdefault(key, set()).add(_column_shape(table[key]))
+            column_dtypes.setdefault(key, set()).add(_column_dtype(table.schema.field(key).type))
         for _, key, _ in SUCCESS_SOURCES:
             _update_last_frames(last[key], table, key)
     shapes: dict[str, tuple[int, ...]] = {}
@@ -138,7 +156,8 @@ def read_data_facts(root: Path) -> DataFacts:
     for source, key, test in SUCCESS_SOURCES:
         if last[key]:
             successes[source] = (sum(test(v) for _, v in last[key].values()), len(last[key]))
-    return DataFacts(len(episodes), frames, shapes, successes)
+    dtypes = {k: "/".join(sorted(v)) for k, v in column_dtypes.items() if None not in v}
+    return DataFacts(len(episodes), frames, shapes, successes, dtypes)
 
 
 def card_text(root: Path, meta: CardMeta | None = None, facts: DataFacts | None = None) -> str:
