@@ -7,17 +7,31 @@ the kinematic tree (the nearest door wins when doors are nested). Works unchange
 robosuite's Door (``Door_hinge`` / site ``Door_handle``), RoboCasa's HingeCabinet
 (``{fxtr}_leftdoorhinge`` / ``{fxtr}_rightdoorhinge``), SingleCabinet (``{fxtr}_doorhinge``)
 and generic models.
+
+The handle *point* (``handle_point``) is the element whose position is ``handle_pos``:
+
+- ``auto`` (default): the fixture's own naming first: RoboCasa names the graspable bar of a
+  cabinet door the geom ``{cab}_{left_|right_|}door_handle_handle`` (its ``*_handle_name``),
+  on the body ``..._door_handle_main`` whose site ``..._door_handle_default_site`` lies on the
+  door surface, 0.050 m behind the bar. Without such a geom, the generic rule: a site, then a
+  body, then a geom, lowest id first (robosuite's Door: the site ``Door_handle``);
+- ``site`` / ``geom``: the door's handle site / geom (names ending in ``handle`` first, the
+  RoboCasa bar first among geoms); ``body``: the body of the ``auto`` element.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
 
 EEF_CANDIDATES = ("gripper0_right_grip_site", "gripper0_right_eef", "gripper0_eef", "eef")
 _HANDLE_KIND_PREFERENCE = ("site", "body", "geom")
+HANDLE_POINTS = ("auto", "site", "body", "geom")
+_ROBOCASA_BAR_SUFFIX = "door_handle_handle"  # HingeCabinet/SingleCabinet *_handle_name
+RULE_ROBOCASA_BAR = "RoboCasa fixture naming: the bar geom *_door_handle_handle"
+RULE_GENERIC = "generic: a handle site, then body, then geom"
 # joints named like doors that belong to the handle mechanism (robosuite's "Door_latch_joint")
 _NOT_DOOR_WORDS = ("latch", "handle", "knob", "lock")
 _OBJ = {
@@ -52,6 +66,9 @@ class Door:
     range_hi: float
     body_id: int
     handle: Frame
+    handle_rule: str = RULE_GENERIC
+    handle_body: int = 0
+    handle_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def opens_negative(self) -> bool:
@@ -146,6 +163,53 @@ def _door_joints(model: mujoco.MjModel, override: str | None) -> list[int]:
     return found
 
 
+def _is_robocasa_bar(frame: Frame) -> bool:
+    return frame.kind == "geom" and frame.name.lower().endswith(_ROBOCASA_BAR_SUFFIX)
+
+
+def _first(frames: list[Frame], kind: str) -> Frame | None:
+    """The frame of ``kind`` whose name ends in ``handle`` (then any), lowest id first."""
+    ranked = sorted(
+        (f for f in frames if f.kind == kind),
+        key=lambda f: (not f.name.lower().endswith("handle"), f.id),
+    )
+    return ranked[0] if ranked else None
+
+
+def choose_handle(
+    model: mujoco.MjModel, frames: list[Frame], handle_point: str = "auto"
+) -> tuple[Frame, str] | None:
+    """The handle point among a door's handle ``frames`` (see the module docstring) and the
+    rule that chose it, or None when the door has no element of the asked kind."""
+    if handle_point not in HANDLE_POINTS:
+        raise DiscoveryError(
+            f"unknown handle point {handle_point!r}; expected one of {', '.join(HANDLE_POINTS)}"
+        )
+    bars = sorted((f for f in frames if _is_robocasa_bar(f)), key=lambda f: f.id)
+    if handle_point in ("auto", "body"):
+        if bars:
+            chosen, rule = bars[0], RULE_ROBOCASA_BAR
+        else:
+            ranked = sorted(frames, key=lambda f: (_HANDLE_KIND_PREFERENCE.index(f.kind), f.id))
+            chosen, rule = ranked[0], RULE_GENERIC
+        if handle_point == "auto":
+            return chosen, rule
+        body = frame_body(model, chosen)
+        name = mujoco.mj_id2name(model, _OBJ["body"], body) or f"body {body}"
+        return Frame("body", body, name), f"--handle-point body (the body of {chosen.name})"
+    chosen = bars[0] if handle_point == "geom" and bars else _first(frames, handle_point)
+    return (chosen, f"--handle-point {handle_point}") if chosen else None
+
+
+def handle_offset(model: mujoco.MjModel, frame: Frame) -> tuple[float, float, float]:
+    """Position (3,) in metres of a handle point in its body's frame (zero for a body)."""
+    if frame.kind == "site":
+        return tuple(float(v) for v in model.site_pos[frame.id])
+    if frame.kind == "geom":
+        return tuple(float(v) for v in model.geom_pos[frame.id])
+    return (0.0, 0.0, 0.0)
+
+
 def _handle_frames(model: mujoco.MjModel, override: str | None) -> list[Frame]:
     if override:
         return [find_frame(model, override)]
@@ -158,14 +222,17 @@ def _handle_frames(model: mujoco.MjModel, override: str | None) -> list[Frame]:
 
 
 def discover_doors(
-    model: mujoco.MjModel, door_joint: str | None = None, handle: str | None = None
+    model: mujoco.MjModel,
+    door_joint: str | None = None,
+    handle: str | None = None,
+    handle_point: str = "auto",
 ) -> list[Door]:
-    """Every door of ``model`` paired with its handle, in joint-id order.
+    """Every door of ``model`` paired with its handle point, in joint-id order.
 
     Each handle frame is assigned to the nearest door joint whose body is one of its
-    ancestors; a door keeps the handle of the preferred kind (site, then body, then geom),
-    then the lowest id. Doors without a handle are left out. Raises ``DiscoveryError`` when
-    nothing is found or an override names nothing.
+    ancestors; each door's point is chosen among its frames by ``choose_handle``
+    (``handle_point``: ``auto``, ``site``, ``body`` or ``geom``). Doors without a handle are
+    left out. Raises ``DiscoveryError`` when nothing is found or an override names nothing.
     """
     joints = _door_joints(model, door_joint)
     if not joints:
@@ -178,38 +245,49 @@ def discover_doors(
         raise DiscoveryError(
             "no handle found: no site, body or geom is named with 'handle'; pass --handle"
         )
-    best: dict[int, Frame] = {}
+    owned: dict[int, list[Frame]] = {}
     for frame in handles:
         body = frame_body(model, frame)
         owners = [j for j in joints if is_ancestor(model, int(model.jnt_bodyid[j]), body)]
-        if not owners:
-            continue
-        owner = max(owners, key=lambda j: _depth(model, int(model.jnt_bodyid[j])))
-        current = best.get(owner)
-        rank = _HANDLE_KIND_PREFERENCE.index(frame.kind)
-        if current is None or rank < _HANDLE_KIND_PREFERENCE.index(current.kind):
-            best[owner] = frame
-    doors = [
-        Door(
-            joint_name=mujoco.mj_id2name(model, _OBJ["joint"], j),
-            joint_id=j,
-            qpos_adr=int(model.jnt_qposadr[j]),
-            range_lo=float(model.jnt_range[j, 0]),
-            range_hi=float(model.jnt_range[j, 1]),
-            body_id=int(model.jnt_bodyid[j]),
-            handle=best[j],
-        )
-        for j in joints
-        if j in best
-    ]
-    if not doors:
+        if owners:
+            owner = max(owners, key=lambda j: _depth(model, int(model.jnt_bodyid[j])))
+            owned.setdefault(owner, []).append(frame)
+    if not owned:
         raise DiscoveryError(
             "no handle descends from a door: handles "
             + ", ".join(f.name for f in handles)
             + " are not children of the door joints "
             + ", ".join(mujoco.mj_id2name(model, _OBJ["joint"], j) for j in joints)
         )
+    doors = [_door(model, j, owned[j], handle_point) for j in joints if j in owned]
+    if handle and handle_point == "auto":
+        doors = [replace(d, handle_rule=f"--handle {handle}") for d in doors]
     return doors
+
+
+def _door(model: mujoco.MjModel, joint: int, frames: list[Frame], point: str) -> Door:
+    """The door of hinge ``joint`` with its handle point among ``frames``; raises
+    ``DiscoveryError`` when the door has no element of the asked ``point`` kind."""
+    choice = choose_handle(model, frames, point)
+    name = mujoco.mj_id2name(model, _OBJ["joint"], joint)
+    if choice is None:
+        raise DiscoveryError(
+            f"--handle-point {point}: door {name!r} has no handle {point}; its handle "
+            "elements are: " + ", ".join(f"{f.kind} {f.name}" for f in frames)
+        )
+    frame, rule = choice
+    return Door(
+        joint_name=name,
+        joint_id=joint,
+        qpos_adr=int(model.jnt_qposadr[joint]),
+        range_lo=float(model.jnt_range[joint, 0]),
+        range_hi=float(model.jnt_range[joint, 1]),
+        body_id=int(model.jnt_bodyid[joint]),
+        handle=frame,
+        handle_rule=rule,
+        handle_body=frame_body(model, frame),
+        handle_offset=handle_offset(model, frame),
+    )
 
 
 def select_target_door(

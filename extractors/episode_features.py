@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from extractors.alignment import (
@@ -16,7 +17,7 @@ from extractors.alignment import (
     choose_alignment,
     frame_rows,
 )
-from extractors.doors import discover_doors, find_eef, frame_body
+from extractors.doors import Door, discover_doors, find_eef, frame_body
 from extractors.handle_features import door_openness
 from extractors.replay import StateError, check_states, trace_kinematics
 from extractors.scene import load_model
@@ -28,12 +29,14 @@ FIDELITY_LIMIT_M = REPRODUCE_LIMIT_M  # hard limit on the eef replay error (issu
 @dataclass(frozen=True)
 class Overrides:
     """User overrides of discovery. target_door: a door joint name, ``"opened"``,
-    ``"nearest"`` (see ``extractors.target_door``) or None for the default rule."""
+    ``"nearest"`` (see ``extractors.target_door``) or None for the default rule.
+    handle_point: ``"auto"``, ``"site"``, ``"body"`` or ``"geom"`` (see ``extractors.doors``)."""
 
     door_joint: str | None = None
     handle: str | None = None
     eef: str | None = None
     target_door: str | None = None
+    handle_point: str = "auto"
 
 
 @dataclass
@@ -53,6 +56,9 @@ class EpisodeFeatures:
         state_alignment_errors the max eef error (m) of each candidate when it was decided
         from the recorded eef.
     grasp_frame: the frame where the gripper first closes, or None.
+    handle_kind, handle_rule: the handle point's kind (site/body/geom) and the rule that chose
+        it; handle_body the body it moves with; handle_offset its position (3,) in metres in
+        that body's frame (zero for a body).
     """
 
     episode_index: int
@@ -71,6 +77,10 @@ class EpisodeFeatures:
     state_alignment_rule: str = ""
     state_alignment_errors: dict[str, float] = field(default_factory=dict)
     grasp_frame: int | None = None
+    handle_kind: str = ""
+    handle_rule: str = ""
+    handle_body: str = ""
+    handle_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def alignment(self) -> StateAlignment:
@@ -153,7 +163,7 @@ def episode_features(
     check_states(states, model, where)
     if num_frames is None:
         num_frames = len(recorded_eef) if recorded_eef is not None else len(states)
-    doors = discover_doors(model, overrides.door_joint, overrides.handle)
+    doors = discover_doors(model, overrides.door_joint, overrides.handle, overrides.handle_point)
     eef = find_eef(model, overrides.eef)
     fingers = finger_bodies(model, frame_body(model, eef))
     trace = trace_kinematics(model, states, doors, eef, fingers)
@@ -183,4 +193,16 @@ def episode_features(
         state_alignment_rule=alignment.rule,
         state_alignment_errors=dict(alignment.errors),
         grasp_frame=grasp,
+        **_handle_facts(model, doors[target.index]),
     )
+
+
+def _handle_facts(model: mujoco.MjModel, door: Door) -> dict:
+    """The ``handle_*`` fields of ``EpisodeFeatures`` for the target ``door``."""
+    body = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, door.handle_body) or ""
+    return {
+        "handle_kind": door.handle.kind,
+        "handle_rule": door.handle_rule,
+        "handle_body": body,
+        "handle_offset": door.handle_offset,
+    }
