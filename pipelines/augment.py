@@ -28,6 +28,7 @@ from pipelines.cards import write_card
 from pipelines.cli_types import cli_command
 from pipelines.dataset_io import (
     AUGMENT_EPISODES_PATH,
+    SOURCE_STATS_PATH,
     DatasetError,
     DatasetView,
     files_digest,
@@ -43,7 +44,12 @@ from pipelines.feature_sources import (
     FeatureSource,
     make_feature_source,
 )
-from pipelines.merge import add_source_videos, copy_extras, merge_frame_shards
+from pipelines.merge import (
+    add_source_videos,
+    copy_extras,
+    copy_source_meta,
+    merge_frame_shards,
+)
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 ENVIRONMENT_STATE = "observation.environment_state"
@@ -89,6 +95,16 @@ class AugmentReport:
         ]
         return max(errors) if errors else None
 
+    @property
+    def fidelity_not_checked(self) -> str | None:
+        """Why the replay was not checked against the recording, when no episode was."""
+        if self.max_eef_error is not None:
+            return None
+        reasons = sorted(
+            {r["fidelity_not_checked"] for r in self.records if r.get("fidelity_not_checked")}
+        )
+        return "; ".join(reasons) or None
+
 
 @dataclass(frozen=True)
 class AugmentJob:
@@ -116,9 +132,10 @@ def _numpy(column: pa.ChunkedArray) -> np.ndarray:
     return array.to_numpy(zero_copy_only=False).reshape(-1, 1)
 
 
-def _arrow(values: np.ndarray) -> pa.Array:
-    """(T, d) float32 as lerobot stores it: fixed-size lists, or a scalar column when d == 1."""
-    values = np.ascontiguousarray(values, dtype=np.float32)
+def _arrow(values: np.ndarray, dtype: str = "float32") -> pa.Array:
+    """(T, d) values as lerobot stores them, in ``dtype`` (``float32`` or ``float64``):
+    fixed-size lists, or a scalar column when d == 1."""
+    values = np.ascontiguousarray(values, dtype=np.dtype(dtype))
     if values.shape[1] == 1:
         return pa.array(values[:, 0])
     return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
@@ -130,10 +147,15 @@ def new_columns(
     result: EpisodeColumns,
     frames: pa.Table,
     features: dict,
+    state_names: list[str] | None = None,
 ) -> dict[str, FeatureColumn]:
     """The columns to write for one episode: the source's, with its ``state_keys`` also
     appended to ``observation.state`` (``concat_state``) and/or written as one
-    ``observation.environment_state`` instead of separate keys (``as_environment_state``)."""
+    ``observation.environment_state`` instead of separate keys (``as_environment_state``).
+
+    The concatenated state keeps the source state's dtype (float32 or float64; other dtypes
+    become float32) and is named ``state_names`` (the source state's element names, see
+    ``DatasetView.feature_names``), then the appended features' names."""
     columns = dict(result.columns)
     parts = [columns[k] for k in state_keys if k in columns]
     if job.as_environment_state:
@@ -154,13 +176,28 @@ def new_columns(
         if "observation.state" not in frames.column_names:
             raise DatasetError("--concat-state: the dataset has no observation.state")
         state = _numpy(frames["observation.state"])
-        state_names = list(features["observation.state"].get("names") or [])
+        if state_names is None or len(state_names) != state.shape[1]:
+            state_names = [f"state_{i}" for i in range(state.shape[1])]
+        dtype = features["observation.state"]["dtype"]
         columns["observation.state"] = FeatureColumn(
             np.concatenate([state, *[c.values for c in parts]], axis=1),
-            state_names + [n for c in parts for n in c.names],
+            list(state_names) + [n for c in parts for n in c.names],
             FeatureDoc(),
+            dtype if dtype in ("float32", "float64") else "float32",
         )
     return columns
+
+
+def named_features(view: DatasetView, features: dict) -> tuple[dict, dict[str, str]]:
+    """``features`` (info.json's) with element names filled in for every unnamed 1-d vector
+    feature (see ``DatasetView.feature_names``), and ``{key: rule}`` of those filled in."""
+    out, rules = json.loads(json.dumps(features)), {}
+    for key, spec in out.items():
+        names = view.feature_names(key)
+        if names is not None and names.rule != "the dataset's names":
+            spec["names"] = names.names
+            rules[key] = names.rule
+    return out, rules
 
 
 def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
@@ -168,13 +205,22 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     view = _view(job.source)
     source = make_feature_source(job.feature_source, **job.options)
     info = v3_info(view)
-    features = {k: v for k, v in info["features"].items() if v["dtype"] not in ("video", "image")}
+    features, named = named_features(view, info["features"])
+    features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
+    state_names = view.feature_names("observation.state")
     source_stats = view.episodes_stats(shard.items)
     tables, episodes, stats, records, docs = [], [], [], [], {}
     start = 0
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
         result = source.episode(view, episode, frames)
-        columns = new_columns(job, source.state_keys, result, frames, features)
+        columns = new_columns(
+            job,
+            source.state_keys,
+            result,
+            frames,
+            features,
+            state_names.names if state_names else None,
+        )
         table = _episode_table(frames, features, columns, local, start)
         features.update({k: c.spec for k, c in columns.items()})
         changed = {*columns, "episode_index", "index"}
@@ -187,7 +233,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     frames_table = pa.concat_tables(tables, promote_options="permissive")
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats)
-    return {"records": records, "docs": docs}
+    return {"records": records, "docs": docs, "named": named}
 
 
 def _episode_table(
@@ -203,10 +249,11 @@ def _episode_table(
     for key, values in renumbered.items():
         table = table.set_column(table.column_names.index(key), key, pa.array(values))
     for key, column in columns.items():
+        values = _arrow(column.values, column.dtype)
         if key in table.column_names:
-            table = table.set_column(table.column_names.index(key), key, _arrow(column.values))
+            table = table.set_column(table.column_names.index(key), key, values)
         else:
-            table = table.append_column(key, _arrow(column.values))
+            table = table.append_column(key, values)
     return table
 
 
@@ -326,6 +373,7 @@ def _merge(
     if cfg.videos:
         add_source_videos(view, tmp, episodes)
     copy_extras(view, tmp, episodes)
+    kept = copy_source_meta(view, tmp)
     tmp_records = tmp / AUGMENT_EPISODES_PATH
     table = pa.Table.from_pylist([{"output_episode_index": i, **r} for i, r in enumerate(records)])
     pq.write_table(table, tmp_records)
@@ -340,10 +388,56 @@ def _merge(
     )
     if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
         meta.summary_extra["expert success rate"] = _success_rate(view, episodes)
-    write_card(
-        tmp,
-        meta,
-    )
+    meta.conventions += layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
+    write_card(tmp, meta)
+
+
+def layout_conventions(
+    view: DatasetView, cfg: AugmentConfig, named: dict[str, str], kept: list[str]
+) -> list[str]:
+    """What the card says about the input's layout: element names filled in (and from
+    where), the dtype of a concatenated state, and the input's meta files kept unchanged."""
+    lines = []
+    if named:
+        lines.append(
+            "Element names filled in for features the input left unnamed: "
+            + "; ".join(f"{k} from {rule}" for k, rule in sorted(named.items()))
+            + "."
+        )
+    names = view.feature_names("observation.state")
+    if names is not None and "base_quat_w" in names.names:
+        lines.append(
+            "observation.state's quaternions are (x, y, z, w), as robosuite's T.mat2quat "
+            "writes them; base_to_eef_pos is in the base frame: "
+            "eef_pos = base_pos + R(base_quat) @ base_to_eef_pos (world metres)."
+        )
+    if cfg.concat_state:
+        dtype = view.features.get("observation.state", {}).get("dtype")
+        kept_dtype = dtype if dtype in ("float32", "float64") else "float32"
+        lines.append(
+            f"observation.state keeps the input's dtype ({kept_dtype}) in info.json and in the "
+            "data; the appended features are their float32 values"
+            + (" widened to float64." if kept_dtype == "float64" else ".")
+        )
+    if kept:
+        lines.append(
+            "Kept from the input unchanged, not read by demoforge: "
+            + ", ".join(kept)
+            + (
+                " (the input's GR00T-style stats, mean/std/min/max/q01/q99 over all its "
+                "frames; meta/stats.json is lerobot's, recomputed over this dataset's frames, "
+                "q01/q99 included)"
+                if SOURCE_STATS_PATH.as_posix() in kept
+                else ""
+            )
+            + ". meta/modality.json describes the input's columns"
+            + (
+                ": observation.state has the appended features after its ranges."
+                if cfg.concat_state and "meta/modality.json" in kept
+                else "."
+            )
+        )
+    return lines
 
 
 def _success_rate(view: DatasetView, episodes: list[int]) -> str:
@@ -372,6 +466,7 @@ def augment_command(cfg: AugmentConfig) -> str:
         handle=o.handle,
         eef=o.eef,
         target_door=o.target_door,
+        handle_point=o.handle_point if o.handle_point != "auto" else None,
         allow_fidelity_error=cfg.allow_fidelity_error,
         shard_size=cfg.shard_size,
     )
@@ -392,8 +487,9 @@ def card_for(
         if key == "observation.state":
             old = meta.feature_docs.get(key, FeatureDoc())
             doc = FeatureDoc(
-                old.units + "; then the appended features",
-                old.definition + ", then the features appended by --concat-state",
+                (old.units or "the input's, per element name") + "; then the appended features'",
+                (old.definition or "the input's observation.state")
+                + ", then the features appended by --concat-state",
             )
         meta.feature_docs[key] = doc
     meta.conventions += section.conventions

@@ -242,6 +242,14 @@ def augment(
         str | None, typer.Option(help="Handle site/body/geom name (overrides discovery).")
     ] = None,
     eef: Annotated[str | None, typer.Option(help="End-effector site/body name.")] = None,
+    handle_point: Annotated[
+        str,
+        typer.Option(
+            help="Which element of the door's handle is handle_pos: auto (the fixture's own "
+            "naming first: RoboCasa's bar geom ..._door_handle_handle; else a handle site, "
+            "then body, then geom: robosuite's Door site Door_handle), site, body or geom."
+        ),
+    ] = "auto",
     allow_fidelity_error: Annotated[
         bool,
         typer.Option(
@@ -263,6 +271,7 @@ def augment(
 
     Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
     continues an interrupted run of the same input and options."""
+    from extractors.doors import HANDLE_POINTS
     from extractors.episode_features import Overrides
     from pipelines.atomic import check_disjoint
     from pipelines.augment import AugmentConfig
@@ -270,6 +279,10 @@ def augment(
     from pipelines.dataset_io import open_dataset
 
     with user_errors():
+        if handle_point not in HANDLE_POINTS:
+            raise ValueError(
+                f"--handle-point {handle_point!r}: expected one of {', '.join(HANDLE_POINTS)}"
+            )
         cfg = AugmentConfig(
             source=source,
             out=out,
@@ -282,7 +295,11 @@ def augment(
             resume=resume,
             shard_size=shard_size,
             overrides=Overrides(
-                door_joint=door_joint, handle=handle, eef=eef, target_door=target_door
+                door_joint=door_joint,
+                handle=handle,
+                eef=eef,
+                target_door=target_door,
+                handle_point=handle_point,
             ),
             allow_fidelity_error=allow_fidelity_error,
         )
@@ -299,6 +316,8 @@ def augment(
         return
     error = report.max_eef_error
     fidelity = f", max eef replay error {error:.2e} m" if error is not None else ""
+    if report.fidelity_not_checked:
+        fidelity = f", fidelity not checked: {report.fidelity_not_checked}"
     console.print(
         f"wrote {report.out}: {report.episodes} episodes augmented{fidelity}", markup=False
     )

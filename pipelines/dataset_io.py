@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from extractors.state_layout import ElementNames, element_names
 from pipelines.extras import EpisodeExtras, read_dataset_meta, read_episode_extras
 
 VIDEO_BACKEND = "pyav"  # torchcodec needs system FFmpeg libraries; pyav is self-contained
@@ -29,6 +30,24 @@ DATA_DIR = Path("data")
 EPISODE_STATS_PREFIX = "stats/"
 VIDEOS_DIR = Path("videos")
 AUGMENT_EPISODES_PATH = Path("meta") / "augment_episodes.parquet"  # per-episode facts of augment
+MODALITY_PATH = Path("meta") / "modality.json"  # GR00T's layout of state/action (RoboCasa)
+SOURCE_STATS_PATH = Path("meta") / "source_stats.json"  # the input's stats.json, kept verbatim
+# meta/ entries that demoforge reads and rewrites itself; any other entry of an input's meta/
+# (RoboCasa's modality.json and embodiment.json) is copied to an output unchanged
+KNOWN_META_ENTRIES = frozenset(
+    {
+        "info.json",
+        "stats.json",
+        "tasks.parquet",
+        "tasks.jsonl",
+        "episodes",
+        "episodes.jsonl",
+        "episodes_stats.jsonl",
+        "demoforge.json",
+        "augment_episodes.parquet",
+        "source_stats.json",
+    }
+)
 
 
 class DatasetError(ValueError):
@@ -103,6 +122,30 @@ class DatasetView:
     @property
     def dataset_meta(self) -> dict:
         return read_dataset_meta(self.extras_dir)
+
+    @cached_property
+    def modality(self) -> dict:
+        """``meta/modality.json`` (GR00T's state/action layout), or {} when absent."""
+        path = self.root / MODALITY_PATH
+        if not path.exists():
+            return {}
+        try:
+            modality = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DatasetError(f"{path}: invalid JSON: {exc}") from exc
+        return modality if isinstance(modality, dict) else {}
+
+    def feature_names(self, key: str) -> ElementNames | None:
+        """Element names of the 1-d vector feature ``key`` (info.json's, else the known
+        layout's, else generic; see ``extractors.state_layout.element_names``); None for
+        scalars, videos and strings."""
+        spec = self.features.get(key) or {}
+        shape = list(spec.get("shape") or [])
+        if spec.get("dtype") in ("video", "image", "string") or len(shape) != 1 or shape[0] < 2:
+            return None
+        return element_names(
+            key, int(shape[0]), spec.get("names"), self.info.get("robot_type"), self.modality
+        )
 
     @cached_property
     def tasks(self) -> dict[int, str]:

@@ -21,16 +21,18 @@ from pipelines.dataset_io import DatasetView
 
 @dataclass
 class FeatureColumn:
-    """One new feature of one episode. values: (T, d) float32, one row per frame in
-    ``frame_index`` order; ``names`` the d element names, in column order."""
+    """One new feature of one episode. values: (T, d), one row per frame in ``frame_index``
+    order, written as ``dtype`` (``float32``, or ``float64`` for a state kept in its source
+    dtype); ``names`` the d element names, in column order."""
 
     values: np.ndarray
     names: list[str]
     doc: FeatureDoc
+    dtype: str = "float32"
 
     @property
     def spec(self) -> dict:
-        return {"dtype": "float32", "shape": [len(self.names)], "names": list(self.names)}
+        return {"dtype": self.dtype, "shape": [len(self.names)], "names": list(self.names)}
 
 
 @dataclass

@@ -13,6 +13,7 @@ from data_cards.card import FeatureDoc
 from extractors.alignment import StateAlignment, dataset_state_alignment
 from extractors.episode_features import (
     FIDELITY_LIMIT_M,
+    EpisodeFeatures,
     Overrides,
     check_replay_fidelity,
     episode_features,
@@ -22,10 +23,10 @@ from extractors.handle_features import (
     HANDLE_FEATURE_UNITS,
     split_handle_features,
 )
+from extractors.state_layout import recorded_eef_from_state
 from pipelines.dataset_io import DatasetError, DatasetView
 from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
 
-EEF_POS_NAMES = ("eef_pos_x", "eef_pos_y", "eef_pos_z")
 OPENNESS_ALL = "observation.door_openness_all"
 HANDLE_DEFINITIONS = {
     "observation.handle_pos": "world position of the target door's handle",
@@ -36,13 +37,42 @@ HANDLE_DEFINITIONS = {
 }
 
 
-def recorded_eef(view: DatasetView, frames: pa.Table) -> np.ndarray | None:
-    """(T, 3) recorded eef position from ``observation.state``'s named columns, or None."""
-    names = view.features.get("observation.state", {}).get("names") or []
-    if not all(n in names for n in EEF_POS_NAMES):
-        return None
+def recorded_eef_source(view: DatasetView, frames: pa.Table) -> tuple[np.ndarray | None, str]:
+    """(T, 3) recorded world eef position (m) from ``observation.state`` and how it was read
+    (its ``eef_pos_x/y/z``, or RoboCasa's base-frame layout, by name or by the recognised
+    layout of an unnamed state); (None, why not) otherwise."""
+    names = view.feature_names("observation.state")
+    if names is None or "observation.state" not in frames.column_names:
+        return None, "the dataset has no vector observation.state"
     state = np.asarray(frames["observation.state"].to_pylist(), dtype=np.float64)
-    return state[:, [names.index(n) for n in EEF_POS_NAMES]]
+    eef, how = recorded_eef_from_state(state, names.names)
+    if eef is None and names.rule != "the dataset's names":
+        how += f" (its names: {names.rule})"
+    return eef, how
+
+
+def recorded_eef(view: DatasetView, frames: pa.Table) -> np.ndarray | None:
+    """(T, 3) recorded world eef position (m) from ``observation.state``, or None."""
+    return recorded_eef_source(view, frames)[0]
+
+
+def _handle_record(result: EpisodeFeatures) -> dict:
+    """The handle point of an episode's record: kind, rule, body and offset from the body."""
+    offset = np.asarray(result.handle_offset, dtype=np.float64)
+    return {
+        "handle_point": result.handle_kind,
+        "handle_point_rule": result.handle_rule,
+        "handle_body": result.handle_body,
+        "handle_offset_m": float(np.linalg.norm(offset)),
+        "handle_offset_in_body": offset.tolist(),
+    }
+
+
+def _handle_point_text(record: dict) -> str:
+    return (
+        f"{record['handle_point']} {record['handle']} ({record['handle_point_rule']}), "
+        f"{record['handle_offset_m']:.3f} m from the origin of body {record['handle_body']}"
+    )
 
 
 def _alignment_of(record: dict) -> StateAlignment:
@@ -68,6 +98,7 @@ class HandleFeatureSource:
             "handle": self.overrides.handle,
             "eef": self.overrides.eef,
             "target_door": self.overrides.target_door,
+            "handle_point": self.overrides.handle_point,
             "allow_fidelity_error": self.allow_fidelity_error,
             "fidelity_limit_m": FIDELITY_LIMIT_M,
         }
@@ -75,13 +106,14 @@ class HandleFeatureSource:
     def episode(self, view: DatasetView, episode: int, frames: pa.Table) -> EpisodeColumns:
         extras = view.extras(episode)
         fixture = (extras.ep_meta.get("fixture_refs") or {}).get("fxtr")
+        eef, how = recorded_eef_source(view, frames)
         result = episode_features(
             episode,
             extras.model_path,
             extras.saved_states,
             self.overrides,
             fixture,
-            recorded_eef(view, frames),
+            eef,
             num_frames=extras.num_frames,
         )
         if not self.allow_fidelity_error:
@@ -106,7 +138,10 @@ class HandleFeatureSource:
             "target_door": result.target_door,
             "target_rule": result.target_rule,
             "handle": result.handle_name,
+            **_handle_record(result),
             "door_names": list(result.door_names),
+            "recorded_eef": how if eef is not None else None,
+            "fidelity_not_checked": None if eef is not None else how,
             "eef_replay_error_m": result.eef_error,
             "eef_replay_error_frame": result.eef_error_frame,
             "state_alignment": result.state_alignment,
@@ -136,6 +171,18 @@ class HandleFeatureSource:
         targets = Counter(f"{r['target_door']} ({r['handle']})" for r in records)
         summary = {"target doors": ", ".join(f"{t}: {n}" for t, n in sorted(targets.items()))}
         figures: dict = {"episodes augmented": len(records)}
+        points = Counter(_handle_point_text(r) for r in records)
+        summary["handle point"] = "; ".join(f"{t}: {n} episodes" for t, n in sorted(points.items()))
+        offsets = [r["handle_offset_m"] for r in records]
+        figures["handle point offset from its body (m)"] = {
+            "min": round(min(offsets), 4),
+            "max": round(max(offsets), 4),
+        }
+        unchecked = sorted(
+            {r["fidelity_not_checked"] for r in records if r["fidelity_not_checked"]}
+        )
+        if unchecked:
+            summary["replay fidelity"] = "fidelity not checked: " + "; ".join(unchecked)
         if errors:
             errors_arr = np.asarray(errors)
             summary["replay fidelity (max eef error)"] = f"{errors_arr.max():.2e} m"

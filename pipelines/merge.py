@@ -13,6 +13,9 @@ import pyarrow.parquet as pq
 
 from pipelines.dataset_io import (
     EPISODES_DIR,
+    KNOWN_META_ENTRIES,
+    SOURCE_STATS_PATH,
+    STATS_PATH,
     VIDEOS_DIR,
     DatasetView,
     data_files,
@@ -306,6 +309,41 @@ def copy_extras(view: DatasetView, out: Path, episodes: list[int]) -> None:
         source = episode_dir(view.extras_dir, old)
         if source.is_dir():
             shutil.copytree(source, episode_dir(extras, new))
+
+
+LEROBOT_STATS = frozenset({"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"})
+
+
+def _foreign_stats(stats: dict) -> bool:
+    """True when a stats.json has a feature whose stats lerobot would not have written (no
+    ``count``, or keys lerobot does not compute)."""
+    return any(
+        isinstance(v, dict) and ("count" not in v or not set(v) <= LEROBOT_STATS)
+        for v in stats.values()
+    )
+
+
+def copy_source_meta(view: DatasetView, out: Path) -> list[str]:
+    """Copy what demoforge does not read from the input's ``meta/`` into ``out``'s, unchanged
+    (RoboCasa's GR00T ``modality.json`` and ``embodiment.json``, any other file or folder not
+    in ``KNOWN_META_ENTRIES``), and, when the input's ``meta/stats.json`` was not written by
+    lerobot (GR00T-style: mean/std/min/max/q01/q99, no count), that file as
+    ``meta/source_stats.json``. Returns the ``meta/`` paths written, sorted."""
+    meta = view.root / "meta"
+    written = []
+    for entry in sorted(meta.iterdir()) if meta.is_dir() else []:
+        if entry.name in KNOWN_META_ENTRIES:
+            continue
+        target = Path(out) / "meta" / entry.name
+        if entry.is_dir():
+            shutil.copytree(entry, target)
+        else:
+            shutil.copyfile(entry, target)
+        written.append(f"meta/{entry.name}")
+    if _foreign_stats(read_stats(view.root)):
+        shutil.copyfile(view.root / STATS_PATH, Path(out) / SOURCE_STATS_PATH)
+        written.append(SOURCE_STATS_PATH.as_posix())
+    return sorted(written)
 
 
 def replicate_dataset(source: Path, out: Path, copies: int) -> None:
