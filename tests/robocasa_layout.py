@@ -186,6 +186,14 @@ def _observe(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return np.concatenate([base_pos, quat_xyzw(base_mat), to_eef, quat_xyzw(to_eef_mat), fingers])
 
 
+def fixed_base_state(eef_pos: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """RoboCasa's 16-d state (T, 16) of a robot whose base stays at the world origin, unrotated:
+    eef_pos (T, 3) world metres of the grip point, fingers (T, 2) gripper joint positions."""
+    n = len(eef_pos)
+    unit = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    return np.concatenate([np.zeros((n, 3)), unit, eef_pos, unit, fingers], axis=1)
+
+
 def _place_eef(model: mujoco.MjModel, data: mujoco.MjData, target: np.ndarray) -> None:
     """Set the arm's slide joints so that the grip site is at ``target`` (3,) world metres."""
     grip = _id(model, mujoco.mjtObj.mjOBJ_SITE, "gripper0_right_grip_site")
@@ -309,7 +317,7 @@ def _ep_meta(episode: int) -> dict:
     }
 
 
-def _write_meta(root: Path, tables: list[pa.Table]) -> None:
+def _write_meta(root: Path, tables: list[pa.Table], task: str) -> None:
     from lerobot.datasets.compute_stats import compute_episode_stats
 
     features = _features()
@@ -332,12 +340,12 @@ def _write_meta(root: Path, tables: list[pa.Table]) -> None:
     meta = root / "meta"
     meta.mkdir(parents=True)
     (meta / "info.json").write_text(json.dumps(info, indent=4))
-    tasks = [{"task_index": 0, "task": TASK}, {"task_index": 1, "task": "OpenCabinet"}]
+    tasks = [{"task_index": 0, "task": task}, {"task_index": 1, "task": "OpenCabinet"}]
     (meta / "tasks.jsonl").write_text("".join(json.dumps(t) + "\n" for t in tasks))
     episodes, stats_rows = [], []
     for table in tables:
         index = table["episode_index"][0].as_py()
-        episodes.append({"episode_index": index, "tasks": [TASK], "length": table.num_rows})
+        episodes.append({"episode_index": index, "tasks": [task], "length": table.num_rows})
         columns = {k: np.asarray(table[k].to_pylist(), dtype=np.float64) for k in features}
         columns = {k: v if v.ndim > 1 else v[:, None] for k, v in columns.items()}
         stats = compute_episode_stats(columns, features)
@@ -357,15 +365,21 @@ def scene_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(kinematic_xml(MODEL_XML))
 
 
-def write_robocasa_dataset(root: Path, episodes: int = 2, seed: int = 0) -> Path:
-    """The dataset described in this module's docstring at ``root``; returns ``root``."""
-    model = scene_model()
-    rng = np.random.default_rng(seed)
+def write_v21(
+    root: Path,
+    model_xml: str,
+    episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ep_metas: list[dict],
+    task: str = TASK,
+) -> Path:
+    """A RoboCasa v2.1 dataset at ``root`` from ``episodes`` of ``(states (T, 1+nq+nv),
+    observation.state (T, 16), action (T, 12))`` on the model ``model_xml``, one
+    ``ep_meta.json`` each; returns ``root``."""
     tables, start = [], 0
     extras = root / "extras"
-    for episode in range(episodes):
-        states, observed = episode_states(model, episode)
-        actions = rng.normal(size=(len(states), 12))
+    for episode, ((states, observed, actions), ep_meta) in enumerate(
+        zip(episodes, ep_metas, strict=True)
+    ):
         table = _episode_table(episode, start, observed, actions)
         path = root / "data" / "chunk-000" / f"episode_{episode:06d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -373,12 +387,23 @@ def write_robocasa_dataset(root: Path, episodes: int = 2, seed: int = 0) -> Path
         folder = extras / f"episode_{episode:06d}"
         folder.mkdir(parents=True)
         np.savez_compressed(folder / "states.npz", states=states)
-        (folder / "ep_meta.json").write_text(json.dumps(_ep_meta(episode), indent=4))
-        _write_model(folder / "model.xml.gz", MODEL_XML)
+        (folder / "ep_meta.json").write_text(json.dumps({**ep_meta, "lang": task}, indent=4))
+        _write_model(folder / "model.xml.gz", model_xml)
         tables.append(table)
         start += table.num_rows
     env_args = {"env_name": "OpenCabinet", "type": 1, "env_kwargs": {"robots": ROBOT_TYPE}}
-    dataset_meta = {"env_args": env_args, "total": episodes}
+    dataset_meta = {"env_args": env_args, "total": len(episodes)}
     (extras / "dataset_meta.json").write_text(json.dumps(dataset_meta, indent=4))
-    _write_meta(root, tables)
+    _write_meta(root, tables, task)
     return root
+
+
+def write_robocasa_dataset(root: Path, episodes: int = 2, seed: int = 0) -> Path:
+    """The dataset described in this module's docstring at ``root``; returns ``root``."""
+    model = scene_model()
+    rng = np.random.default_rng(seed)
+    recorded = []
+    for episode in range(episodes):
+        states, observed = episode_states(model, episode)
+        recorded.append((states, observed, rng.normal(size=(len(states), 12))))
+    return write_v21(root, MODEL_XML, recorded, [_ep_meta(e) for e in range(episodes)])

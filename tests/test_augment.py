@@ -98,6 +98,37 @@ def test_output_loads_with_lerobot_with_stats_and_names(augmented, door_dataset)
     assert "augment" in card and "Door_hinge" in card and "sha256" in card
 
 
+def test_door_handle_point_stays_the_site_and_geom_is_the_bar(door_dataset, augmented, tmp_path):
+    """robosuite's Door keeps its site ``Door_handle`` (0.160 m from the origin of its body
+    ``Door_latch``); ``--handle-point geom`` gives the bar geom ``Door_handle``, 5 cm along it."""
+    import pyarrow.parquet as pq
+
+    records = pq.read_table(augmented / "meta" / "augment_episodes.parquet").to_pylist()
+    assert {(r["handle_point"], r["handle"], r["handle_body"]) for r in records} == {
+        ("site", "Door_handle", "Door_latch")
+    }
+    assert records[0]["handle_offset_m"] == pytest.approx(np.hypot(0.125, 0.10), abs=1e-6)
+    assert "site Door_handle (generic: a handle site" in (augmented / "README.md").read_text()
+    out = tmp_path / "geom"
+    report = augment(
+        AugmentConfig(
+            source=door_dataset,
+            out=out,
+            episodes=[0],
+            overrides=Overrides(handle_point="geom"),
+        )
+    )
+    assert (report.records[0]["handle_point"], report.records[0]["handle"]) == (
+        "geom",
+        "Door_handle",
+    )
+    assert report.records[0]["handle_offset_m"] == pytest.approx(np.hypot(0.075, 0.10), abs=1e-6)
+    gap = open_dataset(out).column(0, "observation.handle_pos") - open_dataset(augmented).column(
+        0, "observation.handle_pos"
+    )
+    np.testing.assert_allclose(np.linalg.norm(gap, axis=1), 0.05, atol=1e-6)
+
+
 def test_v21_input_becomes_v30_output(door_dataset, tmp_path):
     v21 = make_v21_copy(door_dataset, tmp_path / "v21")
     before = sorted(p.relative_to(v21) for p in v21.rglob("*"))

@@ -169,26 +169,23 @@ def test_only_the_eef_gripper_fingers_count():
 
 
 def _two_door_dataset(root: Path, model: mujoco.MjModel) -> Path:
-    from pipelines.dataset_io import write_dataset
-    from pipelines.extras import write_episode_extras
+    """The episode as RoboCasa's writer saves it (tests/robocasa_layout.py): one state row per
+    action, the 16-d state of a base fixed at the origin, so that the replay is checked."""
+    from tests.robocasa_layout import fixed_base_state, write_v21
 
-    states = episode_states(model, open_left=0.8, frames=FRAMES + 1)
-    features_spec = {
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
-    }
-    frame = {"observation.state": np.zeros(2, np.float32), "action": np.zeros(2, np.float32)}
-    write_dataset(
-        root,
-        fps=20,
-        features=features_spec,
-        robot_type="test",
-        episodes=[([frame] * FRAMES, "open the left door")],
+    states = episode_states(model, open_left=0.8)
+    data = mujoco.MjData(model)
+    eef = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "gripper0_right_eef")
+    eef_pos = []
+    for row in states:
+        data.qpos[:] = row[1 : 1 + model.nq]
+        mujoco.mj_kinematics(model, data)
+        eef_pos.append(data.xpos[eef].copy())
+    observed = fixed_base_state(np.array(eef_pos), states[:, 5:7])
+    episode = (states, observed, np.zeros((FRAMES, 12)))
+    return write_v21(
+        root, TWO_DOOR_CABINET, [episode], [{"fixture_refs": {"fxtr": "cab_1"}}], "open the door"
     )
-    write_episode_extras(
-        root / "extras", 0, states, TWO_DOOR_CABINET, {"fixture_refs": {"fxtr": "cab_1"}}
-    )
-    return root
 
 
 def test_augment_cli_target_door(model, tmp_path):
@@ -203,6 +200,7 @@ def test_augment_cli_target_door(model, tmp_path):
         out = tmp_path / f"out{len(option)}"
         result = runner.invoke(app, ["augment", str(src), str(out), *option])
         assert result.exit_code == 0, result.output
+        assert "max eef replay error" in result.output
         handle_pos = open_dataset(out).column(0, "observation.handle_pos")
         np.testing.assert_allclose(handle_pos[0], [0.47, handle_y, 1.0], atol=1e-6)
     result = runner.invoke(app, ["augment", str(src), str(tmp_path / "bad"), "--target-door", "x"])
