@@ -388,7 +388,8 @@ def _merge(
     )
     if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
         meta.summary_extra["expert success rate"] = _success_rate(view, episodes)
-    meta.conventions += layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
+    lines = layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
+    meta.conventions += [line for line in lines if line not in meta.conventions]
     write_card(tmp, meta)
 
 

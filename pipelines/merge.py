@@ -328,7 +328,8 @@ def copy_source_meta(view: DatasetView, out: Path) -> list[str]:
     (RoboCasa's GR00T ``modality.json`` and ``embodiment.json``, any other file or folder not
     in ``KNOWN_META_ENTRIES``), and, when the input's ``meta/stats.json`` was not written by
     lerobot (GR00T-style: mean/std/min/max/q01/q99, no count), that file as
-    ``meta/source_stats.json``. Returns the ``meta/`` paths written, sorted."""
+    ``meta/source_stats.json`` (an input's own ``source_stats.json``, from an earlier step,
+    is carried over instead). Returns the ``meta/`` paths written, sorted."""
     meta = view.root / "meta"
     written = []
     for entry in sorted(meta.iterdir()) if meta.is_dir() else []:
@@ -340,8 +341,10 @@ def copy_source_meta(view: DatasetView, out: Path) -> list[str]:
         else:
             shutil.copyfile(entry, target)
         written.append(f"meta/{entry.name}")
-    if _foreign_stats(read_stats(view.root)):
-        shutil.copyfile(view.root / STATS_PATH, Path(out) / SOURCE_STATS_PATH)
+    earlier, stats = view.root / SOURCE_STATS_PATH, view.root / STATS_PATH
+    kept_stats = earlier if earlier.is_file() else stats
+    if kept_stats is earlier or (stats.is_file() and _foreign_stats(read_stats(view.root))):
+        shutil.copyfile(kept_stats, Path(out) / SOURCE_STATS_PATH)
         written.append(SOURCE_STATS_PATH.as_posix())
     return sorted(written)
 

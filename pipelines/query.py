@@ -4,7 +4,8 @@ Views, each with a ``dataset`` (or ``run``) column naming the folder it came fro
 
 - ``frames``: one row per frame (v3.0 ``data/*/*.parquet`` or v2.1 per-episode parquet);
   vector features are DuckDB lists (``"observation.state"[1]``, 1-based) and every named
-  element is also a scalar column ``"<feature>.<name>"`` (``"action.gripper"``);
+  element is also a scalar column ``"<feature>.<name>"`` (``"action.gripper"``), unnamed
+  RoboCasa state and action by their known layout (``"observation.state.base_pos_x"``);
 - ``episodes``: one row per episode (``episode_index``, ``length``, ``tasks``), joined with
   ``extras/episode_*/ep_meta.json`` when present (``success``, ``seed``, door openness...);
   the episode of an ``ep_meta.json`` is its folder's name (RoboCasa's ep_meta has no
@@ -37,6 +38,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA
 from pipelines.dataset_io import DatasetError, DatasetView
 
 FORMATS = ("table", "csv", "json", "parquet")
@@ -124,12 +126,24 @@ def _named_columns(info: dict, columns: set[str]) -> list[str]:
     return out
 
 
+def _layout_named_info(view: DatasetView) -> dict:
+    """info.json with element names for unnamed vector features whose layout is known
+    (RoboCasa's state and action, from meta/modality.json or the robot type); generic
+    ``state_i`` names are not made up here."""
+    info = {**view.info, "features": {k: dict(v) for k, v in view.features.items()}}
+    for key, spec in info["features"].items():
+        names = view.feature_names(key)
+        if names is not None and names.rule in (RULE_MODALITY, RULE_ROBOCASA):
+            spec["names"] = names.names
+    return info
+
+
 def frames_relation(view: DatasetView) -> Relation:
     files = sorted(view.root.glob("data/*/*.parquet"))
     if not files:
         raise QueryError(f"{view.root / 'data'}: no data parquet files")
     dataset = _parquet_dataset(files, "frames")
-    named = _named_columns(view.info, set(dataset.schema.names))
+    named = _named_columns(_layout_named_info(view), set(dataset.schema.names))
     extra = "".join(f", {c}" for c in named)
     head = f"SELECT {sql_literal(view.root.name)} AS dataset, *{extra} FROM "
     return Relation({"rel": dataset}, lambda rel: head + rel["rel"])

@@ -106,3 +106,9 @@ def test_empty_ep_meta_objects_are_null(tmp_path):
     assert rows[1]["cam_configs"] == {"robot0_agentview_left": None, "fov": 60}
     assert [r["fxtr"] for r in rows] == ["cab_1", "cab_1"]
     assert "{}" not in json.dumps(rows)
+    # the unnamed state's elements by RoboCasa's layout (meta/modality.json)
+    frames = query(
+        [root],
+        'SELECT "observation.state"[4] AS q, "observation.state.base_quat_x" AS x FROM frames',
+    ).to_pydict()
+    assert frames["x"] == frames["q"] and len(frames["x"]) == 40

@@ -112,7 +112,7 @@ def test_concat_state_loads_in_lerobot_with_names_and_one_dtype(robocasa, concat
     assert "observation.state from meta/modality.json" in card
 
 
-def test_meta_files_it_does_not_read_are_kept(robocasa, concatenated):
+def test_meta_files_it_does_not_read_are_kept(robocasa, concatenated, tmp_path):
     out = concatenated.out
     for name in ("modality.json", "embodiment.json"):
         assert (out / "meta" / name).read_bytes() == (robocasa / "meta" / name).read_bytes()
@@ -121,6 +121,11 @@ def test_meta_files_it_does_not_read_are_kept(robocasa, concatenated):
     card = (out / "README.md").read_text()
     assert "meta/embodiment.json, meta/modality.json, meta/source_stats.json" in card
     assert "GR00T-style stats, mean/std/min/max/q01/q99" in card
+    # and they survive the next step, which reads the first one's output
+    again = augment(AugmentConfig(source=out, out=tmp_path / "again", feature_source="eef"))
+    for name in ("modality.json", "embodiment.json", "source_stats.json"):
+        assert (again.out / "meta" / name).read_bytes() == (out / "meta" / name).read_bytes()
+    assert check_card(again.out) == []
 
 
 def test_handle_point_is_the_bar_with_its_offset_recorded(concatenated):
