@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
 from extractors.episode_features import Overrides
+from extractors.state_layout import RULE_NAMES
 from pipelines.cards import write_card
 from pipelines.cli_types import cli_command
 from pipelines.dataset_io import (
@@ -194,7 +195,7 @@ def named_features(view: DatasetView, features: dict) -> tuple[dict, dict[str, s
     out, rules = json.loads(json.dumps(features)), {}
     for key, spec in out.items():
         names = view.feature_names(key)
-        if names is not None and names.rule != "the dataset's names":
+        if names is not None and names.rule != RULE_NAMES:
             spec["names"] = names.names
             rules[key] = names.rule
     return out, rules

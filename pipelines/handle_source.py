@@ -23,7 +23,7 @@ from extractors.handle_features import (
     HANDLE_FEATURE_UNITS,
     split_handle_features,
 )
-from extractors.state_layout import recorded_eef_from_state
+from extractors.state_layout import RULE_NAMES, recorded_eef_from_state
 from pipelines.dataset_io import DatasetError, DatasetView
 from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
 
@@ -46,7 +46,7 @@ def recorded_eef_source(view: DatasetView, frames: pa.Table) -> tuple[np.ndarray
         return None, "the dataset has no vector observation.state"
     state = np.asarray(frames["observation.state"].to_pylist(), dtype=np.float64)
     eef, how = recorded_eef_from_state(state, names.names)
-    if eef is None and names.rule != "the dataset's names":
+    if eef is None and names.rule != RULE_NAMES:
         how += f" (its names: {names.rule})"
     return eef, how
 
@@ -69,6 +69,7 @@ def _handle_record(result: EpisodeFeatures) -> dict:
 
 
 def _handle_point_text(record: dict) -> str:
+    """One line of the card: the handle point of a record, its rule and offset."""
     return (
         f"{record['handle_point']} {record['handle']} ({record['handle_point_rule']}), "
         f"{record['handle_offset_m']:.3f} m from the origin of body {record['handle_body']}"
