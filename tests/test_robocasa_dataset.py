@@ -107,6 +107,7 @@ def test_concat_state_loads_in_lerobot_with_names_and_one_dtype(robocasa, concat
             aug.column(ep, "observation.state")[:, 16:19], aug.column(ep, "observation.handle_pos")
         )
     assert check_card(out) == []
+    assert runner.invoke(app, ["card", "--check", str(out)]).exit_code == 0
     card = (out / "README.md").read_text()
     assert "keeps the input's dtype (float64)" in card
     assert "observation.state from meta/modality.json" in card
@@ -235,3 +236,14 @@ def test_base_frame_eef_matches_mujoco_and_needs_xyzw():
     world = eef_from_base_frame(base, xyzw, local)
     misread = eef_from_base_frame(base, wxyz, local)  # the other order gives another point
     assert np.linalg.norm(world - misread, axis=1).min() > 1e-3
+
+
+def test_card_check_compares_dtypes_and_reads_openness_as_a_value(concatenated, tmp_path):
+    out = _copy(concatenated.out, tmp_path)
+    card = (out / "README.md").read_text()
+    assert "`observation.door_openness` >= 0.9 at the last frame: 0/2" in card  # 60 % open
+    info = json.loads((out / "meta" / "info.json").read_text())
+    info["features"]["action"]["dtype"] = "float32"
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    problems = check_card(out)
+    assert "feature action: the card states dtype float32, the data has float64" in problems
