@@ -4,7 +4,7 @@ episodes only, (b) annotated + IDM-labeled, (c) every episode with true actions;
 McNemar tests and label usefulness (b - a) / (c - a). Writes the table to
 docs/results/label_downstream.md with the commit and the machine.
 
-    python benchmarks/label_downstream.py [--seeds 40] [--annotated 10] [--eval-seeds 30]
+    python benchmarks/label_downstream.py [--seeds 60] [--annotated 10] [--eval-seeds 30]
                                           [--out runs/bench/label_downstream]
 """
 
@@ -24,8 +24,8 @@ from pipelines.label_downstream import ARMS, DownstreamConfig, run_downstream  #
 
 def table(result) -> list[str]:
     lines = ["| arm | trained on | success | Wilson 95% |", "|---|---|---|---|"]
-    for arm, name in ARMS.items():
-        s = result.sims[arm]
+    for arm, s in result.sims.items():
+        name = ARMS[arm]
         low, high = s["success_rate_wilson95"]
         lines.append(
             f"| ({arm}) | {name} | {s['successes']}/{s['episodes']} | {low:.0%}-{high:.0%} |"
@@ -46,21 +46,32 @@ def table(result) -> list[str]:
     return lines
 
 
-def label_lines(score: dict) -> list[str]:
+def label_lines(score: dict, sim_score: dict | None) -> list[str]:
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in score["r2"].items() if v is not None)
     d = score["diagnostics"]
-    return [
+    lines = [
         f"labels of {score['episodes']} held-out episodes: R2 {r2}",
         f"arm MSE approach {d['approach/arm_mse']:.3g}, grasp {d['grasp/arm_mse']:.3g}; "
         f"gripper switch offset mean {d['gripper_switch/offset_frames']} frames "
         f"(max |offset| {d['gripper_switch_abs_offset_max']}), labels never closing in "
         f"{d['gripper_never_closed_episodes']} episodes",
     ]
+    if sim_score:
+        sim = sim_score["sim"]
+        lines.append(
+            f"in simulation on {sim['episodes']} of them: "
+            + ", ".join(
+                f"{kind} {sim[kind]['successes']}/{sim['episodes']}"
+                for kind in ("labeled", "follow", "true", "zero")
+            )
+            + " (labeled: replayed open-loop; follow: the IDM executes the video closed-loop)"
+        )
+    return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=40)
+    parser.add_argument("--seeds", type=int, default=60)
     parser.add_argument("--annotated", type=int, default=10)
     parser.add_argument("--eval-seeds", type=int, default=30)
     parser.add_argument("--idm-steps", type=int, default=1500)
@@ -75,11 +86,11 @@ def main() -> None:
     )
     result = run_downstream(cfg)
     lines = [
-        f"{result.episodes} expert episodes with video (wide placement, failures dropped), "
-        f"{len(result.annotated)} annotated, recipe {cfg.preset}, {cfg.eval_seeds} sim seeds "
-        f"from {cfg.eval_seed}",
+        f"{result.recorded.describe()}: {result.recorded.episodes} expert episodes with video "
+        f"(wide placement), {len(result.annotated)} annotated, recipe {cfg.preset}, "
+        f"{cfg.eval_seeds} sim seeds from {cfg.eval_seed}",
         "",
-        *label_lines(result.label_score),
+        *label_lines(result.label_score, result.sim_score),
         "",
         *table(result),
     ]

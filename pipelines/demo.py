@@ -3,9 +3,11 @@
 The dataset is collected with the wide door placement (a policy blind to the door cannot
 memorise where it is) and with frames recorded after the door opens, so that 4.5 s track clips
 exist. The stages: collect, augment, view, query, the expert and the zero policy in simulation
-and offline, the handle-feature ablation (the same tiny LeRobot ACT trained by lerobot-train
-with and without the handle features, scored on the same seeds), point tracks against
-simulator ground truth, and inverse-dynamics labels of action-free episodes.
+and offline, point tracks against simulator ground truth, and whether the data changes a
+policy (``pipelines.label_downstream``): the handle-feature ablation (the same small LeRobot
+ACT trained by lerobot-train with and without the handle features, scored on the same seeds),
+inverse-dynamics labels judged by the policy trained on them, and the labeled videos executed
+by the IDM closed-loop.
 """
 
 from __future__ import annotations
@@ -30,14 +32,13 @@ from pipelines.evaluate import (
 from pipelines.progress import console, run_with_progress, wide_console
 from pipelines.query import format_table, query
 from pipelines.shards import ExecutorConfig
-from pipelines.train import TrainConfig, train_side_by_side
 from pipelines.view import Sink, view_dataset
 
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
-PRESET = "door-state"  # the ablation's training recipe (pipelines.train.PRESETS)
-ABLATION_COLLECT = 60  # expert seeds of the ablation's state-only dataset (failures dropped)
-ABLATION_SEEDS = 30  # sim seeds shared by both ablation policies
+POLICY_SEEDS = 60  # expert seeds recorded for the policies (failures dropped)
+ANNOTATED = 10  # of them, the episodes that keep their actions for the IDM and arm (a)
+POLICY_EVAL_SEEDS = 30  # sim seeds shared by every policy
 TRACK_EPISODES = [0, 1, 2]
 
 
@@ -76,9 +77,8 @@ def run_demo(
     augmented = dataset_stages(stages, out, dataset, executor)
     held_out = list(range(max(episodes - 4, 1), episodes))
     evaluate_stages(stages, out, augmented, held_out, workers)
-    ablation_stages(stages, out, executor)
     track_stage(stages, out, dataset, executor)
-    label_demo_stage(stages, out, dataset, workers)
+    policy_stages(stages, out, executor)
     print_summary(stages.results)
     return stages.results
 
@@ -193,56 +193,44 @@ def evaluate_stages(
     stages.done("eval offline expert", runs / "offline_expert", _offline_figure(offline))
 
 
-def ablation_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
-    """Does the handle augmentation change a policy? The ``door-state`` recipe (a small
-    state-only ACT) trained by lerobot-train on the same expert episodes (failures dropped)
-    with the same seed, once with the 11 handle features as observation.environment_state and
-    once blind (the end-effector position there instead), side by side on one thread each, and
-    scored on the same wide-placement seeds: McNemar on the paired outcomes."""
-    dataset = out / "door_state"
-    cfg = CollectConfig(
-        out=dataset,
-        episodes=ABLATION_COLLECT,
-        seed=0,
-        env=DoorEnvConfig(placement=PLACEMENT, cameras=()),
+def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
+    """Does the data change a policy? (``pipelines.label_downstream``): on one set of expert
+    episodes with video, the ``door-state`` recipe trained with and without the handle
+    features (the ablation), and on annotated / annotated + IDM-labeled / all true actions
+    (label usefulness), all scored on the same wide-placement seeds; the labeled videos are
+    also executed by the IDM closed-loop (follow)."""
+    from pipelines.label_downstream import ARMS, DownstreamConfig, run_downstream
+
+    cfg = DownstreamConfig(
+        out=out / "policy",
+        seeds=POLICY_SEEDS,
+        annotated=ANNOTATED,
+        eval_seeds=POLICY_EVAL_SEEDS,
         executor=executor,
-        drop_failed=True,
     )
-    report = run_with_progress("collect (state)", cfg.episodes, lambda t: collect(cfg, t))
-    stages.done("collect (state only)", dataset, report.describe())
-    arms = {"handles": "handles", "blind": "eef"}
-    for arm, source in arms.items():
-        augment(
-            AugmentConfig(
-                source=dataset,
-                out=out / f"door_state_{arm}",
-                feature_source=source,
-                as_environment_state=True,
-                videos=False,
-                executor=executor,
-            )
+    console.print("policy data: record, train the IDM, label, train four policies", style="bold")
+    result = run_downstream(cfg, say=lambda line: console.print(line, markup=False))
+    root = Path(cfg.out)
+    stages.done("collect (policy data)", root / "videos", result.recorded.describe())
+    stages.done("label (IDM)", root / "label_score", _label_figure(result.label_score))
+    if result.sim_score:
+        stages.done(
+            "label follow (IDM)", root / "label_score_sim", _follow_figure(result.sim_score)
         )
-    checkpoints = train_side_by_side(
-        {
-            arm: TrainConfig(out / f"door_state_{arm}", out / f"act_{arm}", preset=PRESET)
-            for arm in arms
-        }
-    )
-    runs = out / "eval"
-    for arm in arms:
-        sim = SimEvalConfig(
-            policy=f"lerobot:{checkpoints[arm]}",
-            out=runs / f"sim_act_{arm}",
-            episodes=ABLATION_SEEDS,
-            max_steps=200,
-            workers=executor.workers,
-            placement=PLACEMENT,
-            dataset=out / f"door_state_{arm}",
-        )
-        stages.done(f"ACT {arm} ({PRESET})", sim.out, _sim_figure(_sim(sim)))
-    compared = compare_runs(runs / "sim_act_handles", runs / "sim_act_blind")
+    for arm, summary in result.sims.items():
+        stages.done(f"ACT {arm}: {ARMS[arm]}", root / f"sim_{arm}", _sim_figure(summary))
     stages.done(
-        "ablation: handle features", runs, _compare_figure(compared, "with handles", "blind")
+        "ablation: handle features",
+        root,
+        _compare_figure(result.comparisons["c-blind"], "with handles", "blind"),
+    )
+    useful = result.usefulness
+    stages.done(
+        "label usefulness (b-a)/(c-a)",
+        root,
+        ("n/a (c = a)" if useful is None else f"{useful:.2f}")
+        + "; "
+        + _compare_figure(result.comparisons["b-a"], "b", "a"),
     )
 
 
@@ -267,31 +255,25 @@ def track_stage(stages: Stages, out: Path, dataset: Path, executor: ExecutorConf
     stages.done("track", cfg.out, f"{report.clips} clips x 400 points: {figures}")
 
 
-def label_demo_stage(stages: Stages, out: Path, dataset: Path, workers: int) -> None:
-    """Train the inverse-dynamics model, label held-out action-free episodes (in distribution
-    and with a visual shift), score against the true actions and by re-execution."""
-    from pipelines.label import LabelStageConfig, label_stage
-
-    result = label_stage(LabelStageConfig(dataset=dataset, out=out / "label", workers=workers))
-    for shift, score in result["scores"].items():
-        stages.done(f"label ({shift})", out / "label" / f"score_{shift}", _label_figure(score))
-
-
 def _label_figure(score: dict) -> str:
-    r2 = score.get("r2_mean")
-    sim = score.get("sim", {})
-    parts = [f"R2 mean {r2:.2f}" if r2 is not None else "R2 n/a"]
-    for name in ("labeled", "true", "zero"):
-        if name in sim:
-            parts.append(f"re-executed {name} actions {sim[name]['success_rate']:.0%}")
-    if "follow" in sim:
-        parts.append(
-            f"video followed by the IDM {sim['follow']['success_rate']:.0%} "
-            f"({sim['follow_over_true']:.2f}x the true actions)"
-            if sim.get("follow_over_true") is not None
-            else f"video followed by the IDM {sim['follow']['success_rate']:.0%}"
-        )
-    return ", ".join(parts)
+    r2 = [v for v in score["r2"].values() if v is not None]
+    switch = score["diagnostics"]["gripper_switch/offset_frames"]
+    return (
+        f"labels of {score['episodes']} held-out episodes: R2 mean {score['r2_mean']:.2f} "
+        f"(min {min(r2):.2f}), gripper accuracy {score['gripper_accuracy']:.0%}, gripper "
+        f"switch {switch:+.1f} frames from the truth on average"
+    )
+
+
+def _follow_figure(score: dict) -> str:
+    sim, n = score["sim"], score["sim"]["episodes"]
+    ratio = sim.get("follow_over_true")
+    return (
+        f"video followed by the IDM {sim['follow']['successes']}/{n}"
+        + (f" ({ratio:.2f}x the true actions)" if ratio is not None else "")
+        + f"; labels replayed open-loop {sim['labeled']['successes']}/{n}, true actions "
+        f"{sim['true']['successes']}/{n}, zero actions {sim['zero']['successes']}/{n}"
+    )
 
 
 def print_summary(results: list[StageResult]) -> None:

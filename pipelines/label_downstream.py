@@ -1,16 +1,21 @@
-"""Labels judged by the policy trained on them (UniPi's setting, in miniature).
+"""Does the data change a policy? Handle features and IDM labels judged by the policies
+trained on them, on one set of expert episodes with video (UniPi's setting, in miniature).
 
-Expert episodes with video are split into an annotated part (the first ``annotated`` kept
-episodes, with actions) and the rest, treated as action-free. An inverse-dynamics model is
-trained on the annotated part only and labels the rest. The same policy recipe is trained
-three times and each is scored in simulation on the same seeds:
+The episodes (wide door placement, failed ones dropped) are split into an annotated part (the
+first ``annotated`` episodes, with actions) and the rest, treated as action-free. An
+inverse-dynamics model is trained on the annotated part only and labels the rest. The same
+policy recipe (handle features as ``observation.environment_state``) is trained on
 
 - (a) the annotated part only;
 - (b) the annotated part plus the labeled episodes;
-- (c) every episode with its true actions.
+- (c) every episode with its true actions;
+- and, for the handle-feature ablation, (blind) every episode with true actions and the
+  end-effector position in place of the handle features;
 
-Label usefulness = (b - a) / (c - a): 1 when labels are as good as the true actions, 0 when
-they add nothing, negative when they hurt. It means something only where (c) beats (a).
+and each is scored in simulation on the same seeds. Label usefulness = (b - a) / (c - a): 1
+when labels are as good as the true actions, 0 when they add nothing, negative when they hurt;
+it means something only where (c) beats (a). The labeled videos are also executed by the IDM
+closed-loop (``follow``) beside the true actions.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from pathlib import Path
 
 from evaluators.sim_env import DoorEnvConfig
 from pipelines.augment import AugmentConfig, augment
-from pipelines.collect import CollectConfig, collect
+from pipelines.collect import CollectConfig, CollectReport, collect
 from pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim
 from pipelines.shards import ExecutorConfig
 from pipelines.train import TrainConfig, train_side_by_side
@@ -30,13 +35,15 @@ ARMS = {
     "a": "annotated only",
     "b": "annotated + IDM-labeled",
     "c": "all, true actions",
+    "blind": "all, true actions, no handle features",
 }
+PAIRS = {"c-blind": ("c", "blind"), "b-a": ("b", "a"), "c-a": ("c", "a"), "b-c": ("b", "c")}
 
 
 @dataclass
 class DownstreamConfig:
     out: Path
-    seeds: int = 40  # expert seeds recorded with video (failed episodes dropped)
+    seeds: int = 60  # expert seeds recorded with video (failed episodes dropped)
     annotated: int = 10  # the first kept episodes keep their actions; the rest are labeled
     image_size: int = 64  # camera resolution of the recording, px
     idm_image_size: int = 48  # the IDM's input resolution, px
@@ -46,40 +53,49 @@ class DownstreamConfig:
     train_steps: int | None = None  # None: the preset's
     eval_seeds: int = 30
     eval_seed: int = 1000
+    eval_max_steps: int = 200
+    max_steps: int = 300  # frames per recorded episode at most
+    follow_episodes: int = 10  # labeled episodes also scored in simulation (replay, follow)
     placement: str = "wide"
+    arms: tuple[str, ...] = tuple(ARMS)
     executor: ExecutorConfig = field(default_factory=lambda: ExecutorConfig(workers=2))
 
 
 @dataclass
 class DownstreamResult:
-    episodes: int  # kept expert episodes with video
+    recorded: CollectReport
     annotated: list[int]
-    label_score: dict  # score_labels' summary over the labeled (non-annotated) episodes
+    label_score: dict  # score_labels' summary over every labeled (non-annotated) episode
+    sim_score: dict | None  # the same with open-loop replay and follow on a few of them
     sims: dict[str, dict]  # arm -> eval sim summary
-    comparisons: dict[str, dict]  # "b-a", "c-a", "b-c" -> compare_runs
-    usefulness: float | None  # (b - a) / (c - a); None when c == a
+    comparisons: dict[str, dict]  # "b-a", ... -> compare_runs of the two arms
+    usefulness: float | None  # (b - a) / (c - a); None when c == a or an arm is missing
 
 
-def _record(cfg: DownstreamConfig, root: Path, say: Callable[[str], None]) -> Path:
+def _record(cfg: DownstreamConfig, root: Path) -> CollectReport:
     env = DoorEnvConfig(placement=cfg.placement, image_size=cfg.image_size)
     report = collect(
         CollectConfig(
-            root / "videos", cfg.seeds, 0, env=env, executor=cfg.executor, drop_failed=True
+            root / "videos",
+            cfg.seeds,
+            0,
+            max_steps=cfg.max_steps,
+            env=env,
+            executor=cfg.executor,
+            drop_failed=True,
         )
     )
-    say(f"recorded {report.episodes} episodes with video: {report.describe()}")
     if report.episodes <= cfg.annotated:
         raise ValueError(
-            f"{root / 'videos'}: {report.episodes} kept episodes, not more than the "
+            f"{report.out}: {report.episodes} kept episodes, not more than the "
             f"{cfg.annotated} annotated ones: nothing left to label"
         )
-    return report.out
+    return report
 
 
-def _label(
-    cfg: DownstreamConfig, root: Path, videos: Path, annotated: list[int]
-) -> tuple[Path, dict]:
-    """IDM trained on the annotated episodes; labels of the others (annotated keep theirs)."""
+def _label(cfg: DownstreamConfig, root: Path, videos: Path, annotated: list[int], episodes: int):
+    """IDM trained on the annotated episodes; labels of the others (annotated keep theirs);
+    their scores, and a few of them executed in simulation open-loop and followed."""
     from labelers.idm import TrainSettings
     from pipelines.idm import IDMTrainConfig, train_on_dataset
     from pipelines.label import LabelConfig, ScoreConfig, label, make_action_free, score_labels
@@ -94,22 +110,30 @@ def _label(
     action_free = make_action_free(videos, root / "action_free")
     labeled = root / "labeled"
     label(LabelConfig(action_free, labeled, idm, executor=cfg.executor, annotated=annotated))
-    scored = [e for e in range(_episode_count(videos)) if e not in set(annotated)]
-    score = score_labels(ScoreConfig(labeled, action_free, root / "label_score", episodes=scored))
-    return labeled, score
+    held = [e for e in range(episodes) if e not in set(annotated)]
+    score = score_labels(ScoreConfig(labeled, action_free, root / "label_score", episodes=held))
+    sim_score = None
+    if cfg.follow_episodes:
+        sim_score = score_labels(
+            ScoreConfig(
+                labeled,
+                action_free,
+                root / "label_score_sim",
+                sim=True,
+                workers=cfg.executor.workers,
+                episodes=held[: cfg.follow_episodes],
+                follow_idm=idm,
+            )
+        )
+    return labeled, score, sim_score
 
 
-def _episode_count(dataset: Path) -> int:
-    from pipelines.dataset_io import open_dataset
-
-    return len(open_dataset(dataset).episodes)
-
-
-def _with_handles(cfg: DownstreamConfig, source: Path, out: Path) -> Path:
+def _state_dataset(cfg: DownstreamConfig, source: Path, out: Path, features: str) -> Path:
     augment(
         AugmentConfig(
             source=source,
             out=out,
+            feature_source=features,
             as_environment_state=True,
             videos=False,
             executor=cfg.executor,
@@ -118,52 +142,65 @@ def _with_handles(cfg: DownstreamConfig, source: Path, out: Path) -> Path:
     return out
 
 
-def run_downstream(cfg: DownstreamConfig, say: Callable[[str], None] = print) -> DownstreamResult:
-    """Every step under ``cfg.out`` (videos/, idm/, action_free/, labeled/, label_score/,
-    true_handles/, mixed_handles/, act_{a,b,c}/, sim_{a,b,c}/)."""
-    root = Path(cfg.out)
-    root.mkdir(parents=True, exist_ok=True)
-    videos = _record(cfg, root, say)
-    annotated = list(range(cfg.annotated))
-    labeled, score = _label(cfg, root, videos, annotated)
-    say(f"labels of the other episodes: held-out R2 mean {score['r2_mean']:.2f}")
-    true_data = _with_handles(cfg, videos, root / "true_handles")
-    mixed_data = _with_handles(cfg, labeled, root / "mixed_handles")
-    train = {"a": (true_data, annotated), "b": (mixed_data, None), "c": (true_data, None)}
+def _train_and_score(cfg: DownstreamConfig, root: Path, data: dict) -> dict[str, dict]:
+    """``data``: arm -> (training dataset, episodes or None); returns arm -> eval summary."""
     checkpoints = train_side_by_side(
         {
             arm: TrainConfig(
-                data, root / f"act_{arm}", preset=cfg.preset, steps=cfg.train_steps, episodes=eps
+                path, root / f"act_{arm}", preset=cfg.preset, steps=cfg.train_steps, episodes=eps
             )
-            for arm, (data, eps) in train.items()
+            for arm, (path, eps) in data.items()
         }
     )
-    sims = {}
-    for arm, (data, _) in train.items():
-        sims[arm] = eval_sim(
+    return {
+        arm: eval_sim(
             SimEvalConfig(
                 policy=f"lerobot:{checkpoints[arm]}",
                 out=root / f"sim_{arm}",
                 episodes=cfg.eval_seeds,
                 seed=cfg.eval_seed,
-                max_steps=200,
+                max_steps=cfg.eval_max_steps,
                 workers=cfg.executor.workers,
                 placement=cfg.placement,
-                dataset=data,
+                dataset=path,
             )
         )
-        say(f"({arm}) {ARMS[arm]}: {sims[arm]['successes']}/{sims[arm]['episodes']}")
-    pairs = {"b-a": ("b", "a"), "c-a": ("c", "a"), "b-c": ("b", "c")}
-    comparisons = {
-        k: compare_runs(root / f"sim_{x}", root / f"sim_{y}") for k, (x, y) in pairs.items()
+        for arm, (path, _) in data.items()
     }
+
+
+def run_downstream(cfg: DownstreamConfig, say: Callable[[str], None] = print) -> DownstreamResult:
+    """Every step under ``cfg.out`` (videos/, idm/, action_free/, labeled/, label_score*/,
+    state_<arm>/, act_<arm>/, sim_<arm>/); ``say`` is told of each step's outcome."""
+    root = Path(cfg.out)
+    root.mkdir(parents=True, exist_ok=True)
+    recorded = _record(cfg, root)
+    say(f"recorded {recorded.episodes} episodes with video: {recorded.describe()}")
+    annotated = list(range(cfg.annotated))
+    labeled, score, sim_score = _label(cfg, root, recorded.out, annotated, recorded.episodes)
+    say(f"labels of {score['episodes']} episodes: R2 mean {score['r2_mean']:.2f}")
+    true_data = _state_dataset(cfg, recorded.out, root / "state_true", "handles")
+    data = {"a": (true_data, annotated), "c": (true_data, None)}
+    if "b" in cfg.arms:
+        data["b"] = (_state_dataset(cfg, labeled, root / "state_labeled", "handles"), None)
+    if "blind" in cfg.arms:
+        data["blind"] = (_state_dataset(cfg, recorded.out, root / "state_blind", "eef"), None)
+    data = {arm: data[arm] for arm in cfg.arms}
+    sims = _train_and_score(cfg, root, data)
+    comparisons = {
+        pair: compare_runs(root / f"sim_{x}", root / f"sim_{y}")
+        for pair, (x, y) in PAIRS.items()
+        if x in sims and y in sims
+    }
+    rates = [sims[arm]["success_rate"] if arm in sims else None for arm in "abc"]
     return DownstreamResult(
-        episodes=_episode_count(videos),
+        recorded=recorded,
         annotated=annotated,
         label_score=score,
+        sim_score=sim_score,
         sims=sims,
         comparisons=comparisons,
-        usefulness=label_usefulness(*(sims[arm]["success_rate"] for arm in "abc")),
+        usefulness=None if None in rates else label_usefulness(*rates),
     )
 
 
