@@ -8,7 +8,9 @@ and then merges them into a temporary sibling of ``OUT`` that is renamed into pl
 
 ```
 OUT.partial/run.json                   {"fingerprint": {...}}: the work this folder holds
-OUT.partial/shards/shard-00003/        one finished shard: its files + done.json
+OUT.partial/.demoforge-owner.json      this tool made the folder (else it is never deleted)
+OUT.partial/shards/shard-00003/        one finished shard: its files + done.json (which
+                                       lists every file with its size and blake2b digest)
 OUT.partial/shards/.shard-00003.tmp-*  a shard being written (removed on the next run)
 OUT/.demoforge-run.json                the fingerprint of a finished output
 ```
@@ -17,8 +19,9 @@ The fingerprint holds every option and the identity of the input (its metadata);
 marker also holds a digest of the files its shard read, so that fixing one episode of the
 input redoes that episode's shard and keeps the others.
 
-``resume=True`` skips shards whose marker matches the current fingerprint and refuses a
-partial or finished output of other work, naming the parameters that differ. A failed shard
+``resume=True`` skips shards whose marker matches the current fingerprint and whose files
+are those the marker lists (a changed or missing file redoes the shard, and says so), and
+refuses a partial or finished output of other work, naming the parameters that differ. A failed shard
 fails the run with its items named; every finished shard stays for the next ``--resume``.
 """
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -34,11 +38,19 @@ from pathlib import Path
 from typing import Any
 
 from pipelines.atomic import (
+    OWNER_FILE,
+    NotOursError,
     OutputExistsError,
-    check_disjoint,
+    atomic_output_dir,
+    claim,
+    owner,
     remove_leftovers,
+    remove_owned,
     write_text_atomic,
 )
+from pipelines.guard import check_outputs
+
+LOG = logging.getLogger(__name__)
 
 RUN_FILE = "run.json"
 DONE_FILE = "done.json"
@@ -138,6 +150,11 @@ def _check_resumable(where: Path, recorded: dict, current: dict, what: str) -> N
 
 def _prepare_partial(partial: Path, fingerprint: dict, resume: bool) -> None:
     run_file = partial / RUN_FILE
+    if (partial.exists() or partial.is_symlink()) and owner(partial) is None:
+        raise NotOursError(
+            f"{partial}: this run keeps its unfinished work there, but demoforge did not create "
+            f"it (no {OWNER_FILE}); it is left as it is: move or remove it yourself"
+        )
     if partial.exists() and resume and run_file.exists():
         _check_resumable(
             partial,
@@ -145,8 +162,9 @@ def _prepare_partial(partial: Path, fingerprint: dict, resume: bool) -> None:
             fingerprint,
             "the unfinished run",
         )
-    elif partial.exists():
-        shutil.rmtree(partial)
+    else:
+        remove_owned(partial)
+        claim(partial, fingerprint_digest(fingerprint))
     (partial / "shards").mkdir(parents=True, exist_ok=True)
     for leftover in (partial / "shards").glob(".*.tmp-*"):
         shutil.rmtree(leftover, ignore_errors=True)
@@ -158,8 +176,39 @@ def _write_json(path: Path, value: dict) -> None:
     write_text_atomic(path, json.dumps(value, indent=2, sort_keys=True, default=str))
 
 
+def shard_files(shard_dir: Path) -> dict[str, list]:
+    """``{relative path: [size, blake2b hex digest]}`` of every file of a shard but its marker."""
+    files = {}
+    for path in sorted(Path(shard_dir).rglob("*")):
+        if path.is_file() and path.name != DONE_FILE:
+            digest = hashlib.blake2b(digest_size=16)
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    digest.update(block)
+            files[path.relative_to(shard_dir).as_posix()] = [
+                path.stat().st_size,
+                digest.hexdigest(),
+            ]
+    return files
+
+
+def files_problem(shard_dir: Path, recorded: dict[str, list] | None) -> str | None:
+    """What differs between a shard's files and those its done marker lists, else None."""
+    if recorded is None:
+        return "its done marker lists no files"
+    current = shard_files(shard_dir)
+    for name, (size, digest) in recorded.items():
+        if name not in current:
+            return f"{name} is missing"
+        if current[name] != [size, digest]:
+            return f"{name} changed since the shard finished"
+    extra = sorted(set(current) - set(recorded))
+    return f"{extra[0]} was added since the shard finished" if extra else None
+
+
 def read_done(shard_dir: Path, digest: str, input_digest: str | None) -> dict | None:
-    """The summary of a finished shard of the same fingerprint and shard input, else None."""
+    """The summary of a finished shard of the same fingerprint and shard input whose files are
+    those its marker lists, else None (a changed file is logged, naming the shard)."""
     marker = shard_dir / DONE_FILE
     if not marker.exists():
         return None
@@ -168,6 +217,10 @@ def read_done(shard_dir: Path, digest: str, input_digest: str | None) -> dict | 
     except (OSError, json.JSONDecodeError):
         return None
     if done.get("fingerprint") != digest or done.get("input") != input_digest:
+        return None
+    problem = files_problem(shard_dir, done.get("files"))
+    if problem is not None:
+        LOG.warning("%s: %s: redoing the shard", shard_dir.name, problem)
         return None
     return done["summary"]
 
@@ -193,6 +246,7 @@ def execute_shard(
             "input": input_digest,
             "shard": shard.id,
             "summary": summary,
+            "files": shard_files(tmp),
         }
         _write_json(tmp / DONE_FILE, marker)
         if final.exists():
@@ -225,7 +279,7 @@ def run_sharded(
     ``shard_input(job, shard)`` (module-level) digests the input files a shard reads (names,
     sizes, times): a resumed shard whose input changed since (a fixed episode) is redone."""
     out = Path(out)
-    check_disjoint(out, list(inputs))
+    check_outputs([out], list(inputs), may_exist=True)
     fingerprint = _json_roundtrip(fingerprint)
     partial = out.with_name(out.name + ".partial")
     remove_leftovers(out)
@@ -262,6 +316,7 @@ def run_sharded(
     if errors:
         raise ShardError(_failure_message(errors, len(summaries), partial))
     done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
+    _check_shard_files(done_shards)
     _merge_into_place(out, merge, done_shards, fingerprint)
     shutil.rmtree(partial, ignore_errors=True)
     return [summaries[s.index] for s in shards]
@@ -278,15 +333,21 @@ def _failure_message(errors: list[str], kept: int, partial: Path) -> str:
     )
 
 
+def _check_shard_files(done_shards: list[tuple[Shard, Path, dict]]) -> None:
+    for shard, shard_dir, _ in done_shards:
+        done = json.loads((shard_dir / DONE_FILE).read_text())
+        problem = files_problem(shard_dir, done.get("files"))
+        if problem is not None:
+            raise ShardError(
+                f"{shard.id}: {problem} ({shard_dir}); nothing was merged: rerun with --resume "
+                "to redo the shard"
+            )
+
+
 def _merge_into_place(out: Path, merge, done_shards, fingerprint: dict) -> None:
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    with atomic_output_dir(out) as tmp:
         merge(done_shards, tmp)
         _write_json(tmp / FINISHED_FILE, fingerprint)
-        tmp.rename(out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _execute_job(args: tuple) -> dict:

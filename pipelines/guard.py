@@ -1,0 +1,165 @@
+"""One output guard for every command that writes.
+
+Configs declare their paths: ``source: Path = input_path()``, ``out: Path = output_path()``.
+Before any work, ``output_guard(cfg)`` derives the inputs and outputs from that metadata and
+
+- refuses an output that is an input, lies inside one or contains one, and an input that
+  is one of the output's own working folders (``OUT.partial``, ``.OUT.tmp-*``);
+- refuses an existing output unless the run resumes it (``resume``; the shard machinery
+  then checks it is the same work) or replaces it (``overwrite``, where a command has it);
+- holds an exclusive lock on each output for the run (``.OUT.lock`` beside it, removed at
+  the end): a second run writing the same output fails at once naming the holder's pid.
+
+``guarded`` applies it to a pipeline entry function ``fn(cfg, ...)``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import functools
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import ExitStack, contextmanager
+from dataclasses import MISSING, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from pipelines.atomic import LEFTOVER_KINDS, OutputExistsError, OverlapError, check_disjoint
+
+ROLE = "role"
+INPUT, OUTPUT = "input", "output"
+
+
+class OutputLockedError(FileExistsError):
+    """Another run holds the lock of the output."""
+
+
+def input_path(default: Any = MISSING, parse: Callable[[Any], list[Path]] | None = None) -> Any:
+    """A config field read by the command; ``parse`` maps a value (a policy spec) to paths."""
+    return field(default=default, metadata={ROLE: INPUT, "parse": parse})
+
+
+def output_path(default: Any = MISSING) -> Any:
+    """A config field the command writes (a folder or a file)."""
+    return field(default=default, metadata={ROLE: OUTPUT})
+
+
+def declared_paths(cfg: Any) -> tuple[list[Path], list[Path]]:
+    """``(inputs, outputs)`` of a config, from its fields' metadata (nested configs too)."""
+    found: dict[str, list[Path]] = {INPUT: [], OUTPUT: []}
+    for f in fields(cfg):
+        value, role = getattr(cfg, f.name), f.metadata.get(ROLE)
+        if role is None:
+            if is_dataclass(value) and not isinstance(value, type):
+                inputs, outputs = declared_paths(value)
+                found[INPUT] += inputs
+                found[OUTPUT] += outputs
+            continue
+        if value is None:
+            continue
+        parse = f.metadata.get("parse")
+        values = parse(value) if parse else value if isinstance(value, list | tuple) else [value]
+        found[role] += [Path(v) for v in values]
+    return found[INPUT], found[OUTPUT]
+
+
+def _working_folder_of(source: Path, out: Path) -> bool:
+    """Whether ``source`` is (or lies inside) a folder a run of ``out`` makes and deletes."""
+    out = out.resolve()
+    for path in (source.resolve(), *source.resolve().parents):
+        if path.parent != out.parent:
+            continue
+        name = path.name
+        if name == f"{out.name}.partial" or any(
+            name.startswith(f".{out.name}.{kind}-") for kind in LEFTOVER_KINDS
+        ):
+            return True
+    return False
+
+
+def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bool = False) -> None:
+    """Refuse (before any work) outputs that overlap an input or, unless ``may_exist``, exist."""
+    inputs = [Path(p) for p in inputs]
+    for out in map(Path, outputs):
+        check_disjoint(out, inputs)
+        for source in inputs:
+            if _working_folder_of(source, out):
+                raise OverlapError(
+                    f"{out}: the input {source} is a working folder of this output (a run "
+                    "deletes it); choose another output"
+                )
+        if not may_exist and (out.exists() or out.is_symlink()):
+            raise OutputExistsError(f"{out} already exists; choose another output")
+
+
+def lock_path(out: Path) -> Path:
+    return Path(out).parent / f".{Path(out).name}.lock"
+
+
+def _acquire(out: Path) -> int:
+    lock = lock_path(out)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise OutputLockedError(
+                f"{out}: another run is writing this output (pid {holder}, lock {lock}); "
+                "wait for it to finish or choose another output"
+            ) from None
+        try:
+            current = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:  # else the holder removed the file as it finished: lock the new one
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            return fd
+        os.close(fd)
+
+
+@contextmanager
+def output_lock(out: Path) -> Iterator[None]:
+    """Hold the exclusive lock of ``out`` (non-blocking: ``OutputLockedError`` if held)."""
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fd = _acquire(Path(out))
+    try:
+        yield
+    finally:
+        lock_path(out).unlink(missing_ok=True)
+        os.close(fd)
+
+
+@contextmanager
+def guard_paths(
+    outputs: Sequence[Path], inputs: Sequence[Path], may_exist: bool = False
+) -> Iterator[None]:
+    """``check_outputs``, then hold every output's lock for the block."""
+    outputs = [Path(p) for p in outputs]
+    check_outputs(outputs, inputs, may_exist)
+    with ExitStack() as stack:
+        for out in outputs:
+            stack.enter_context(output_lock(out))
+        check_outputs(outputs, inputs, may_exist)  # again: another run may have just finished
+        yield
+
+
+def output_guard(cfg: Any, inputs: Sequence[Path] = ()) -> Any:
+    """``guard_paths`` for the paths ``cfg`` declares (plus ``inputs``); an existing output
+    is accepted when ``cfg.resume`` or ``cfg.overwrite`` is set."""
+    declared_inputs, outputs = declared_paths(cfg)
+    may_exist = bool(getattr(cfg, "resume", False) or getattr(cfg, "overwrite", False))
+    return guard_paths(outputs, [*declared_inputs, *inputs], may_exist)
+
+
+def guarded[F: Callable[..., Any]](fn: F) -> F:
+    """Run the entry function ``fn(cfg, ...)`` under ``output_guard(cfg)``."""
+
+    @functools.wraps(fn)
+    def run(cfg: Any, *args: Any, **kwargs: Any) -> Any:
+        with output_guard(cfg):
+            return fn(cfg, *args, **kwargs)
+
+    return run  # type: ignore[return-value]
