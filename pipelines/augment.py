@@ -43,6 +43,7 @@ from pipelines.feature_sources import (
     FeatureSource,
     make_feature_source,
 )
+from pipelines.guard import guarded, input_path, output_path
 from pipelines.merge import add_source_videos, copy_extras, merge_frame_shards
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
@@ -51,8 +52,8 @@ ENVIRONMENT_STATE = "observation.environment_state"
 
 @dataclass
 class AugmentConfig:
-    source: Path
-    out: Path
+    source: Path = input_path()
+    out: Path = output_path()
     feature_source: str = "handles"
     concat_state: bool = False
     as_environment_state: bool = False
@@ -268,6 +269,7 @@ def selected_episodes(
     return episodes
 
 
+@guarded
 def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None) -> AugmentReport:
     """Write ``cfg.out``: the source dataset plus the feature source's columns."""
     view = open_dataset(cfg.source)

@@ -264,10 +264,10 @@ def augment(
     Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
     continues an interrupted run of the same input and options."""
     from extractors.episode_features import Overrides
-    from pipelines.atomic import check_disjoint
     from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
     from pipelines.dataset_io import open_dataset
+    from pipelines.guard import check_config
 
     with user_errors():
         cfg = AugmentConfig(
@@ -286,7 +286,7 @@ def augment(
             ),
             allow_fidelity_error=allow_fidelity_error,
         )
-        check_disjoint(out, [source])  # before the progress bar: nothing starts
+        check_config(cfg)  # before the progress bar: nothing starts
         total = len(cfg.episodes or open_dataset(source).episodes)
         report = run_with_progress(
             "augment", total, lambda tick: run_augment(cfg, on_episodes=tick)
@@ -340,7 +340,10 @@ def view(
         Path, typer.Argument(help="A dataset folder (v3.0 or v2.1) or an eval run folder.")
     ],
     episode: Annotated[int, typer.Option(help="Episode to show (datasets).")] = 0,
-    rrd: Annotated[Path | None, typer.Option(help="Write a .rrd recording here.")] = None,
+    rrd: Annotated[
+        Path | None,
+        typer.Option(help="Write a .rrd recording here (must not exist; never inside PATH)."),
+    ] = None,
     spawn: Annotated[bool, typer.Option(help="Open a local Rerun viewer.")] = False,
     serve: Annotated[
         int | None,
@@ -704,7 +707,7 @@ def train(
         path = run_with_progress(
             f"lerobot-train {policy}", steps, lambda tick: train_policy(cfg, tick)
         )
-    except (TrainError, FileExistsError) as exc:
+    except (TrainError, ValueError, FileExistsError) as exc:
         _fail(str(exc))
     console.print(f"wrote {path}")
 
@@ -975,6 +978,7 @@ def track(
     ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
     corner of the top-left pixel."""
     from labelers.tracking.registry import describe_backends
+    from pipelines.guard import check_config, check_outputs
     from pipelines.shards import ResumeError, ShardError
     from pipelines.track import ClipSpec, TrackConfig
     from pipelines.track import track as run_track
@@ -995,6 +999,9 @@ def track(
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
         )
+        check_config(cfg)
+        if as_features is not None:  # the tracks written to OUT are read by --as-features
+            check_outputs([as_features], [source, out])
         with progress_bar() as bar:
             task = bar.add_task("track", total=None, status="")
             report = run_track(
@@ -1038,12 +1045,18 @@ def demo(
         int, typer.Option(min=6, help="Episodes of the demo dataset (the last 4 are held out).")
     ] = 16,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 2,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = True,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            help="Replace a folder an earlier demo wrote (any other existing folder is refused)."
+        ),
+    ] = True,
 ) -> None:
     """Run every pipeline on a dataset it collects itself and print a summary table."""
     from pipelines.demo import run_demo
 
-    run_demo(out, episodes=episodes, workers=workers, overwrite=overwrite)
+    with user_errors():
+        run_demo(out, episodes=episodes, workers=workers, overwrite=overwrite)
 
 
 if __name__ == "__main__":

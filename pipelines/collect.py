@@ -20,6 +20,7 @@ from pipelines.cards import write_card
 from pipelines.cli_types import cli_command
 from pipelines.dataset_io import DatasetError, open_dataset, read_video_frames, write_dataset
 from pipelines.extras import episode_dir, write_dataset_meta, write_episode_extras
+from pipelines.guard import guarded, output_path
 from pipelines.merge import merge_frame_shards
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
@@ -30,7 +31,7 @@ ROBOT_TYPE = "panda"
 
 @dataclass
 class CollectConfig:
-    out: Path
+    out: Path = output_path()
     episodes: int = 20
     seed: int = 0
     max_steps: int = 300
@@ -282,6 +283,7 @@ def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None =
     )
 
 
+@guarded
 def collect(
     cfg: CollectConfig, on_episodes: Callable[[int, int], None] | None = None
 ) -> CollectReport:

@@ -10,7 +10,6 @@ simulator ground truth, and inverse-dynamics labels of action-free episodes.
 
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,14 @@ from pathlib import Path
 from rich.table import Table
 
 from evaluators.sim_env import DoorEnvConfig
+from pipelines.atomic import (
+    OWNER_FILE,
+    NotOursError,
+    OutputExistsError,
+    claim,
+    owner,
+    remove_owned,
+)
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
 from pipelines.evaluate import (
@@ -27,6 +34,7 @@ from pipelines.evaluate import (
     eval_offline,
     eval_sim,
 )
+from pipelines.guard import output_lock
 from pipelines.progress import console, run_with_progress, wide_console
 from pipelines.query import format_table, query
 from pipelines.shards import ExecutorConfig
@@ -37,6 +45,7 @@ SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at
 ACT_STEPS = 1500  # lerobot-train steps of each ablation policy (about 30 s each here)
 ABLATION_EPISODES = 20  # sim seeds shared by both ablation policies
 TRACK_EPISODES = [0, 1, 2]
+DEMO_MARK = "demoforge demo"  # the owner marker's fingerprint in a demo folder
 
 
 @dataclass
@@ -64,21 +73,38 @@ class Stages:
 def run_demo(
     out: Path, episodes: int = 16, workers: int = 2, overwrite: bool = True
 ) -> list[StageResult]:
+    """Run every stage into ``out``: a new folder, or (``overwrite``) one an earlier demo made;
+    any other existing folder is refused, never deleted."""
     out = Path(out)
-    if out.exists() and overwrite:
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stages = Stages()
-    executor = ExecutorConfig(workers=workers)
-    dataset = collect_stage(stages, out, episodes, executor)
-    augmented = dataset_stages(stages, out, dataset, executor)
-    held_out = list(range(max(episodes - 4, 1), episodes))
-    evaluate_stages(stages, out, augmented, held_out, workers)
-    ablation_stages(stages, out, dataset, held_out, executor)
-    track_stage(stages, out, dataset, executor)
-    label_demo_stage(stages, out, dataset, workers)
+    with output_lock(out):
+        prepare_demo_folder(out, overwrite)
+        stages = Stages()
+        executor = ExecutorConfig(workers=workers)
+        dataset = collect_stage(stages, out, episodes, executor)
+        augmented = dataset_stages(stages, out, dataset, executor)
+        held_out = list(range(max(episodes - 4, 1), episodes))
+        evaluate_stages(stages, out, augmented, held_out, workers)
+        ablation_stages(stages, out, dataset, held_out, executor)
+        track_stage(stages, out, dataset, executor)
+        label_demo_stage(stages, out, dataset, workers)
     print_summary(stages.results)
     return stages.results
+
+
+def prepare_demo_folder(out: Path, overwrite: bool) -> None:
+    """Create ``out`` with the demo's owner marker; an existing one is replaced only when an
+    earlier demo made it (its marker says so) and ``overwrite`` is set."""
+    if out.exists() or out.is_symlink():
+        made = owner(out)
+        if made is None or made.get("fingerprint") != DEMO_MARK:
+            raise NotOursError(
+                f"{out} exists and was not made by demoforge demo (no demo {OWNER_FILE}); "
+                "it is left as it is: choose another --out"
+            )
+        if not overwrite:
+            raise OutputExistsError(f"{out} holds an earlier demo; pass --overwrite to replace it")
+        remove_owned(out, "an earlier demo")
+    claim(out, DEMO_MARK)
 
 
 def collect_stage(stages: Stages, out: Path, episodes: int, executor: ExecutorConfig) -> Path:

@@ -48,8 +48,10 @@ from evaluators.stats import (
     paired_difference_interval,
     wilson_interval,
 )
-from pipelines.atomic import atomic_output_dir, check_disjoint
+from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
+from pipelines.guard import guarded, input_path, output_path
+from pipelines.policy_io import policy_paths
 from pipelines.recordings import merge_recordings
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
@@ -60,8 +62,8 @@ class EvalError(ValueError):
 
 @dataclass
 class SimEvalConfig:
-    policy: str
-    out: Path
+    policy: str = input_path(parse=policy_paths)
+    out: Path = output_path()
     env: str = "door"
     episodes: int = 50
     seed: int = 1000
@@ -71,7 +73,9 @@ class SimEvalConfig:
     threshold: float = DEFAULT_THRESHOLD
     videos: int = 0
     rrd: bool = False
-    dataset: Path | None = None  # the dataset the policy was trained on (observation layout)
+    dataset: Path | None = input_path(
+        None
+    )  # the dataset the policy was trained on (observation layout)
     executor: str = "local"  # where shards run: local processes or ray
     ray_address: str | None = None
     resume: bool = False
@@ -275,6 +279,7 @@ def _validate_sim(cfg: SimEvalConfig):
     return policy, spec
 
 
+@guarded
 def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None = None) -> dict:
     """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds, as shards of seeds (see
     ``pipelines.shards``), and write the run folder. ``on_episodes(n, successes)`` is called
@@ -405,9 +410,9 @@ def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: Observat
 
 @dataclass
 class OfflineEvalConfig:
-    policy: str
-    dataset: Path
-    out: Path
+    policy: str = input_path(parse=policy_paths)
+    dataset: Path = input_path()
+    out: Path = output_path()
     episodes: list[int] | None = None
     # score episodes the checkpoint was trained on (flagged in the summary) instead of refusing
     allow_training_episodes: bool = False
@@ -652,11 +657,11 @@ def _check_action_width(policy, view: DatasetView) -> int:
     return width
 
 
+@guarded
 def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
     """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
     from pipelines.policy_io import make_policy
 
-    check_disjoint(Path(cfg.out), [Path(cfg.dataset)])
     view = open_dataset(cfg.dataset)
     episodes = cfg.episodes or [e.index for e in view.episodes]
     for ep in episodes:

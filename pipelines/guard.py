@@ -146,12 +146,22 @@ def guard_paths(
         yield
 
 
+def check_config(cfg: Any) -> None:
+    """``check_outputs`` for the paths ``cfg`` declares, without taking the locks (a command
+    line checks before it starts its progress bar)."""
+    inputs, outputs = declared_paths(cfg)
+    check_outputs(outputs, inputs, _may_exist(cfg))
+
+
+def _may_exist(cfg: Any) -> bool:
+    return bool(getattr(cfg, "resume", False) or getattr(cfg, "overwrite", False))
+
+
 def output_guard(cfg: Any, inputs: Sequence[Path] = ()) -> Any:
     """``guard_paths`` for the paths ``cfg`` declares (plus ``inputs``); an existing output
     is accepted when ``cfg.resume`` or ``cfg.overwrite`` is set."""
     declared_inputs, outputs = declared_paths(cfg)
-    may_exist = bool(getattr(cfg, "resume", False) or getattr(cfg, "overwrite", False))
-    return guard_paths(outputs, [*declared_inputs, *inputs], may_exist)
+    return guard_paths(outputs, [*declared_inputs, *inputs], _may_exist(cfg))
 
 
 def guarded[F: Callable[..., Any]](fn: F) -> F:

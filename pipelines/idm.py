@@ -15,14 +15,15 @@ from labelers.idm.infer import resize_frames
 from labelers.idm.model import resolve_device
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import DatasetError, DatasetView, open_dataset, read_video_frames
+from pipelines.guard import guarded, input_path, output_path
 
 CAMERA_PREFIX = "observation.images."
 
 
 @dataclass
 class IDMTrainConfig:
-    dataset: Path
-    out: Path
+    dataset: Path = input_path()
+    out: Path = output_path()
     camera: str | None = None
     frame_gap: int = 1
     val_episodes: list[int] | None = None
@@ -93,6 +94,7 @@ def split_episodes(view: DatasetView, val: list[int] | None) -> tuple[list[int],
     return train, sorted(val)
 
 
+@guarded
 def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None) -> dict:
     """Train on ``cfg.dataset`` and write the model folder ``cfg.out``; returns the metrics."""
     view = open_dataset(cfg.dataset)

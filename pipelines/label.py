@@ -31,6 +31,7 @@ from pipelines.dataset_io import (
     load_lerobot,
     open_dataset,
 )
+from pipelines.guard import guard_paths, guarded, input_path, output_path
 from pipelines.labels_source import ACTION_STD
 from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
 
@@ -94,11 +95,15 @@ def make_action_free(dataset: Path, out: Path) -> Path:
     """Write ``out``: a copy of ``dataset`` without its ``action`` column, through lerobot's
     ``dataset_tools.remove_feature`` (videos copied, not re-encoded), with ``extras/`` copied and
     the true actions in ``out/ground_truth/actions.parquet``."""
+    with guard_paths([Path(out)], [Path(dataset)]):
+        return _make_action_free(Path(dataset), Path(out))
+
+
+def _make_action_free(dataset: Path, out: Path) -> Path:
     from lerobot.datasets.dataset_tools import remove_feature
 
     from pipelines.idm import feature_names
 
-    dataset, out = Path(dataset), Path(out)
     view = open_dataset(dataset)
     if "action" not in view.features:
         raise DatasetError(f"{dataset}: the dataset has no action column to remove")
@@ -150,9 +155,9 @@ class LabelJob:
 
 @dataclass
 class LabelConfig:
-    source: Path
-    out: Path
-    idm: Path
+    source: Path = input_path()
+    out: Path = output_path()
+    idm: Path = input_path()
     camera: str | None = None
     device: str = "cpu"
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
@@ -410,6 +415,7 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
     return job, list(range(len(videos))), json.dumps(sizes, sort_keys=True)
 
 
+@guarded
 def label(
     cfg: LabelConfig,
     on_shard: Callable[[Shard, dict, bool], None] | None = None,
@@ -485,9 +491,9 @@ def reexecute(args: tuple) -> dict:
 
 @dataclass
 class ScoreConfig:
-    labeled: Path
-    ground_truth: Path
-    out: Path
+    labeled: Path = input_path()
+    ground_truth: Path = input_path()
+    out: Path = output_path()
     sim: bool = False
     workers: int = 1
     bootstrap: int = 1000
@@ -631,6 +637,7 @@ def _sim_summary(sim: dict[int, dict]) -> dict:
     return summary
 
 
+@guarded
 def score_labels(cfg: ScoreConfig) -> dict:
     """Score ``cfg.labeled`` against ``cfg.ground_truth`` (and in simulation with ``sim``);
     writes ``score.parquet`` (one row per episode; also as ``episodes.parquet`` so that
@@ -698,10 +705,10 @@ class LabelStageConfig:
     """Train an IDM on ``dataset`` (unless ``idm`` is given), collect ``held_episodes``
     action-free episodes from ``seed`` per visual shift in ``shifts``, label and score them."""
 
-    dataset: Path
-    out: Path
+    dataset: Path = input_path()
+    out: Path = output_path()
     val_episodes: list[int] | None = None
-    idm: Path | None = None
+    idm: Path | None = input_path(None)
     steps: int = 1500
     lr: float = 1e-3
     image_size: int = 48  # held-out R2 mean 0.62 at 48 px vs 0.40 at 32 (demo data, 1500 steps)
@@ -711,6 +718,7 @@ class LabelStageConfig:
     workers: int = 1
 
 
+@guarded
 def label_stage(cfg: LabelStageConfig) -> dict:
     """Returns ``{"idm": folder, "validation": metrics, "scores": {shift: summary}}``; every
     output goes under ``cfg.out`` (idm/, held_<shift>/, labeled_<shift>/, score_<shift>/)."""

@@ -25,6 +25,14 @@ def read_recorded_episode(dataset: Path, episode: int) -> RecordedEpisode:
     )
 
 
+def policy_paths(spec: str) -> list[Path]:
+    """The paths a policy spec reads: a ``lerobot:PATH`` checkpoint, a ``replay:`` dataset."""
+    kind, _, arg = spec.partition(":")
+    if kind == "replay" and arg.rsplit(":", 1)[-1].isdigit():
+        arg = arg.rpartition(":")[0]
+    return [Path(arg)] if kind in ("lerobot", "replay") and arg else []
+
+
 def make_policy(spec: str, trust_remote_code: bool = False):
     """The policy ``spec`` names, with pipelines' dataset readers."""
     return _make_policy(

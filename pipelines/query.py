@@ -351,7 +351,7 @@ def query(paths: list[Path | str], sql: str, allow_external_access: bool = False
 
 
 def check_output_path(out: Path, inputs: list[Path | str]) -> None:
-    """Refuse an ``out`` that is, or lies inside, one of the queried ``inputs``."""
+    """Refuse an ``out`` that is, or lies inside, one of the queried ``inputs``, or exists."""
     target = Path(out).resolve()
     for path in inputs:
         root = Path(path).resolve()
@@ -359,6 +359,8 @@ def check_output_path(out: Path, inputs: list[Path | str]) -> None:
             raise QueryError(
                 f"--out {out} is inside the queried {path}: write the result elsewhere"
             )
+    if Path(out).exists() or Path(out).is_symlink():
+        raise QueryError(f"--out {out} already exists; choose another file")
 
 
 def _nested(t: pa.DataType) -> bool:

@@ -41,6 +41,7 @@ from pipelines.dataset_io import (
     open_dataset,
     read_video_frames,
 )
+from pipelines.guard import check_outputs, guarded, input_path, output_path
 from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
@@ -54,8 +55,8 @@ class TrackError(ValueError):
 
 @dataclass
 class TrackConfig:
-    source: Path
-    out: Path
+    source: Path = input_path()
+    out: Path = output_path()
     camera: str | None = None
     clips: ClipSpec = field(default_factory=ClipSpec)
     grid: int = 20
@@ -541,6 +542,7 @@ def track_card(cfg: TrackConfig, job: TrackJob, summary: dict, fingerprint_: dic
     return "\n".join(lines) + "\n"
 
 
+@guarded
 def track(
     cfg: TrackConfig, on_shard: Callable[[Shard, dict, bool], None] | None = None
 ) -> TrackReport:
@@ -582,6 +584,7 @@ def write_track_features(
     path (see ``pipelines.tracks_source``)."""
     from pipelines.augment import AugmentConfig, augment
 
+    check_outputs([Path(out)], [Path(source), Path(tracks_dir)])
     if not (Path(source) / "meta" / "info.json").exists():
         raise TrackError(f"{source}: --as-features needs a LeRobot dataset, not a video folder")
     clips = pq.read_table(Path(tracks_dir) / "clips.parquet", columns=["camera"])

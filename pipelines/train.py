@@ -15,6 +15,7 @@ from pathlib import Path
 
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import VIDEO_BACKEND
+from pipelines.guard import guarded, input_path, output_path
 
 TINY_ACT = {
     "chunk_size": 10,
@@ -36,8 +37,8 @@ class TrainError(RuntimeError):
 
 @dataclass
 class TrainConfig:
-    dataset: Path
-    out: Path
+    dataset: Path = input_path()
+    out: Path = output_path()
     policy: str = "act"
     steps: int = 200
     batch_size: int = 8
@@ -91,6 +92,7 @@ def _steps_done(log: Path) -> int:
     return int(matches[-1][0]) if matches else 0
 
 
+@guarded
 def train_policy(cfg: TrainConfig, on_steps: Callable[[int], None] | None = None) -> Path:
     """Run lerobot-train; returns the checkpoint folder ``cfg.out`` (config.json,
     model.safetensors, pre/post-processors), written aside and renamed into place.

@@ -19,6 +19,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
+from pipelines.guard import output_guard, output_path
 
 HANDLE_KEYS = (
     "observation.handle_pos",
@@ -126,7 +127,7 @@ class Sink:
     """Where a recording goes: exactly one of a ``.rrd`` file, a spawned viewer, or the gRPC
     URL of a running server (``grpc_server``)."""
 
-    rrd: Path | None = None
+    rrd: Path | None = output_path(None)  # must not exist
     spawn: bool = False
     serve_url: str | None = None
 
@@ -183,9 +184,20 @@ def grpc_server(port: int, host: str = LOCALHOST, timeout_s: float = 20.0) -> It
 
 
 @contextmanager
-def recording(recording_id: str, sink: Sink, layout: rrb.Blueprint) -> Iterator[rr.RecordingStream]:
-    """A recording stream sent to ``sink``; a ``.rrd`` is written aside and renamed into
-    place once logging finished without error (and removed otherwise)."""
+def recording(
+    recording_id: str, sink: Sink, layout: rrb.Blueprint, inputs: list[Path]
+) -> Iterator[rr.RecordingStream]:
+    """A recording stream sent to ``sink``; a ``.rrd`` (which must not exist, nor overlap
+    ``inputs``) is written aside and renamed into place once logging finished without error
+    (and removed otherwise)."""
+    with output_guard(sink, inputs), _recording(recording_id, sink, layout) as rec:
+        yield rec
+
+
+@contextmanager
+def _recording(
+    recording_id: str, sink: Sink, layout: rrb.Blueprint
+) -> Iterator[rr.RecordingStream]:
     rec = rr.RecordingStream(application_id="demoforge", recording_id=recording_id)
     tmp = None
     if sink.rrd is not None:
@@ -214,7 +226,7 @@ def view_dataset(root: Path, episode: int = 0, sink: Sink = Sink()) -> dict[str,
     view.episode(episode)  # an episode that does not exist fails before anything is written
     has_handle = all(k in view.features for k in HANDLE_KEYS)
     with recording(
-        f"{Path(root).name}/episode_{episode}", sink, blueprint(view, has_handle)
+        f"{Path(root).name}/episode_{episode}", sink, blueprint(view, has_handle), [Path(root)]
     ) as rec:
         return log_episode(view, episode, rec)
 
@@ -266,7 +278,7 @@ def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
         )
     )
     counts = dict.fromkeys(series, 0)
-    with recording(f"eval/{run.name}", sink, layout) as rec:
+    with recording(f"eval/{run.name}", sink, layout, [run]) as rec:
         text = rr.TextDocument(json.dumps(summary, indent=2), media_type="text/markdown")
         rec.log("summary", text, static=True)
         for row in rows:
@@ -308,7 +320,8 @@ def view_labeled(
         collapse_panels=True,
     )
     rows: dict[str, int] = {}
-    with recording(f"{Path(root).name}/labels_{episode}", sink, layout) as rec:
+    inputs = [Path(root), Path(ground_truth)]
+    with recording(f"{Path(root).name}/labels_{episode}", sink, layout, inputs) as rec:
         for n in names:
             rec.log(
                 f"actions/{n}/true",
@@ -412,7 +425,10 @@ def view_track_clip(
     frames = _clip_frames(track_dir, clip)
     counts: dict[str, int] = {}
     with recording(
-        f"{track_dir.name}/{clip['clip_id']}", sink, rrb.Blueprint(rrb.Horizontal(*views))
+        f"{track_dir.name}/{clip['clip_id']}",
+        sink,
+        rrb.Blueprint(rrb.Horizontal(*views)),
+        [track_dir],
     ) as rec:
         for t in range(min(t_count, len(frames))):
             rec.set_time("frame_index", sequence=t)
