@@ -109,15 +109,22 @@ def check_disjoint(out: Path, inputs: list[Path]) -> None:
 LEFTOVER_KINDS = ("tmp", "work", "old")
 
 
-def remove_leftovers(out: Path) -> None:
-    """Remove the temporary siblings (``.OUT.tmp-*``, ``.OUT.work-*``, ``.OUT.old-*``) that a
-    killed run of ``out`` left behind; one this tool did not create is refused."""
+def leftovers(out: Path) -> list[Path]:
+    """The temporary sibling folders (``.OUT.tmp-*``, ``.OUT.work-*``, ``.OUT.old-*``) of
+    ``out`` (files of those names are never touched)."""
     out = Path(out)
     if not out.parent.is_dir():
-        return
-    for kind in LEFTOVER_KINDS:
-        for leftover in sorted(out.parent.glob(f".{glob.escape(out.name)}.{kind}-*")):
-            remove_owned(leftover, f"a leftover of an earlier run of {out}")
+        return []
+    pattern = f".{glob.escape(out.name)}.{{}}-*"
+    found = [p for kind in LEFTOVER_KINDS for p in out.parent.glob(pattern.format(kind))]
+    return sorted(p for p in found if p.is_dir() or p.is_symlink())
+
+
+def remove_leftovers(out: Path) -> None:
+    """Remove the temporary siblings that a killed run of ``out`` left behind; one this tool
+    did not create is refused."""
+    for leftover in leftovers(out):
+        remove_owned(leftover, f"a leftover of an earlier run of {out}")
 
 
 def write_text_atomic(path: Path, text: str) -> None:

@@ -158,6 +158,7 @@ def collect(
     from evaluators.visual_shift import VISUAL_SHIFTS
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
+    from pipelines.guard import check_config
 
     if env not in SUPPORTED_ENVS:
         _fail(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
@@ -185,6 +186,7 @@ def collect(
             resume=resume,
             shard_size=shard_size,
         )
+        check_config(cfg)
         report = run_with_progress(
             "collect", cfg.episodes, lambda tick: run_collect(cfg, on_episodes=tick)
         )
@@ -538,6 +540,7 @@ def eval_sim_cmd(
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
+    from pipelines.guard import check_config
 
     cfg = SimEvalConfig(
         policy=policy,
@@ -559,6 +562,7 @@ def eval_sim_cmd(
         placement=placement,
     )
     try:
+        check_config(cfg)
         summary = run_with_progress(
             f"eval {cfg.policy}", cfg.episodes, lambda tick: eval_sim(cfg, on_episodes=tick)
         )
@@ -603,6 +607,7 @@ def eval_offline_cmd(
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
+    from pipelines.guard import check_config
 
     cfg = OfflineEvalConfig(
         policy=policy,
@@ -612,6 +617,7 @@ def eval_offline_cmd(
         allow_training_episodes=allow_training_episodes,
     )
     try:
+        check_config(cfg)
         with progress_bar() as bar:
             total = len(cfg.episodes) if cfg.episodes else None
             task = bar.add_task(f"offline {policy}", total=total, status="")
@@ -692,6 +698,7 @@ def train(
     """Train a LeRobot policy with lerobot-train itself, offline on the CPU (no hub, no
     wandb, no pretrained backbone), for evaluation with lerobot:OUT/pretrained_model.
     lerobot-train's log is written to OUT/train_log.txt as it runs."""
+    from pipelines.guard import check_config
     from pipelines.train import TrainConfig, TrainError, train_policy
 
     cfg = TrainConfig(
@@ -704,6 +711,7 @@ def train(
         episodes=parse_episode_spec(episodes),
     )
     try:
+        check_config(cfg)
         path = run_with_progress(
             f"lerobot-train {policy}", steps, lambda tick: train_policy(cfg, tick)
         )
@@ -757,6 +765,7 @@ def idm_train_cmd(
     validation checkpoint of each member is kept. Writes model.safetensors, config.json,
     metrics.json and train_log.jsonl."""
     from labelers.idm import TrainSettings
+    from pipelines.guard import check_config
     from pipelines.idm import IDMTrainConfig, train_on_dataset
 
     if threads:
@@ -785,6 +794,7 @@ def idm_train_cmd(
         settings=settings,
     )
     try:
+        check_config(cfg)
         with progress_bar() as bar:
             task = bar.add_task("idm train", total=steps * ensemble, status="")
 
@@ -847,6 +857,7 @@ def label_cmd(
     dataset (videos copied) with action (the training dataset's names and order), action.std
     (ensemble spread, K > 1), provenance and the model's validation metrics on the card."""
     from labelers.idm import IDMLoadError
+    from pipelines.guard import check_config
     from pipelines.label import LabelConfig, label
     from pipelines.shards import ResumeError, ShardError
 
@@ -863,6 +874,7 @@ def label_cmd(
             shard_size=shard_size,
             threads=threads,
         )
+        check_config(cfg)
         with progress_bar() as bar:
             task = bar.add_task("label", total=None, status="")
             summaries = label(

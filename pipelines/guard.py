@@ -24,7 +24,16 @@ from dataclasses import MISSING, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from pipelines.atomic import LEFTOVER_KINDS, OutputExistsError, OverlapError, check_disjoint
+from pipelines.atomic import (
+    LEFTOVER_KINDS,
+    OWNER_FILE,
+    NotOursError,
+    OutputExistsError,
+    OverlapError,
+    check_disjoint,
+    leftovers,
+    owner,
+)
 
 ROLE = "role"
 INPUT, OUTPUT = "input", "output"
@@ -90,6 +99,20 @@ def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bo
                 )
         if not may_exist and (out.exists() or out.is_symlink()):
             raise OutputExistsError(f"{out} already exists; choose another output")
+        check_working_folders(out)
+
+
+def check_working_folders(out: Path) -> None:
+    """Refuse an ``OUT.partial`` or temporary sibling folder that this tool did not create (a
+    run would otherwise delete it)."""
+    partial = out.with_name(f"{out.name}.partial")
+    present = [partial] if partial.exists() or partial.is_symlink() else []
+    for path in present + leftovers(out):
+        if owner(path) is None:
+            raise NotOursError(
+                f"{path}: a run of {out} keeps its work there, but demoforge did not create it "
+                f"(no {OWNER_FILE}); it is left as it is: move or remove it yourself"
+            )
 
 
 def lock_path(out: Path) -> Path:
@@ -151,6 +174,9 @@ def check_config(cfg: Any) -> None:
     line checks before it starts its progress bar)."""
     inputs, outputs = declared_paths(cfg)
     check_outputs(outputs, inputs, _may_exist(cfg))
+    for out in outputs:
+        with output_lock(out):  # fails now, naming the holder, if another run writes it
+            pass
 
 
 def _may_exist(cfg: Any) -> bool:
