@@ -21,9 +21,10 @@ input redoes that episode's shard and keeps the others.
 
 ``resume=True`` skips shards whose marker matches the current fingerprint and whose files
 are those the marker lists (a changed or missing file redoes the shard, and says so), and
-refuses a partial or finished output of other work, naming the parameters that differ. A failed shard
-fails the run with its items named; every finished shard stays for the next ``--resume``.
-"""
+refuses a partial or finished output of other work, naming the parameters that differ. A
+failed shard fails the run with its items named; every finished shard stays for the next
+``--resume``. ``OUT.partial`` is deleted only when it holds this tool's owner marker
+(``pipelines.atomic``)."""
 
 from __future__ import annotations
 
@@ -38,12 +39,9 @@ from pathlib import Path
 from typing import Any
 
 from pipelines.atomic import (
-    OWNER_FILE,
-    NotOursError,
     OutputExistsError,
     atomic_output_dir,
     claim,
-    owner,
     remove_leftovers,
     remove_owned,
     write_text_atomic,
@@ -150,11 +148,6 @@ def _check_resumable(where: Path, recorded: dict, current: dict, what: str) -> N
 
 def _prepare_partial(partial: Path, fingerprint: dict, resume: bool) -> None:
     run_file = partial / RUN_FILE
-    if (partial.exists() or partial.is_symlink()) and owner(partial) is None:
-        raise NotOursError(
-            f"{partial}: this run keeps its unfinished work there, but demoforge did not create "
-            f"it (no {OWNER_FILE}); it is left as it is: move or remove it yourself"
-        )
     if partial.exists() and resume and run_file.exists():
         _check_resumable(
             partial,
