@@ -105,3 +105,22 @@ def test_ray_executor_gives_the_same_output(tmp_path):
     assert (tmp_path / "ray" / "squares.json").read_text() == (
         tmp_path / "local" / "squares.json"
     ).read_text()
+
+
+def test_a_changed_or_missing_shard_file_redoes_that_shard(tmp_path, caplog):
+    out, log, bad = tmp_path / "out", tmp_path / "log.txt", tmp_path / "bad.txt"
+    bad.write_text("7")
+    job = {"bad": str(bad), "log": str(log)}
+    with pytest.raises(ShardError):
+        run(out, job)
+    shards = tmp_path / "out.partial" / "shards"
+    (shards / "shard-00000" / "squares.json").write_text("[0, 1, 5]")  # same size, other bytes
+    (shards / "shard-00001" / "squares.json").unlink()
+    bad.unlink()
+    log.write_text("")
+    with caplog.at_level("WARNING", logger="pipelines.shards"):
+        run(out, job, resume=True)
+    assert sorted(log.read_text().split()) == ["shard-00000", "shard-00001", "shard-00002"]
+    assert "shard-00000: squares.json changed since the shard finished" in caplog.text
+    assert "shard-00001: squares.json is missing" in caplog.text
+    assert json.loads((out / "squares.json").read_text()) == [i * i for i in range(10)]
