@@ -58,6 +58,13 @@ def write_ground_truth(path: Path, view: DatasetView, names: list[str]) -> int:
     return table.num_rows
 
 
+def ground_truth_paths(path: Path) -> list[Path]:
+    """What a ground truth reads: the path and, for a dataset's ``ground_truth/actions.parquet``,
+    that dataset (an output inside it is refused too)."""
+    path = Path(path)
+    return [path, path.parent.parent] if path.parts[-2:] == GROUND_TRUTH.parts else [path]
+
+
 def read_ground_truth(path: Path) -> tuple[dict[int, np.ndarray], list[str]]:
     """``{episode: (T, A) float64 true actions in frame order}`` and the action names.
 
@@ -492,7 +499,7 @@ def reexecute(args: tuple) -> dict:
 @dataclass
 class ScoreConfig:
     labeled: Path = input_path()
-    ground_truth: Path = input_path()
+    ground_truth: Path = input_path(parse=ground_truth_paths)
     out: Path = output_path()
     sim: bool = False
     workers: int = 1

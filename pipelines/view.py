@@ -297,7 +297,7 @@ def view_labeled(
     per action dimension, one plot with the true and the predicted series overlaid
     (``actions/<name>/true``, ``actions/<name>/predicted``) on ``frame_index``; returns rows
     logged per entity path."""
-    from pipelines.label import read_ground_truth
+    from pipelines.label import ground_truth_paths, read_ground_truth
 
     view = open_dataset(root)
     if "action" not in view.features:
@@ -320,7 +320,7 @@ def view_labeled(
         collapse_panels=True,
     )
     rows: dict[str, int] = {}
-    inputs = [Path(root), Path(ground_truth)]
+    inputs = [Path(root), *ground_truth_paths(ground_truth)]
     with recording(f"{Path(root).name}/labels_{episode}", sink, layout, inputs) as rec:
         for n in names:
             rec.log(

@@ -169,6 +169,8 @@ def test_outputs_inside_inputs_are_refused(ds, tmp_path):
     score = ("label", "score", ds, "--ground-truth", truth, "--out")
     assert_refused(demoforge(*score, ds / "score"), "lies inside the input")
     assert_refused(demoforge(*score, truth / "score"), "lies inside the input")
+    actions = ("label", "score", ds, "--ground-truth", truth / "ground_truth" / "actions.parquet")
+    assert_refused(demoforge(*actions, "--out", truth / "score"), "lies inside the input")
     tracks = tmp_path / "tracks"
     result = demoforge("track", ds, tracks, "--as-features", tracks / "feat")
     assert_refused(result, "lies inside the input")
