@@ -45,6 +45,7 @@ from pipelines.feature_sources import (
     FeatureSource,
     make_feature_source,
 )
+from pipelines.guard import guarded, input_path, output_path
 from pipelines.merge import (
     add_source_videos,
     copy_extras,
@@ -58,8 +59,8 @@ ENVIRONMENT_STATE = "observation.environment_state"
 
 @dataclass
 class AugmentConfig:
-    source: Path
-    out: Path
+    source: Path = input_path()
+    out: Path = output_path()
     feature_source: str = "handles"
     concat_state: bool = False
     as_environment_state: bool = False
@@ -316,6 +317,7 @@ def selected_episodes(
     return episodes
 
 
+@guarded
 def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None) -> AugmentReport:
     """Write ``cfg.out``: the source dataset plus the feature source's columns."""
     view = open_dataset(cfg.source)

@@ -166,6 +166,7 @@ def collect(
     from evaluators.visual_shift import VISUAL_SHIFTS
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
+    from pipelines.guard import check_config
 
     if env not in SUPPORTED_ENVS:
         _fail(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
@@ -194,6 +195,7 @@ def collect(
             shard_size=shard_size,
             drop_failed=drop_failed,
         )
+        check_config(cfg)
         report = run_with_progress(
             "collect", cfg.episodes, lambda tick: run_collect(cfg, on_episodes=tick)
         )
@@ -282,10 +284,10 @@ def augment(
     continues an interrupted run of the same input and options."""
     from extractors.doors import HANDLE_POINTS
     from extractors.episode_features import Overrides
-    from pipelines.atomic import check_disjoint
     from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
     from pipelines.dataset_io import open_dataset
+    from pipelines.guard import check_config
 
     with user_errors():
         if handle_point not in HANDLE_POINTS:
@@ -312,7 +314,7 @@ def augment(
             ),
             allow_fidelity_error=allow_fidelity_error,
         )
-        check_disjoint(out, [source])  # before the progress bar: nothing starts
+        check_config(cfg)  # before the progress bar: nothing starts
         total = len(cfg.episodes or open_dataset(source).episodes)
         report = run_with_progress(
             "augment", total, lambda tick: run_augment(cfg, on_episodes=tick)
@@ -368,7 +370,10 @@ def view(
         Path, typer.Argument(help="A dataset folder (v3.0 or v2.1) or an eval run folder.")
     ],
     episode: Annotated[int, typer.Option(help="Episode to show (datasets).")] = 0,
-    rrd: Annotated[Path | None, typer.Option(help="Write a .rrd recording here.")] = None,
+    rrd: Annotated[
+        Path | None,
+        typer.Option(help="Write a .rrd recording here (must not exist; never inside PATH)."),
+    ] = None,
     spawn: Annotated[bool, typer.Option(help="Open a local Rerun viewer.")] = False,
     serve: Annotated[
         int | None,
@@ -563,6 +568,7 @@ def eval_sim_cmd(
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
+    from pipelines.guard import check_config
 
     cfg = SimEvalConfig(
         policy=policy,
@@ -584,6 +590,7 @@ def eval_sim_cmd(
         placement=placement,
     )
     try:
+        check_config(cfg)
         summary = run_with_progress(
             f"eval {cfg.policy}", cfg.episodes, lambda tick: eval_sim(cfg, on_episodes=tick)
         )
@@ -628,6 +635,7 @@ def eval_offline_cmd(
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
+    from pipelines.guard import check_config
 
     cfg = OfflineEvalConfig(
         policy=policy,
@@ -637,6 +645,7 @@ def eval_offline_cmd(
         allow_training_episodes=allow_training_episodes,
     )
     try:
+        check_config(cfg)
         with progress_bar() as bar:
             total = len(cfg.episodes) if cfg.episodes else None
             task = bar.add_task(f"offline {policy}", total=total, status="")
@@ -774,6 +783,7 @@ def train(
     No hub, no wandb, no pretrained backbone; evaluate the result with
     lerobot:OUT/pretrained_model. lerobot-train's log is written to OUT/train_log.txt as it
     runs. Options given explicitly override the preset's."""
+    from pipelines.guard import check_config
     from pipelines.train import (
         PRESETS,
         TrainConfig,
@@ -809,10 +819,11 @@ def train(
         policy_type, total, _, resolved = cfg.resolved()
         checked_policy_kwargs(policy_type, resolved)
     try:
+        check_config(cfg)
         path = run_with_progress(
             f"lerobot-train {policy_type}", total, lambda tick: train_policy(cfg, loss_ticker(tick))
         )
-    except (TrainError, FileExistsError) as exc:
+    except (TrainError, ValueError, FileExistsError) as exc:
         _fail(str(exc))
     console.print(f"wrote {path}", markup=False)
 
@@ -871,6 +882,7 @@ def idm_train_cmd(
     validation checkpoint of each member is kept. Writes model.safetensors, config.json,
     metrics.json and train_log.jsonl."""
     from labelers.idm import TrainSettings
+    from pipelines.guard import check_config
     from pipelines.idm import IDMTrainConfig, train_on_dataset
 
     if threads:
@@ -901,6 +913,7 @@ def idm_train_cmd(
             episodes=parse_episode_spec(episodes),
         )
     try:
+        check_config(cfg)
         with progress_bar() as bar:
             task = bar.add_task("idm train", total=steps * ensemble, status="")
 
@@ -970,6 +983,7 @@ def label_cmd(
     dataset (videos copied) with action (the training dataset's names and order), action.std
     (ensemble spread, K > 1), provenance and the model's validation metrics on the card."""
     from labelers.idm import IDMLoadError
+    from pipelines.guard import check_config
     from pipelines.label import LabelConfig, label
     from pipelines.shards import ResumeError, ShardError
 
@@ -987,6 +1001,7 @@ def label_cmd(
             threads=threads,
             annotated=parse_episode_spec(annotated) or [],
         )
+        check_config(cfg)
         with progress_bar() as bar:
             task = bar.add_task("label", total=None, status="")
             summaries = label(
@@ -1138,6 +1153,7 @@ def track(
     ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
     corner of the top-left pixel."""
     from labelers.tracking.registry import describe_backends
+    from pipelines.guard import check_config, check_outputs
     from pipelines.shards import ResumeError, ShardError
     from pipelines.track import ClipSpec, TrackConfig
     from pipelines.track import track as run_track
@@ -1158,6 +1174,9 @@ def track(
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
         )
+        check_config(cfg)
+        if as_features is not None:  # the tracks written to OUT are read by --as-features
+            check_outputs([as_features], [source, out])
         with progress_bar() as bar:
             task = bar.add_task("track", total=None, status="")
             report = run_track(
@@ -1201,12 +1220,18 @@ def demo(
         int, typer.Option(min=6, help="Episodes of the demo dataset (the last 4 are held out).")
     ] = 16,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 2,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing demo folder.")] = True,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            help="Replace a folder an earlier demo wrote (any other existing folder is refused)."
+        ),
+    ] = True,
 ) -> None:
     """Run every pipeline on a dataset it collects itself and print a summary table."""
     from pipelines.demo import run_demo
 
-    run_demo(out, episodes=episodes, workers=workers, overwrite=overwrite)
+    with user_errors():
+        run_demo(out, episodes=episodes, workers=workers, overwrite=overwrite)
 
 
 if __name__ == "__main__":

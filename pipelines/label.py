@@ -31,6 +31,7 @@ from pipelines.dataset_io import (
     load_lerobot,
     open_dataset,
 )
+from pipelines.guard import guard_paths, guarded, input_path, output_path
 from pipelines.labels_source import ACTION_STD
 from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
 
@@ -55,6 +56,13 @@ def write_ground_truth(path: Path, view: DatasetView, names: list[str]) -> int:
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
     return table.num_rows
+
+
+def ground_truth_paths(path: Path) -> list[Path]:
+    """What a ground truth reads: the path and, for a dataset's ``ground_truth/actions.parquet``,
+    that dataset (an output inside it is refused too)."""
+    path = Path(path)
+    return [path, path.parent.parent] if path.parts[-2:] == GROUND_TRUTH.parts else [path]
 
 
 def read_ground_truth(path: Path) -> tuple[dict[int, np.ndarray], list[str]]:
@@ -94,11 +102,15 @@ def make_action_free(dataset: Path, out: Path) -> Path:
     """Write ``out``: a copy of ``dataset`` without its ``action`` column, through lerobot's
     ``dataset_tools.remove_feature`` (videos copied, not re-encoded), with ``extras/`` copied and
     the true actions in ``out/ground_truth/actions.parquet``."""
+    with guard_paths([Path(out)], [Path(dataset)]):
+        return _make_action_free(Path(dataset), Path(out))
+
+
+def _make_action_free(dataset: Path, out: Path) -> Path:
     from lerobot.datasets.dataset_tools import remove_feature
 
     from pipelines.idm import feature_names
 
-    dataset, out = Path(dataset), Path(out)
     view = open_dataset(dataset)
     if "action" not in view.features:
         raise DatasetError(f"{dataset}: the dataset has no action column to remove")
@@ -151,9 +163,9 @@ class LabelJob:
 
 @dataclass
 class LabelConfig:
-    source: Path
-    out: Path
-    idm: Path
+    source: Path = input_path()
+    out: Path = output_path()
+    idm: Path = input_path()
     camera: str | None = None
     device: str = "cpu"
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
@@ -454,6 +466,7 @@ def _check_annotated(cfg: LabelConfig, source: Path, episodes: list[int]) -> Non
         raise LabelError(f"{source / GROUND_TRUTH}: no actions of annotated episodes {lacking}")
 
 
+@guarded
 def label(
     cfg: LabelConfig,
     on_shard: Callable[[Shard, dict, bool], None] | None = None,
@@ -535,15 +548,15 @@ def reexecute(args: tuple) -> dict:
 
 @dataclass
 class ScoreConfig:
-    labeled: Path
-    ground_truth: Path
-    out: Path
+    labeled: Path = input_path()
+    ground_truth: Path = input_path(parse=ground_truth_paths)
+    out: Path = output_path()
     sim: bool = False
     workers: int = 1
     bootstrap: int = 1000
     seed: int = 0
     episodes: list[int] | None = None  # the episodes to score (None: every labeled one)
-    follow_idm: Path | None = None  # with sim: also follow each video with this IDM
+    follow_idm: Path | None = input_path(None)  # with sim: also follow each video with it
 
 
 def bootstrap_intervals(
@@ -751,6 +764,7 @@ def _diagnostic_summary(rows: list[dict]) -> dict:
     return summary
 
 
+@guarded
 def score_labels(cfg: ScoreConfig) -> dict:
     """Score ``cfg.labeled`` against ``cfg.ground_truth`` (and in simulation with ``sim``);
     writes ``score.parquet`` (one row per episode; also as ``episodes.parquet`` so that

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from pipelines.atomic import atomic_output_dir
 from pipelines.dataset_io import VIDEO_BACKEND
+from pipelines.guard import guarded, input_path, output_path
 
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 NO_NETWORK = {"pretrained_backbone_weights": None}  # never fetch ImageNet weights
@@ -68,8 +69,8 @@ class TrainError(RuntimeError):
 
 @dataclass
 class TrainConfig:
-    dataset: Path
-    out: Path
+    dataset: Path = input_path()
+    out: Path = output_path()
     preset: str = "tiny-act"
     policy: str | None = None  # None: the preset's
     steps: int | None = None
@@ -172,6 +173,7 @@ def read_log_progress(log: Path) -> tuple[int, float | None]:
     return (int(steps[-1][0]) if steps else 0, float(losses[-1]) if losses else None)
 
 
+@guarded
 def thread_env(threads: int) -> dict[str, str]:
     """Environment that holds torch and its BLAS to ``threads`` threads (a shared machine is
     much slower with every thread: 0.13 s a tiny-ACT step with one, 1-2 s with all)."""
