@@ -215,3 +215,17 @@ def test_label_diagnostics_split_phases_at_the_true_grasp():
     assert d["phases"]["grasp"]["arm_mse"] == 0.0
     never = label_diagnostics(np.full((4, 3), -1.0), np.full((4, 3), -1.0), names)
     assert never["gripper_switch"]["offset_frames"] is None and "grasp" not in never["phases"]
+
+
+def test_binary_action_labels_are_snapped_to_their_training_values():
+    from labelers.idm.model import discrete_action_values, snap_discrete
+
+    train = np.array([[0.1, -1.0], [0.3, 1.0], [0.2, 1.0]])
+    discrete = discrete_action_values(train, ["dx", "gripper"])
+    assert discrete == {"gripper": [-1.0, 1.0]}  # dx takes three values: continuous
+    cfg = IDMConfig(action_names=["dx", "gripper"], camera="agentview", discrete_actions=discrete)
+    predicted = np.array([[0.25, 0.3], [0.05, -0.2], [0.0, 1.4]], dtype=np.float32)
+    snapped = snap_discrete(predicted, cfg)
+    np.testing.assert_array_equal(snapped[:, 1], [1.0, -1.0, 1.0])
+    np.testing.assert_array_equal(snapped[:, 0], predicted[:, 0])
+    assert IDMConfig.from_dict(cfg.to_dict()).discrete_actions == discrete

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import torch
 
-from labelers.idm.model import IDMConfig, InverseDynamicsModel
+from labelers.idm.model import IDMConfig, InverseDynamicsModel, snap_discrete
 
 
 class VideoTooShortError(ValueError):
@@ -113,6 +113,6 @@ def label_video(
         members.append(combine_windows(windows, num_frames) * std_a + mean_a)
     stacked = np.stack(members)
     mean, std = stacked.mean(axis=0), stacked.std(axis=0)
-    mean = np.concatenate([mean, mean[-1:]]).astype(np.float32)
+    mean = snap_discrete(np.concatenate([mean, mean[-1:]]), cfg).astype(np.float32)
     std = np.concatenate([std, std[-1:]]).astype(np.float32)
     return mean, std

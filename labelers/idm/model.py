@@ -57,6 +57,9 @@ class IDMConfig:
     state_names: list[str] = field(default_factory=list)
     normalisation: Normalisation | None = None
     ensemble: int = 1
+    # action name -> the (at most 2) values it takes in training, e.g. a gripper's -1 / +1:
+    # its labels are snapped to the nearest of them
+    discrete_actions: dict[str, list[float]] = field(default_factory=dict)
     version: int = CONFIG_VERSION
 
     @property
@@ -82,6 +85,28 @@ class IDMConfig:
         if cfg.version != CONFIG_VERSION:
             raise ValueError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
         return cfg
+
+
+def discrete_action_values(actions: np.ndarray, names: list[str]) -> dict[str, list[float]]:
+    """actions: (N, A) training actions, columns in ``names`` order. The dimensions that take
+    exactly two distinct values (a binary command such as a gripper's open / close), with
+    those values ascending."""
+    out = {}
+    for i, name in enumerate(names):
+        values = np.unique(np.asarray(actions[:, i], dtype=np.float64))
+        if len(values) == 2:
+            out[name] = values.tolist()
+    return out
+
+
+def snap_discrete(actions: np.ndarray, cfg: IDMConfig) -> np.ndarray:
+    """actions: (T, A) predicted actions in ``cfg.action_names`` order. A copy in which each
+    dimension of ``cfg.discrete_actions`` holds the nearest of its training values."""
+    out = np.array(actions, copy=True)
+    for name, values in cfg.discrete_actions.items():
+        i, v = cfg.action_names.index(name), np.asarray(values, dtype=out.dtype)
+        out[:, i] = v[np.abs(out[:, i : i + 1] - v[None, :]).argmin(axis=1)]
+    return out
 
 
 class ResidualBlock(nn.Module):

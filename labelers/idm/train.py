@@ -14,7 +14,13 @@ import torch
 
 from labelers.idm.infer import frames_to_tensor, label_video, resize_frames
 from labelers.idm.metrics import action_metrics
-from labelers.idm.model import IDMConfig, InverseDynamicsModel, Normalisation, build_model
+from labelers.idm.model import (
+    IDMConfig,
+    InverseDynamicsModel,
+    Normalisation,
+    build_model,
+    discrete_action_values,
+)
 
 
 @dataclass
@@ -128,7 +134,11 @@ def fit_normalisation(cfg: IDMConfig, train: list[Episode]) -> IDMConfig:
     """``cfg`` with the training set's action (and state) mean and std."""
     actions = np.concatenate([ep.actions for ep in train])
     states = np.concatenate([ep.states for ep in train]) if cfg.state_dim else None
-    return dataclasses.replace(cfg, normalisation=Normalisation.from_arrays(actions, states))
+    return dataclasses.replace(
+        cfg,
+        normalisation=Normalisation.from_arrays(actions, states),
+        discrete_actions=discrete_action_values(actions, cfg.action_names),
+    )
 
 
 def train_member(
