@@ -523,19 +523,24 @@ _SIM_ENVS: dict = {}
 def reexecute(args: tuple) -> dict:
     """Worker: execute ``actions`` (T, A) open-loop from an episode's saved state; returns
     success (the task criterion at the last frame), eef positions (T, 3) m, final openness."""
-    from evaluators.rollout import run_episode
-    from evaluators.sim_env import make_door_env
-
-    env_cfg, model_xml, initial_state, actions = args
-    if env_cfg not in _SIM_ENVS:
-        _SIM_ENVS[env_cfg] = make_door_env(env_cfg)
     from evaluators.policies.replay import RecordedEpisode, ReplayPolicy
 
+    env_cfg, model_xml, initial_state, actions = args
     recorded = RecordedEpisode(
         "labels", 0, np.asarray(actions), np.asarray(initial_state)[None], model_xml
     )
-    policy = ReplayPolicy(recorded)
-    steps = len(actions)
+    return execute_for(env_cfg, ReplayPolicy(recorded), len(actions))
+
+
+def execute_for(env_cfg, policy, steps: int) -> dict:
+    """Worker side: run ``policy`` (which resets the env to its episode's saved state) for
+    exactly ``steps`` frames on this process's env of ``env_cfg``; returns success (the task
+    criterion at the last frame), eef positions (steps, 3) m and the final openness."""
+    from evaluators.rollout import run_episode
+    from evaluators.sim_env import make_door_env
+
+    if env_cfg not in _SIM_ENVS:
+        _SIM_ENVS[env_cfg] = make_door_env(env_cfg)
     rollout = run_episode(
         _SIM_ENVS[env_cfg], env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False
     )

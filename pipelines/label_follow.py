@@ -12,8 +12,6 @@ import numpy as np
 from evaluators.sim_env import reset_to_state
 from pipelines.dataset_io import DatasetView
 
-_FOLLOW_ENVS: dict = {}
-
 
 class FollowPolicy:
     """Moves the env to an episode's saved model and first state at reset; then at step t
@@ -47,26 +45,15 @@ class FollowPolicy:
 
 
 def follow_episode(args: tuple) -> dict:
-    """Worker: follow one episode's video from its saved initial state; returns success and
-    the eef positions (T, 3) m. ``args``: (env config, IDM folder, camera, video frames,
+    """Worker: follow one episode's video from its saved initial state (see
+    ``pipelines.label.execute_for``). ``args``: (env config, IDM folder, camera, video frames,
     model XML, initial state)."""
-    from evaluators.rollout import run_episode
-    from evaluators.sim_env import make_door_env
     from labelers.idm import load_idm
+    from pipelines.label import execute_for
 
     env_cfg, idm, camera, video, model_xml, state = args
-    if env_cfg not in _FOLLOW_ENVS:
-        _FOLLOW_ENVS[env_cfg] = make_door_env(env_cfg)
     policy = FollowPolicy(load_idm(Path(idm)), camera, video, model_xml, state)
-    steps = len(video)
-    rollout = run_episode(
-        _FOLLOW_ENVS[env_cfg], env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False
-    )
-    return {
-        "success": rollout.success,
-        "eef": rollout.proprio[:, :3].astype(np.float64),
-        "final_openness": float(rollout.openness[-1]),
-    }
+    return execute_for(env_cfg, policy, len(video))
 
 
 def follow_jobs(view: DatasetView, episodes: list[int], idm: Path, env_cfg) -> list[tuple]:
