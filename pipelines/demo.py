@@ -237,7 +237,9 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
     console.print("policy data: record, train the IDM, label, train four policies", style="bold")
     result = run_downstream(cfg, say=lambda line: console.print(line, markup=False))
     root = Path(cfg.out)
-    stages.done("collect (policy data)", root / "videos", result.recorded.describe())
+    stages.done(  # this row's time is the whole run: recording, IDM, labels, 4 trainings
+        "policy data: record, IDM, train, eval", root / "videos", result.recorded.describe()
+    )
     stages.done("label (IDM)", root / "label_score", _label_figure(result.label_score))
     if result.sim_score:
         stages.done(

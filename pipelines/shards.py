@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -350,6 +351,21 @@ def _execute_job(args: tuple) -> dict:
 # --- executors --------------------------------------------------------------------------
 
 
+def die_with_parent(parent: int) -> None:
+    """Worker initializer: the kernel sends SIGTERM to this worker when the driver ``parent``
+    dies, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``), so no worker outlives its run; a
+    worker whose driver is already gone exits at once."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the pool's own shutdown remains
+        pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 class LocalExecutor:
     """This process for one worker, else spawned processes (MuJoCo's EGL contexts and torch
     do not survive a fork). Results stream back as jobs finish."""
@@ -369,7 +385,12 @@ class LocalExecutor:
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         context = mp.get_context("spawn")
-        with ProcessPoolExecutor(min(self.workers, len(jobs)), mp_context=context) as pool:
+        with ProcessPoolExecutor(
+            min(self.workers, len(jobs)),
+            mp_context=context,
+            initializer=die_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
             for future in as_completed(futures):
                 exc = future.exception()
