@@ -379,9 +379,22 @@ def view(
         int | None,
         typer.Option(help="Serve the recording over gRPC on this port (127.0.0.1 unless --host)."),
     ] = None,
+    web: Annotated[
+        bool,
+        typer.Option(
+            help="Serve Rerun's web viewer with the recording (open the printed URL); runs "
+            "until Ctrl-C."
+        ),
+    ] = False,
+    port: Annotated[int, typer.Option(help="HTTP port of the --web viewer page.")] = 9090,
+    grpc_port: Annotated[
+        int, typer.Option(help="gRPC port the --web page reads the recording from.")
+    ] = 9876,
     host: Annotated[
         str,
-        typer.Option(help="Address --serve listens on; anything but 127.0.0.1 exposes the data."),
+        typer.Option(
+            help="Address --serve and --web listen on; anything but 127.0.0.1 exposes the data."
+        ),
     ] = "127.0.0.1",
     ground_truth: Annotated[
         Path | None,
@@ -399,7 +412,7 @@ def view(
     the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
     run folder: per-episode success and door openness, and the run summary. For a track
     output: a clip with its tracks (visible green, occluded red, short tails) beside the
-    simulator ground truth."""
+    simulator ground truth. Every recording carries its layout (a Rerun blueprint)."""
     from contextlib import nullcontext
 
     from pipelines.dataset_io import DatasetError
@@ -410,14 +423,21 @@ def view(
         view_dataset,
         view_eval_run,
         view_track_clip,
+        web_server,
     )
 
-    if sum([rrd is not None, spawn, serve is not None]) != 1:
-        _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT")
+    if sum([rrd is not None, spawn, serve is not None, web]) != 1:
+        _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT, --web")
     is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
     is_track = (path / "clips.parquet").exists()
     try:
-        with grpc_server(serve, host) if serve is not None else nullcontext() as url:
+        server = (
+            grpc_server(serve, host)
+            if serve is not None
+            else (web_server(port, grpc_port, host) if web else nullcontext())
+        )
+        with server as served:
+            url = served.grpc_url if web else served
             sink = Sink(rrd, spawn, url)
             if ground_truth is not None:
                 from pipelines.view import view_labeled
@@ -432,7 +452,11 @@ def view(
             where = (
                 f"wrote {rrd}"
                 if rrd
-                else ("spawned viewer" if spawn else f"serving on {url} (rerun {url})")
+                else (
+                    "spawned viewer"
+                    if spawn
+                    else (f"serving on {url}" if web else f"serving on {url} (rerun {url})")
+                )
             )
             what = (
                 f"{max(rows.values(), default=0)} episodes"
@@ -446,8 +470,36 @@ def view(
             console.print(f"{where}: {what}, {len(rows)} entities", markup=False)
             if serve is not None:
                 typer.prompt("press enter to stop serving", default="", show_default=False)
+            if web:
+                _serve_until_interrupted(served)
     except (DatasetError, ServeError, ValueError, OSError) as exc:
         _fail(str(exc))
+
+
+def _serve_until_interrupted(viewer) -> None:
+    """Print where the web viewer is (here and through ssh) and wait for Ctrl-C (or SIGTERM:
+    both stop the server; a shell's background job otherwise ignores SIGINT)."""
+    import signal
+    import time
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+    console.print(f"open {viewer.page_url()}", markup=False, soft_wrap=True)
+    console.print(
+        f"from another machine: {viewer.ssh_command()}  then open {viewer.page_url('127.0.0.1')}",
+        markup=False,
+        soft_wrap=True,
+    )
+    console.print("press Ctrl-C to stop serving", markup=False)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        console.print("stopped", markup=False)
 
 
 @app.command()

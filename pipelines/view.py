@@ -38,22 +38,99 @@ def _names(view: DatasetView, key: str) -> list[str]:
     )
 
 
-def blueprint(view: DatasetView, has_handle: bool) -> rrb.Blueprint:
-    cameras = [
-        rrb.Spatial2DView(origin=key, name=key.rsplit(".", 1)[-1]) for key in view.video_keys
+def panels(timeline: str) -> tuple:
+    """Side panels of every layout: the time panel open on ``timeline`` (its stream tree names
+    every entity), the blueprint and selection panels folded away."""
+    return (
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="expanded", timeline=timeline),
+    )
+
+
+def _camera_views(video_keys: list[str]) -> list:
+    return [
+        rrb.Spatial2DView(origin=key, contents=[key], name=key.rsplit(".", 1)[-1])
+        for key in video_keys
     ]
-    series = [
-        rrb.TimeSeriesView(origin="state", name="observation.state"),
-        rrb.TimeSeriesView(origin="action", name="action"),
-    ]
+
+
+WORLD_PATHS = ("world/handle", "world/eef", "world/eef_to_handle")
+HINGE_PATH = "world/hinge_axis"
+
+
+def dataset_blueprint(
+    video_keys: list[str], series: list[str], has_handle: bool, has_hinge: bool
+) -> rrb.Blueprint:
+    """A dataset episode: the cameras, beside them the 3-D scene (handle, end effector, the
+    eef-to-handle arrow and the hinge axis) and the time series (``series`` of ``state``,
+    ``action``, then the door openness), every view naming its entity paths."""
+    names = {"state": "observation.state", "action": "action"}
+    plots = [rrb.TimeSeriesView(origin=p, contents=[p], name=names.get(p, p)) for p in series]
     columns: list = []
-    if cameras:
-        columns.append(rrb.Vertical(*cameras))
+    if video_keys:
+        columns.append(rrb.Vertical(*_camera_views(video_keys)))
     if has_handle:
-        columns.append(rrb.Spatial3DView(origin="world", name="world (m)"))
-        series.append(rrb.TimeSeriesView(origin="door", name="door openness"))
-    columns.append(rrb.Vertical(*series))
-    return rrb.Blueprint(rrb.Horizontal(*columns), collapse_panels=True)
+        world = [*WORLD_PATHS, *([HINGE_PATH] if has_hinge else [])]
+        columns.append(rrb.Spatial3DView(origin="world", contents=world, name="world (m)"))
+        plots.append(rrb.TimeSeriesView(origin="door", contents=["door"], name="door openness"))
+    columns.append(rrb.Vertical(*plots))
+    return rrb.Blueprint(rrb.Horizontal(*columns), *panels("frame_index"))
+
+
+def blueprint(view: DatasetView, has_handle: bool, has_hinge: bool | None = None) -> rrb.Blueprint:
+    """:func:`dataset_blueprint` for the episodes of ``view``."""
+    series = [
+        p for p, k in (("state", "observation.state"), ("action", "action")) if k in view.features
+    ]
+    has_hinge = has_handle and view.extras_dir.is_dir() if has_hinge is None else has_hinge
+    return dataset_blueprint(list(view.video_keys), series, has_handle, has_hinge)
+
+
+def eval_blueprint(series: list[str]) -> rrb.Blueprint:
+    """An eval run: one plot per per-episode number (``episodes/<name>``) on the ``episode``
+    timeline, beside the run summary."""
+    plots = [
+        rrb.TimeSeriesView(origin=f"episodes/{n}", contents=[f"episodes/{n}"], name=n)
+        for n in series
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Grid(*plots, name="per episode"),
+            rrb.TextDocumentView(origin="summary", contents=["summary"], name="summary"),
+            column_shares=[3, 1],
+        ),
+        *panels("episode"),
+    )
+
+
+def labeled_blueprint(video_keys: list[str], names: list[str]) -> rrb.Blueprint:
+    """A labeled episode: the cameras beside one plot per action dimension with its true and
+    predicted labels (``actions/<name>/true``, ``actions/<name>/predicted``)."""
+    plots = [
+        rrb.TimeSeriesView(
+            origin=f"actions/{n}", contents=[f"actions/{n}/true", f"actions/{n}/predicted"], name=n
+        )
+        for n in names
+    ]
+    columns = [rrb.Vertical(*_camera_views(video_keys))] if video_keys else []
+    return rrb.Blueprint(rrb.Horizontal(*columns, rrb.Grid(*plots)), *panels("frame_index"))
+
+
+TRACK_LAYERS = ("image", "visible", "occluded", "tails")  # entities under each track view
+
+
+def track_blueprint(backend: str, has_gt: bool) -> rrb.Blueprint:
+    """A track clip: the frames with the predicted tracks of ``backend`` and, side by side, the
+    simulator ground truth."""
+    origins = [("prediction", backend)] + (
+        [("ground_truth", "simulator ground truth")] if has_gt else []
+    )
+    views = [
+        rrb.Spatial2DView(origin=o, contents=[f"{o}/{layer}" for layer in TRACK_LAYERS], name=n)
+        for o, n in origins
+    ]
+    return rrb.Blueprint(rrb.Horizontal(*views), *panels("frame_index"))
 
 
 def _hinge(view: DatasetView, episode: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -147,18 +224,50 @@ def rerun_executable() -> Path:
     return Path(rerun_cli.__file__).parent / "rerun"
 
 
-def _wait_listening(host: str, port: int, server: subprocess.Popen, timeout_s: float) -> None:
+def _wait_listening(
+    host: str, ports: list[int], server: subprocess.Popen, what: str, timeout_s: float
+) -> None:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    waiting = list(ports)
+    while waiting and time.monotonic() < deadline:
         if server.poll() is not None:
             err = server.stderr.read().decode(errors="replace") if server.stderr else ""
-            raise ServeError(f"rerun --serve-grpc on {host}:{port} exited: {err.strip()[-400:]}")
+            raise ServeError(f"{what} on {host}:{ports} exited: {err.strip()[-400:]}")
         try:
-            socket.create_connection((host, port), timeout=0.2).close()
-            return
+            socket.create_connection((host, waiting[0]), timeout=0.2).close()
+            waiting.pop(0)
         except OSError:
             time.sleep(0.1)
-    raise ServeError(f"rerun --serve-grpc did not listen on {host}:{port} within {timeout_s:.0f} s")
+    if waiting:
+        raise ServeError(f"{what} did not listen on {host}:{waiting[0]} within {timeout_s:.0f} s")
+
+
+@contextmanager
+def _rerun_server(arguments: list[str], host: str, ports: list[int], timeout_s: float):
+    """The ``rerun`` binary run with ``arguments`` until the context exits; waits until it
+    listens on every port of ``ports``. Its log (stderr) goes to a temporary file, read back
+    for errors."""
+    import tempfile
+
+    what = f"rerun {' '.join(arguments[:1])}"
+    with tempfile.TemporaryFile() as log:
+        server = subprocess.Popen(
+            [str(rerun_executable()), *arguments], stdout=subprocess.DEVNULL, stderr=log
+        )
+        try:
+            try:
+                _wait_listening(host, ports, server, what, timeout_s)
+            except ServeError as exc:
+                log.seek(0)
+                raise ServeError(f"{exc}: {log.read().decode(errors='replace')[-400:]}") from None
+            yield
+        finally:
+            server.terminate()
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+                server.wait()
 
 
 @contextmanager
@@ -167,20 +276,81 @@ def grpc_server(port: int, host: str = LOCALHOST, timeout_s: float = 20.0) -> It
     otherwise: rerun-sdk's own ``serve_grpc`` binds every interface); yields the URL a
     recording connects to. The server keeps the data for viewers connecting later
     (``rerun rerun+http://HOST:PORT/proxy``) and is stopped on exit."""
-    command = [str(rerun_executable()), "--serve-grpc", "--bind", host, "--port", str(port)]
-    server = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        _wait_listening(host, port, server, timeout_s)
+    with _rerun_server(
+        ["--serve-grpc", "--bind", host, "--port", str(port)], host, [port], timeout_s
+    ):
         yield f"rerun+http://{host}:{port}/proxy"
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
-        if server.stderr:
-            server.stderr.close()
+
+
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+def _machine_name() -> str:
+    name = socket.getfqdn()
+    return socket.gethostname() if name.startswith("localhost") else name
+
+
+@dataclass(frozen=True)
+class WebViewer:
+    """Rerun's web viewer served over HTTP on ``host:web_port``, with the gRPC server its page
+    reads the recording from on ``host:grpc_port``."""
+
+    host: str
+    web_port: int
+    grpc_port: int
+
+    @property
+    def grpc_url(self) -> str:
+        """Where a recording is sent."""
+        return f"rerun+http://{self.host}:{self.grpc_port}/proxy"
+
+    def page_url(self, host: str | None = None) -> str:
+        """The page to open; ``host`` is the name the browser reaches this machine by (default:
+        the bound address, this machine's name when that is a wildcard)."""
+        from urllib.parse import quote
+
+        if host is None:
+            host = _machine_name() if self.host in WILDCARD_HOSTS else self.host
+        grpc = quote(f"rerun+http://{host}:{self.grpc_port}/proxy", safe="")
+        return f"http://{host}:{self.web_port}/?url={grpc}"
+
+    def ssh_command(self) -> str:
+        """The ``ssh -L`` line that forwards both ports from another machine; there,
+        ``page_url("127.0.0.1")`` opens the viewer."""
+        import getpass
+
+        target = LOCALHOST if self.host in WILDCARD_HOSTS else self.host
+        if ":" in target:
+            target = f"[{target}]"
+        forwards = " ".join(
+            f"-L {port}:{target}:{port}" for port in (self.web_port, self.grpc_port)
+        )
+        return f"ssh -N {forwards} {getpass.getuser()}@{_machine_name()}"
+
+
+@contextmanager
+def web_server(
+    web_port: int = 9090, grpc_port: int = 9876, host: str = LOCALHOST, timeout_s: float = 20.0
+) -> Iterator[WebViewer]:
+    """``rerun --serve-web``: Rerun's own web viewer (shipped in rerun-sdk) on
+    ``host:web_port`` and its gRPC server on ``host:grpc_port``, both bound to ``host`` only
+    (loopback unless told otherwise); stopped on exit. A recording sent to the yielded
+    viewer's ``grpc_url`` is kept for every page that connects later."""
+    arguments = [
+        "--serve-web",
+        "--bind",
+        host,
+        "--port",
+        str(grpc_port),
+        "--web-viewer-port",
+        str(web_port),
+    ]
+    if host not in (LOCALHOST, "localhost", "::1"):
+        # pages from this machine's other names may read the gRPC server (rerun allows only
+        # localhost origins by default)
+        arguments += ["--cors-allow-origin", f"http://*:{web_port}"]
+    with _rerun_server(arguments, host, [web_port, grpc_port], timeout_s):
+        yield WebViewer(host, web_port, grpc_port)
 
 
 @contextmanager
@@ -271,12 +441,7 @@ def view_eval_run(run: Path, sink: Sink = Sink()) -> dict[str, int]:
         for k, v in (rows[0].items() if rows else ())
         if k not in skip and isinstance(v, (bool, int, float))
     ]
-    layout = rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.TimeSeriesView(origin="episodes", name="per episode"),
-            rrb.TextDocumentView(origin="summary", name="summary"),
-        )
-    )
+    layout = eval_blueprint(series)
     counts = dict.fromkeys(series, 0)
     with recording(f"eval/{run.name}", sink, layout, [run]) as rec:
         text = rr.TextDocument(json.dumps(summary, indent=2), media_type="text/markdown")
@@ -310,15 +475,7 @@ def view_labeled(
         )
     predicted, true = view.column(episode, "action"), truth[episode]
     ep = view.episode(episode)
-    layout = rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                *[rrb.Spatial2DView(origin=k, name=k.rsplit(".", 1)[-1]) for k in view.video_keys]
-            ),
-            rrb.Grid(*[rrb.TimeSeriesView(origin=f"actions/{n}", name=n) for n in names]),
-        ),
-        collapse_panels=True,
-    )
+    layout = labeled_blueprint(list(view.video_keys), names)
     rows: dict[str, int] = {}
     inputs = [Path(root), *ground_truth_paths(ground_truth)]
     with recording(f"{Path(root).name}/labels_{episode}", sink, layout, inputs) as rec:
@@ -416,18 +573,16 @@ def view_track_clip(
 
     pred = np.stack([grid("x", np.float32), grid("y", np.float32)], -1)
     has_gt = table["gt_visible"].null_count < len(table)
-    views = [rrb.Spatial2DView(origin="prediction", name=f"{backend}")]
     if has_gt:
         gt = np.stack([grid("gt_x", np.float32), grid("gt_y", np.float32)], -1)
         gt_visible = np.nan_to_num(grid("gt_visible", np.float32)).astype(bool)
-        views.append(rrb.Spatial2DView(origin="ground_truth", name="simulator ground truth"))
     pred_visible = grid("visible", bool)
     frames = _clip_frames(track_dir, clip)
     counts: dict[str, int] = {}
     with recording(
         f"{track_dir.name}/{clip['clip_id']}",
         sink,
-        rrb.Blueprint(rrb.Horizontal(*views)),
+        track_blueprint(backend, has_gt),
         [track_dir],
     ) as rec:
         for t in range(min(t_count, len(frames))):

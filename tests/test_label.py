@@ -211,7 +211,7 @@ def test_cli_label_and_score(action_free, idm_model, tmp_path):
 
 def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path):
     from pipelines.view import Sink, view_labeled
-    from tests.test_view import _column, read_rrd
+    from tests.test_view import _column, read_blueprint, read_rrd
 
     rrd = tmp_path / "labels.rrd"
     view_labeled(labeled, 1, action_free, Sink(rrd=rrd))
@@ -224,6 +224,13 @@ def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path
         np.testing.assert_allclose(true_series.ravel(), truth[1][:, i], atol=1e-6)
         np.testing.assert_allclose(pred_series.ravel(), predicted[:, i], atol=1e-6)
     assert "/observation.images.agentview" in chunks
+    # laid out: the camera beside one plot per action dimension, true over predicted
+    views = read_blueprint(rrd)["views"]
+    assert views[0][2:] == ("observation.images.agentview", ("observation.images.agentview",))
+    assert views[1:] == sorted(
+        ("TimeSeries", n, f"actions/{n}", (f"actions/{n}/true", f"actions/{n}/predicted"))
+        for n in names
+    )
 
 
 SMALL_TRAIN = ["--steps", "20", "--val-every", "10", "--image-size", "16", "--channels", "8"]

@@ -158,7 +158,7 @@ def test_bad_input_is_named_and_nothing_is_written(door_dataset, tmp_path):
 def test_query_views_and_clip_view(tracked, tmp_path):
     from pipelines.query import query
     from pipelines.view import Sink, view_track_clip
-    from tests.test_view import read_rrd
+    from tests.test_view import read_blueprint, read_rrd
 
     cfg, _ = tracked
     # occlusion accuracy recomputed in SQL from the tracks equals the stored metric
@@ -181,6 +181,16 @@ def test_query_views_and_clip_view(tracked, tmp_path):
     assert {"/prediction/image", "/prediction/visible", "/ground_truth/occluded"} <= set(chunks)
     shown = sum(c.num_rows for c in chunks["/prediction/tails"])
     assert shown == 40
+    layers = ("image", "visible", "occluded", "tails")
+    assert read_blueprint(rrd)["views"] == [
+        ("2D", "lk-anchored", "prediction", tuple(f"prediction/{x}" for x in layers)),
+        (
+            "2D",
+            "simulator ground truth",
+            "ground_truth",
+            tuple(f"ground_truth/{x}" for x in layers),
+        ),
+    ]
     with pytest.raises(ValueError, match="no tracks of backend"):
         view_track_clip(cfg.out, None, "nope", Sink(rrd=tmp_path / "x.rrd"))
 

@@ -20,6 +20,38 @@ def read_rrd(path) -> dict[str, list]:
     return out
 
 
+def read_blueprint(path) -> dict:
+    """The blueprint a recording carries, read back with Rerun's reader: ``views`` (one
+    ``(class, name, origin, contents)`` per view, sorted), ``timeline`` (the time panel's) and
+    ``panels`` (state per panel)."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    fields: dict[str, dict] = {}
+    for chunk in reader.stream(store=store).collect().stream():
+        batch = chunk.to_record_batch()
+        values = {
+            n.split(":", 1)[1]: batch.column(n).to_pylist()[-1]
+            for n in batch.schema.names
+            if ":" in n
+        }
+        fields.setdefault(chunk.entity_path, {}).update(values)
+    views = [
+        (
+            v["class_identifier"][0],
+            v["display_name"][0],
+            v["space_origin"][0],
+            tuple(fields.get(f"{p}/ViewContents", {}).get("query", [])),
+        )
+        for p, v in fields.items()
+        if p.startswith("/view/") and "class_identifier" in v
+    ]
+    return {
+        "views": sorted(views),
+        "timeline": fields["/time_panel"]["timeline"][0],
+        "panels": {p.strip("/"): fields[p]["state"][0] for p in fields if p.endswith("_panel")},
+    }
+
+
 def _column(chunks, name: str, timeline: str = "frame_index") -> np.ndarray:
     """Values of component column ``name`` over ``chunks``, ordered by ``timeline``."""
     batches = [c.to_record_batch() for c in chunks]
@@ -75,6 +107,24 @@ def test_dataset_recording_round_trips(augmented_small, tmp_path):
     )
     axis = _column(chunks["/world/hinge_axis"], "Arrows3D:vectors")[:, 0]
     np.testing.assert_allclose(axis[:, 2], 0.3, atol=1e-6)  # robosuite's hinge axis is world +z
+    # the layout it carries: every logged entity in a view named for it, the stream tree open
+    layout = read_blueprint(rrd)
+    assert layout["views"] == [
+        ("2D", "agentview", "observation.images.agentview", ("observation.images.agentview",)),
+        (
+            "3D",
+            "world (m)",
+            "world",
+            ("world/handle", "world/eef", "world/eef_to_handle", "world/hinge_axis"),
+        ),
+        ("TimeSeries", "action", "action", ("action",)),
+        ("TimeSeries", "door openness", "door", ("door",)),
+        ("TimeSeries", "observation.state", "state", ("state",)),
+    ]
+    shown = {path for view in layout["views"] for path in view[3]}
+    assert {f"/{p}" for p in shown} == set(chunks)
+    assert layout["timeline"] == "frame_index"
+    assert layout["panels"] == {"time_panel": 3, "blueprint_panel": 2, "selection_panel": 2}
 
 
 def test_plain_dataset_has_no_world_view(door_dataset, tmp_path):
@@ -82,6 +132,11 @@ def test_plain_dataset_has_no_world_view(door_dataset, tmp_path):
     rows = view_dataset(door_dataset, 2, Sink(rrd=rrd))
     chunks = read_rrd(rrd)
     assert not any(p.startswith("/world") for p in chunks)
+    assert [v[2] for v in read_blueprint(rrd)["views"]] == [
+        "observation.images.agentview",
+        "action",
+        "state",
+    ]
     assert rows["state"] == open_dataset(door_dataset).episode(2).length
 
 
@@ -97,6 +152,11 @@ def test_eval_run_recording_and_evals_view(tmp_path):
     chunks = read_rrd(rrd)
     success = _column(chunks["/episodes/success"], "Scalars:scalars", "episode")
     assert success.reshape(-1).tolist() == [1.0, 1.0, 1.0]
+    layout = read_blueprint(rrd)
+    assert layout["timeline"] == "episode"
+    assert ("TextDocument", "summary", "summary", ("summary",)) in layout["views"]
+    plotted = {v[3] for v in layout["views"] if v[0] == "TimeSeries"}
+    assert plotted == {(p.lstrip("/"),) for p in chunks}
     # the rollouts themselves, as eval sim --rrd wrote them
     rollouts = read_rrd(run / "eval.rrd")
     assert {"/episodes/000/door_openness", "/episodes/002/door_openness"} <= set(rollouts)

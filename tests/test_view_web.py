@@ -1,0 +1,241 @@
+"""``demoforge view --web`` (issue 20) in a real browser: the command serves an episode with
+Rerun's own web viewer, headless Chromium (software WebGL, SwiftShader) loads the page it
+prints, connects to the data and draws it; the screenshot is kept in
+``runs/test-artifacts/view_web.png``. The viewer draws into a WebGL canvas, so the page has no
+DOM text: what it received is read through the viewer's own JavaScript handle (active
+recording id, the ``frame_index`` range) and what it drew is compared, pixel by pixel, with
+the same viewer page before any data connection. The layout the recording carries (its
+blueprint) is read back from the server by a second ``rerun`` client. Both servers listen on
+loopback only: connections to this machine's other addresses are refused."""
+
+from __future__ import annotations
+
+import io
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from rerun.experimental import RrdReader
+
+from pipelines.dataset_io import open_dataset
+from pipelines.view import rerun_executable
+from tests.browser import Browser, chromium_executable, save
+from tests.test_trust_view import _free_port, _listening_addresses
+
+# the page shows its canvas once the viewer (WebAssembly) has started
+STARTED = "document.getElementById('the_canvas_id').classList.contains('visible')"
+ARTIFACTS = Path(__file__).resolve().parents[1] / "runs" / "test-artifacts"
+
+
+def _demoforge() -> list[str]:
+    script = Path(sys.executable).parent / "demoforge"
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, "-c", "from pipelines.cli import app; app()"]
+
+
+def _read_until(process: subprocess.Popen, marker: str, timeout_s: float) -> str:
+    """Output of ``process`` up to the line holding ``marker``."""
+    out, deadline = "", time.monotonic() + timeout_s
+    while marker not in out:
+        left = deadline - time.monotonic()
+        if process.poll() is not None or left <= 0:
+            raise AssertionError(f"view --web did not print {marker!r}:\n{out}")
+        ready, _, _ = select.select([process.stdout], [], [], min(left, 1.0))
+        if ready:
+            out += os.read(process.stdout.fileno(), 65536).decode(errors="replace")
+    return out
+
+
+def _stop(process: subprocess.Popen) -> str:
+    """Ctrl-C to the command; its whole process group is killed if it does not stop."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    rest = process.stdout.read().decode(errors="replace")
+    process.stdout.close()
+    return rest
+
+
+def _other_addresses() -> list[str]:
+    """This machine's non-loopback IP addresses."""
+    found: set[str] = set()
+    try:
+        found |= set(
+            subprocess.run(["hostname", "-I"], capture_output=True, text=True).stdout.split()
+        )
+    except OSError:
+        pass
+    for family, probe in ((socket.AF_INET, "192.0.2.1"), (socket.AF_INET6, "2001:db8::1")):
+        try:
+            with socket.socket(family, socket.SOCK_DGRAM) as s:
+                s.connect((probe, 9))  # no packet is sent: this only picks the route
+                found.add(s.getsockname()[0])
+        except OSError:
+            pass
+    return sorted(a for a in found if not a.startswith(("127.", "::1")) and a != "::")
+
+
+def _refused(address: str, port: int) -> bool:
+    family = socket.AF_INET6 if ":" in address else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.settimeout(3)
+        try:
+            s.connect((address, port))
+        except ConnectionRefusedError:
+            return True
+        except OSError:  # unreachable, timed out: not served there either
+            return True
+    return False
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def _drawn(page, baseline: np.ndarray, timeout_s: float) -> tuple[bytes, float]:
+    """A screenshot once the page differs from ``baseline`` and two in a row agree (the viewer
+    finished drawing); with the fraction of pixels that differ from the baseline."""
+    deadline, previous = time.monotonic() + timeout_s, None
+    while True:
+        png = page.screenshot()
+        now = _pixels(png)
+        changed = float(np.mean(np.any(np.abs(now - baseline) > 24, axis=-1)))
+        if previous is not None and changed > 0.2 and np.array_equal(now, previous):
+            return png, changed
+        if time.monotonic() > deadline:
+            return png, changed
+        previous = now
+        time.sleep(1.0)
+
+
+def _served_blueprint(grpc_port: int, timeout_s: float = 20.0) -> set[str]:
+    """Entity paths of the views in the blueprint the gRPC server hands a new client."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "received.rrd"
+        saver = subprocess.Popen(
+            [str(rerun_executable()), f"rerun+http://127.0.0.1:{grpc_port}/proxy", "--save", path],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            deadline, contents = time.monotonic() + timeout_s, set()
+            while not contents and time.monotonic() < deadline:
+                time.sleep(0.5)
+                try:
+                    reader = RrdReader(path)
+                    for store in reader.blueprints():
+                        for chunk in reader.stream(store=store).collect().stream():
+                            batch = chunk.to_record_batch()
+                            if "ViewContents:query" in batch.schema.names:
+                                for query in batch.column("ViewContents:query").to_pylist():
+                                    contents |= set(query or [])
+                except Exception:  # noqa: BLE001 - the file is still being written
+                    contents = set()
+        finally:
+            saver.terminate()
+            saver.wait(timeout=10)
+    return contents
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_view_web_draws_the_episode_in_headless_chromium(door_dataset):
+    """Served with ``view --web``, loaded in headless Chromium: the viewer connects, receives
+    the episode (all its frames) and its layout, and draws it (WebGL through SwiftShader works
+    here; a blank or unchanged page fails). The servers are reachable on loopback only."""
+    chromium_executable()  # fails with "run `make test`" when chromium is missing
+    web_port, grpc_port = _free_port(), _free_port()
+    length = open_dataset(door_dataset).episode(0).length
+    command = [
+        *_demoforge(),
+        "view",
+        str(door_dataset),
+        "--episode",
+        "0",
+        "--web",
+        "--port",
+        str(web_port),
+        "--grpc-port",
+        str(grpc_port),
+    ]
+    server = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "COLUMNS": "400"},
+        start_new_session=True,
+    )
+    try:
+        said = _read_until(server, "Ctrl-C", timeout_s=60)
+        lines = {line.split(" ", 1)[0]: line for line in said.splitlines() if " " in line}
+        page_url = lines["open"].split(" ", 1)[1].strip()
+        assert page_url.startswith(f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp"), said
+        assert f"-L {web_port}:127.0.0.1:{web_port}" in said, said
+        assert f"-L {grpc_port}:127.0.0.1:{grpc_port}" in said, said
+
+        # loopback only: bound to 127.0.0.1, refused on every other address of this machine
+        for port in (web_port, grpc_port):
+            assert _listening_addresses(port) == {"0100007F"}, port
+            for address in _other_addresses():
+                assert _refused(address, port), f"{address}:{port} accepted a connection"
+
+        with Browser(1280, 800) as browser:
+            page = browser.new_page()
+            # the baseline: the same viewer page, started, with no data connection
+            page.navigate(f"http://127.0.0.1:{web_port}/")
+            page.wait_for(STARTED, timeout_s=60)
+            time.sleep(2)
+            empty_png = page.screenshot()
+            save(empty_png, ARTIFACTS / "view_web_empty.png")
+
+            page.navigate(page_url)
+            page.wait_for(STARTED, timeout_s=60)
+            # the page keeps its viewer handle in a local variable: reach it through DevTools
+            assert page.expose_instances("wasm_bindgen.WebHandle.prototype", "_viewers") == 1
+            recording = page.wait_for("window._viewers[0].get_active_recording_id()", 30)
+            assert recording == f"{door_dataset.name}/episode_0"
+            time_range = page.wait_for(
+                f"(() => {{ const r = window._viewers[0].get_timeline_time_range("
+                f"{recording!r}, 'frame_index'); return r && r.max === {length - 1} && r; }})()",
+                timeout_s=30,
+            )
+            assert time_range["min"] == 0, time_range
+            viewer = "window._viewers[0]"
+            assert page.evaluate(f"{viewer}.get_active_timeline({recording!r})") == "frame_index"
+            assert not page.evaluate(f"{viewer}.has_panicked()")
+            png, changed = _drawn(page, _pixels(empty_png), timeout_s=20)
+            save(png, ARTIFACTS / "view_web.png")
+        assert changed > 0.2, (
+            f"the viewer drew nothing over its empty page ({changed:.1%} of pixels changed); "
+            f"see {ARTIFACTS / 'view_web.png'}"
+        )
+        pixels = _pixels(png)
+        # the camera view (left of the layout) shows the 48 px frames, not a flat panel
+        camera = pixels[60:600, 20:600]
+        assert len(np.unique(camera.reshape(-1, 3), axis=0)) > 100, "camera view is flat"
+
+        # the layout is served with the data: every view names its entities
+        assert _served_blueprint(grpc_port) == {
+            "observation.images.agentview",
+            "state",
+            "action",
+        }
+    finally:
+        rest = _stop(server)
+    assert server.returncode == 0, rest
+    assert "stopped" in rest
+    for port in (web_port, grpc_port):
+        assert _listening_addresses(port) == set(), f"port {port} still served after Ctrl-C"
