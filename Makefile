@@ -10,7 +10,7 @@ export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: setup lock demo test lint bench clean
+.PHONY: setup browser lock demo test lint bench clean
 
 setup: $(STAMP)
 
@@ -42,7 +42,15 @@ lock: setup
 demo: setup
 	$(VENV)/bin/demoforge demo --out runs/demo
 
-test: setup
+# Headless Chromium for the browser test of `view --web` (tests/test_view_web.py): Debian's
+# package, installed when missing (as root, e.g. in CI; otherwise through sudo). Only the
+# tests need it, not `make demo`.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$SUDO apt-get update && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y chromium; }
+
+test: setup browser
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest
 
