@@ -129,6 +129,7 @@ class Browser:
                 "--no-default-browser-check",
                 "--disable-extensions",
                 "--disable-background-networking",
+                "--no-proxy-server",
                 f"--window-size={self.width},{self.height}",
                 f"--user-data-dir={self._profile.name}",
                 "--remote-debugging-pipe",

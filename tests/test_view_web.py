@@ -19,6 +19,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -151,20 +153,16 @@ def _served_blueprint(grpc_port: int, timeout_s: float = 20.0) -> set[str]:
     return contents
 
 
-@pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_view_web_draws_the_episode_in_headless_chromium(door_dataset):
-    """Served with ``view --web``, loaded in headless Chromium: the viewer connects, receives
-    the episode (all its frames) and its layout, and draws it (WebGL through SwiftShader works
-    here; a blank or unchanged page fails). The servers are reachable on loopback only."""
-    chromium_executable()  # fails with "run `make test`" when chromium is missing
+@contextmanager
+def _view_web(*arguments: str) -> Iterator[tuple[str, str, int, int]]:
+    """``demoforge view ARGUMENTS --web`` in a subprocess on free ports, until it printed how
+    to reach it; yields (its output, the page URL, web port, gRPC port). Stopped with Ctrl-C on
+    exit, which must end it cleanly and free both ports."""
     web_port, grpc_port = _free_port(), _free_port()
-    length = open_dataset(door_dataset).episode(0).length
     command = [
         *_demoforge(),
         "view",
-        str(door_dataset),
-        "--episode",
-        "0",
+        *arguments,
         "--web",
         "--port",
         str(web_port),
@@ -179,13 +177,30 @@ def test_view_web_draws_the_episode_in_headless_chromium(door_dataset):
         start_new_session=True,
     )
     try:
-        said = _read_until(server, "Ctrl-C", timeout_s=60)
+        said = _read_until(server, "Ctrl-C", timeout_s=90)
         lines = {line.split(" ", 1)[0]: line for line in said.splitlines() if " " in line}
         page_url = lines["open"].split(" ", 1)[1].strip()
         assert page_url.startswith(f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp"), said
         assert f"-L {web_port}:127.0.0.1:{web_port}" in said, said
         assert f"-L {grpc_port}:127.0.0.1:{grpc_port}" in said, said
+        yield said, page_url, web_port, grpc_port
+    finally:
+        rest = _stop(server)
+    assert server.returncode == 0, rest
+    assert "stopped" in rest
+    for port in (web_port, grpc_port):
+        assert _listening_addresses(port) == set(), f"port {port} still served after Ctrl-C"
 
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_view_web_draws_the_episode_in_headless_chromium(door_dataset):
+    """Served with ``view --web``, loaded in headless Chromium: the viewer connects, receives
+    the episode (all its frames) and its layout, and draws it (WebGL through SwiftShader works
+    here; a blank or unchanged page fails). The servers are reachable on loopback only (where
+    this machine has no other address, the bound address alone is checked)."""
+    chromium_executable()  # fails with "run `make test`" when chromium is missing
+    length = open_dataset(door_dataset).episode(0).length
+    with _view_web(str(door_dataset), "--episode", "0") as (said, page_url, web_port, grpc_port):
         # loopback only: bound to 127.0.0.1, refused on every other address of this machine
         for port in (web_port, grpc_port):
             assert _listening_addresses(port) == {"0100007F"}, port
@@ -233,9 +248,46 @@ def test_view_web_draws_the_episode_in_headless_chromium(door_dataset):
             "state",
             "action",
         }
-    finally:
-        rest = _stop(server)
-    assert server.returncode == 0, rest
-    assert "stopped" in rest
-    for port in (web_port, grpc_port):
-        assert _listening_addresses(port) == set(), f"port {port} still served after Ctrl-C"
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_view_web_serves_an_eval_run_with_its_layout(tmp_path):
+    """Every mode goes through the same server: an eval run served with ``--web`` gives the
+    viewer page over HTTP and, to a client of its gRPC server, the per-episode plots' layout."""
+    from urllib.request import ProxyHandler, build_opener
+
+    from pipelines.evaluate import SimEvalConfig, eval_sim
+
+    run = tmp_path / "run"
+    eval_sim(SimEvalConfig(policy="zero", out=run, episodes=2, max_steps=5))
+    with _view_web(str(run)) as (said, page_url, web_port, grpc_port):
+        assert "2 episodes" in said
+        with build_opener(ProxyHandler({})).open(page_url, timeout=10) as page:
+            assert "<title>Rerun Viewer</title>" in page.read().decode()
+        contents = _served_blueprint(grpc_port)
+        assert "summary" in contents and "episodes/success" in contents
+
+
+def test_web_server_listens_elsewhere_only_with_host():
+    from pipelines.view import web_server
+
+    web_port, grpc_port = _free_port(), _free_port()
+    with web_server(web_port, grpc_port, host="0.0.0.0") as viewer:
+        assert _listening_addresses(web_port) == {"00000000"}
+        assert _listening_addresses(grpc_port) == {"00000000"}
+        assert f"-L {web_port}:127.0.0.1:{web_port}" in viewer.ssh_command()
+        assert viewer.page_url("127.0.0.1") == (
+            f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+        )
+        assert "0.0.0.0" not in viewer.page_url()  # a wildcard is no address to open
+    assert _listening_addresses(web_port) == _listening_addresses(grpc_port) == set()
+
+
+def test_web_is_one_of_the_sinks(door_dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+
+    out = tmp_path / "x.rrd"
+    result = CliRunner().invoke(app, ["view", str(door_dataset), "--web", "--rrd", str(out)])
+    assert result.exit_code == 2 and "--web" in result.output and not out.exists()
