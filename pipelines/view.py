@@ -60,11 +60,16 @@ HINGE_PATH = "world/hinge_axis"
 
 
 def dataset_blueprint(
-    video_keys: list[str], series: list[str], has_handle: bool, has_hinge: bool
+    video_keys: list[str],
+    series: list[str],
+    has_handle: bool,
+    has_hinge: bool,
+    eye: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> rrb.Blueprint:
     """A dataset episode: the cameras, beside them the 3-D scene (handle, end effector, the
-    eef-to-handle arrow and the hinge axis) and the time series (``series`` of ``state``,
-    ``action``, then the door openness), every view naming its entity paths."""
+    eef-to-handle arrow and the hinge axis; seen from ``eye`` = (position, look target) when
+    given) and the time series (``series`` of ``state``, ``action``, then the door openness),
+    every view naming its entity paths."""
     names = {"state": "observation.state", "action": "action"}
     plots = [rrb.TimeSeriesView(origin=p, contents=[p], name=names.get(p, p)) for p in series]
     columns: list = []
@@ -72,19 +77,48 @@ def dataset_blueprint(
         columns.append(rrb.Vertical(*_camera_views(video_keys)))
     if has_handle:
         world = [*WORLD_PATHS, *([HINGE_PATH] if has_hinge else [])]
-        columns.append(rrb.Spatial3DView(origin="world", contents=world, name="world (m)"))
+        controls = (
+            rrb.EyeControls3D(position=eye[0], look_target=eye[1], eye_up=(0.0, 0.0, 1.0))
+            if eye is not None
+            else None
+        )
+        columns.append(
+            rrb.Spatial3DView(
+                origin="world", contents=world, name="world (m)", eye_controls=controls
+            )
+        )
         plots.append(rrb.TimeSeriesView(origin="door", contents=["door"], name="door openness"))
     columns.append(rrb.Vertical(*plots))
     return rrb.Blueprint(rrb.Horizontal(*columns), *panels("frame_index"))
 
 
-def blueprint(view: DatasetView, has_handle: bool, has_hinge: bool | None = None) -> rrb.Blueprint:
-    """:func:`dataset_blueprint` for the episodes of ``view``."""
+EYE_DIRECTION = np.array([-1.0, -0.8, 0.7]) / np.linalg.norm([-1.0, -0.8, 0.7])
+
+
+def scene_eye(view: DatasetView, episode: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where the 3-D view first looks from and at: the middle of the handle's and the end
+    effector's path, from behind the robot (-x), to its right and above, far enough to see
+    both paths and the hinge beside them."""
+    handle = view.column(episode, "observation.handle_pos").reshape(-1, 3)
+    eef = handle - view.column(episode, "observation.handle_to_eef_pos").reshape(-1, 3)
+    points = np.concatenate([handle, eef])
+    low, high = points.min(axis=0), points.max(axis=0)
+    target = (low + high) / 2
+    radius = max(0.4, float(np.linalg.norm(high - low)) / 2)
+    return target + 2.2 * radius * EYE_DIRECTION, target
+
+
+def blueprint(
+    view: DatasetView, has_handle: bool, has_hinge: bool | None = None, episode: int | None = None
+) -> rrb.Blueprint:
+    """:func:`dataset_blueprint` for the episodes of ``view`` (the 3-D eye set for
+    ``episode`` when given)."""
     series = [
         p for p, k in (("state", "observation.state"), ("action", "action")) if k in view.features
     ]
     has_hinge = has_handle and view.extras_dir.is_dir() if has_hinge is None else has_hinge
-    return dataset_blueprint(list(view.video_keys), series, has_handle, has_hinge)
+    eye = scene_eye(view, episode) if has_handle and episode is not None else None
+    return dataset_blueprint(list(view.video_keys), series, has_handle, has_hinge, eye)
 
 
 def eval_blueprint(series: list[str]) -> rrb.Blueprint:
@@ -396,7 +430,10 @@ def view_dataset(root: Path, episode: int = 0, sink: Sink = Sink()) -> dict[str,
     view.episode(episode)  # an episode that does not exist fails before anything is written
     has_handle = all(k in view.features for k in HANDLE_KEYS)
     with recording(
-        f"{Path(root).name}/episode_{episode}", sink, blueprint(view, has_handle), [Path(root)]
+        f"{Path(root).name}/episode_{episode}",
+        sink,
+        blueprint(view, has_handle, episode=episode),
+        [Path(root)],
     ) as rec:
         return log_episode(view, episode, rec)
 

@@ -22,7 +22,8 @@ def read_rrd(path) -> dict[str, list]:
 
 def read_blueprint(path) -> dict:
     """The blueprint a recording carries, read back with Rerun's reader: ``views`` (one
-    ``(class, name, origin, contents)`` per view, sorted), ``timeline`` (the time panel's) and
+    ``(class, name, origin, contents)`` per view, sorted), ``eyes`` (position and look target
+    of each 3-D view's eye), ``timeline`` (the time panel's) and
     ``panels`` (state per panel)."""
     reader = RrdReader(path)
     (store,) = reader.blueprints()
@@ -45,8 +46,10 @@ def read_blueprint(path) -> dict:
         for p, v in fields.items()
         if p.startswith("/view/") and "class_identifier" in v
     ]
+    eyes = [v for p, v in fields.items() if p.endswith("/EyeControls3D")]
     return {
         "views": sorted(views),
+        "eyes": [(v["position"][0], v["look_target"][0]) for v in eyes],
         "timeline": fields["/time_panel"]["timeline"][0],
         "panels": {p.strip("/"): fields[p]["state"][0] for p in fields if p.endswith("_panel")},
     }
@@ -123,6 +126,14 @@ def test_dataset_recording_round_trips(augmented_small, tmp_path):
     ]
     shown = {path for view in layout["views"] for path in view[3]}
     assert {f"/{p}" for p in shown} == set(chunks)
+    # the 3-D view first looks at the middle of the handle's and end effector's paths
+    ((position, target),) = layout["eyes"]
+    handle = view.column(0, "observation.handle_pos")
+    eef = handle - view.column(0, "observation.handle_to_eef_pos")
+    points = np.concatenate([handle, eef])
+    middle = (points.min(axis=0) + points.max(axis=0)) / 2
+    np.testing.assert_allclose(target, middle, atol=1e-5)
+    assert np.linalg.norm(np.subtract(position, target)) > 0.5
     assert layout["timeline"] == "frame_index"
     assert layout["panels"] == {"time_panel": 3, "blueprint_panel": 2, "selection_panel": 2}
 
