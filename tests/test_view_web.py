@@ -238,9 +238,20 @@ def test_view_web_draws_the_episode_in_headless_chromium(door_dataset):
             f"see {ARTIFACTS / 'view_web.png'}"
         )
         pixels = _pixels(png)
-        # the camera view (left of the layout) shows the 48 px frames, not a flat panel
-        camera = pixels[60:600, 20:600]
-        assert len(np.unique(camera.reshape(-1, 3), axis=0)) > 100, "camera view is flat"
+
+        def flat(region: np.ndarray) -> float:
+            """Share of the region's pixels in its most common colour."""
+            _, counts = np.unique(region.reshape(-1, 3), axis=0, return_counts=True)
+            return counts.max() / counts.sum()
+
+        # the camera view (left of the layout) shows the 48 px frames, not a flat panel; the
+        # blueprint folded the side panel away: the page's left strip, where the empty viewer
+        # (and a recording without a layout) shows its flat source and blueprint lists, is
+        # camera image
+        left = (slice(100, 560), slice(50, 190))
+        assert flat(_pixels(empty_png)[left]) > 0.5
+        assert flat(pixels[60:600, 20:600]) < 0.2, "the camera view is flat"
+        assert flat(pixels[left]) < 0.2, "a side panel, not the camera, on the left"
 
         # the layout is served with the data: every view names its entities
         assert _served_blueprint(grpc_port) == {
