@@ -173,7 +173,6 @@ def read_log_progress(log: Path) -> tuple[int, float | None]:
     return (int(steps[-1][0]) if steps else 0, float(losses[-1]) if losses else None)
 
 
-@guarded
 def thread_env(threads: int) -> dict[str, str]:
     """Environment that holds torch and its BLAS to ``threads`` threads (a shared machine is
     much slower with every thread: 0.13 s a tiny-ACT step with one, 1-2 s with all)."""
@@ -181,6 +180,7 @@ def thread_env(threads: int) -> dict[str, str]:
     return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n}
 
 
+@guarded
 def train_policy(
     cfg: TrainConfig, on_steps: Callable[[int, float | None], None] | None = None
 ) -> Path:
