@@ -25,7 +25,7 @@ from extractors.replay import replay  # noqa: E402
 from extractors.scene import load_model, read_model_xml  # noqa: E402
 from pipelines.augment import AugmentConfig, augment  # noqa: E402
 from pipelines.collect import CollectConfig, collect  # noqa: E402
-from pipelines.dataset_io import open_dataset  # noqa: E402
+from pipelines.machinery.dataset_io import open_dataset  # noqa: E402
 
 
 def bare_kinematics_fps(models, states) -> float:

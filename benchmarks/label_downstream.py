@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from benchmarks.results import machine_line, write_result  # noqa: E402
-from pipelines.label_downstream import ARMS, DownstreamConfig, run_downstream  # noqa: E402
+from pipelines.label.downstream import ARMS, DownstreamConfig, run_downstream  # noqa: E402
 
 
 def table(result) -> list[str]:

@@ -24,7 +24,7 @@ from evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from pipelines.augment import AugmentConfig, augment  # noqa: E402
 from pipelines.collect import CollectConfig, collect  # noqa: E402
 from pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim  # noqa: E402
-from pipelines.shards import ExecutorConfig  # noqa: E402
+from pipelines.machinery.shards import ExecutorConfig  # noqa: E402
 from pipelines.train import TrainConfig, train_side_by_side  # noqa: E402
 
 # A small U-Net and DDIM with 10 denoising steps: lerobot's defaults (down_dims 512-2048,

@@ -31,15 +31,15 @@ import pyarrow.parquet as pq  # noqa: E402
 from evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from extractors.scene import load_model  # noqa: E402
 from pipelines.collect import CollectConfig, collect  # noqa: E402
-from pipelines.dataset_io import data_files, open_dataset  # noqa: E402
-from pipelines.merge import replicate_dataset  # noqa: E402
-from pipelines.shards import ExecutorConfig  # noqa: E402
+from pipelines.machinery.dataset_io import data_files, open_dataset  # noqa: E402
+from pipelines.machinery.merge import replicate_dataset  # noqa: E402
+from pipelines.machinery.shards import ExecutorConfig  # noqa: E402
 
 DRIVER = """
 import json, resource, sys, time
 from pathlib import Path
 from pipelines.augment import AugmentConfig, augment
-from pipelines.shards import ExecutorConfig
+from pipelines.machinery.shards import ExecutorConfig
 kind, workers, src, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4])
 start = time.perf_counter()
 report = augment(AugmentConfig(source=src, out=out, executor=ExecutorConfig(kind=kind, workers=workers)))

@@ -35,7 +35,7 @@ from extractors.scene import load_model  # noqa: E402
 from labelers.tracking.clips import ClipSpec, cut_clips, query_grid  # noqa: E402
 from labelers.tracking.registry import backend_names  # noqa: E402
 from pipelines.collect import CollectConfig, collect  # noqa: E402
-from pipelines.dataset_io import open_dataset, read_video_frames  # noqa: E402
+from pipelines.machinery.dataset_io import open_dataset, read_video_frames  # noqa: E402
 from pipelines.track import TrackConfig, track  # noqa: E402
 
 KEY = "observation.images.agentview"

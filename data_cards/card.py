@@ -94,6 +94,19 @@ def command_line() -> str:
     return " ".join(shlex.quote(a) for a in ["demoforge", *sys.argv[1:]])
 
 
+def cli_command(subcommand: str, *arguments: object, **options: object) -> str:
+    """The ``demoforge`` command line that redoes one step alone: positional ``arguments``,
+    then ``--option value`` for every option (``True`` as a bare flag; None and False left
+    out; underscores as dashes), shell-quoted."""
+    words = ["demoforge", *subcommand.split(), *map(str, arguments)]
+    for name, value in options.items():
+        flag = "--" + name.replace("_", "-")
+        if value is None or value is False:
+            continue
+        words += [flag] if value is True else [flag, str(value)]
+    return " ".join(shlex.quote(w) for w in words)
+
+
 def read_card_meta(root: Path) -> CardMeta | None:
     path = Path(root) / CARD_META
     return CardMeta.from_json(path.read_text(encoding="utf-8")) if path.exists() else None

@@ -22,12 +22,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, cli_command, read_card_meta
 from extractors.episode_features import Overrides
 from extractors.state_layout import RULE_NAMES
 from pipelines.cards import write_card
-from pipelines.cli_types import cli_command
-from pipelines.dataset_io import (
+from pipelines.machinery.dataset_io import (
     AUGMENT_EPISODES_PATH,
     SOURCE_STATS_PATH,
     DatasetError,
@@ -38,21 +37,23 @@ from pipelines.dataset_io import (
     v3_info,
     write_frames_dataset,
 )
-from pipelines.extras import episode_dir
-from pipelines.feature_sources import (
-    EpisodeColumns,
-    FeatureColumn,
-    FeatureSource,
-    make_feature_source,
-)
-from pipelines.guard import guarded, input_path, output_path
-from pipelines.merge import (
+from pipelines.machinery.extras import episode_dir
+from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.merge import (
     add_source_videos,
     copy_extras,
     copy_source_meta,
     merge_frame_shards,
 )
-from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
+from pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    default_shard_size,
+    plan_shards,
+    run_sharded,
+)
+from pipelines.sources import make_feature_source
+from pipelines.sources.base import EpisodeColumns, FeatureColumn, FeatureSource
 
 ENVIRONMENT_STATE = "observation.environment_state"
 

@@ -23,9 +23,9 @@ from data_cards.card import (
     render_card,
     write_card_meta,
 )
-from pipelines.atomic import write_text_atomic
-from pipelines.dataset_io import DatasetError, DatasetView, open_dataset
-from pipelines.extras import episode_dir
+from pipelines.machinery.atomic import write_text_atomic
+from pipelines.machinery.dataset_io import DatasetError, DatasetView, open_dataset
+from pipelines.machinery.extras import episode_dir
 
 
 def _read_table(path: Path) -> pa.Table:

@@ -13,16 +13,26 @@ from pathlib import Path
 
 import numpy as np
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, cli_command, tool_versions
 from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from evaluators.sim_env import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS, DoorEnvConfig
 from pipelines.cards import write_card
-from pipelines.cli_types import cli_command
-from pipelines.dataset_io import DatasetError, open_dataset, read_video_frames, write_dataset
-from pipelines.extras import episode_dir, write_dataset_meta, write_episode_extras
-from pipelines.guard import guarded, output_path
-from pipelines.merge import merge_frame_shards
-from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
+from pipelines.machinery.dataset_io import (
+    DatasetError,
+    open_dataset,
+    read_video_frames,
+    write_dataset,
+)
+from pipelines.machinery.extras import episode_dir, write_dataset_meta, write_episode_extras
+from pipelines.machinery.guard import guarded, output_path
+from pipelines.machinery.merge import merge_frame_shards
+from pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    default_shard_size,
+    plan_shards,
+    run_sharded,
+)
 
 LOG = logging.getLogger(__name__)
 TASK = "open the door"
@@ -313,8 +323,8 @@ def collect(
     cfg: CollectConfig, on_episodes: Callable[[int, int], None] | None = None
 ) -> CollectReport:
     """Collect ``cfg.episodes`` expert episodes into ``cfg.out`` as shards of seeds, merged
-    with lerobot's aggregation (see ``pipelines.shards``). ``on_episodes(n, successes)`` is
-    called as each shard finishes."""
+    with lerobot's aggregation (see ``pipelines.machinery.shards``). ``on_episodes(n,
+    successes)`` is called as each shard finishes."""
     started = time.perf_counter()
     seeds = cfg.episode_seeds()
     shard_size = cfg.shard_size or default_shard_size(len(seeds), max_size=20)

@@ -4,7 +4,7 @@ The dataset is collected with the wide door placement (a policy blind to the doo
 memorise where it is) and with frames recorded after the door opens, so that 4.5 s track clips
 exist. The stages: collect, augment, view, query, the expert and the zero policy in simulation
 and offline, point tracks against simulator ground truth, and whether the data changes a
-policy (``pipelines.label_downstream``): the handle-feature ablation (the same small LeRobot
+policy (``pipelines.label.downstream``): the handle-feature ablation (the same small LeRobot
 ACT trained by lerobot-train with and without the handle features, scored on the same seeds),
 inverse-dynamics labels judged by the policy trained on them, and the labeled videos executed
 by the IDM closed-loop.
@@ -19,14 +19,6 @@ from pathlib import Path
 from rich.table import Table
 
 from evaluators.sim_env import DoorEnvConfig
-from pipelines.atomic import (
-    OWNER_FILE,
-    NotOursError,
-    OutputExistsError,
-    claim,
-    owner,
-    remove_owned,
-)
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
 from pipelines.evaluate import (
@@ -36,10 +28,18 @@ from pipelines.evaluate import (
     eval_offline,
     eval_sim,
 )
-from pipelines.guard import output_lock
-from pipelines.progress import console, run_with_progress, wide_console
+from pipelines.machinery.atomic import (
+    OWNER_FILE,
+    NotOursError,
+    OutputExistsError,
+    claim,
+    owner,
+    remove_owned,
+)
+from pipelines.machinery.guard import output_lock
+from pipelines.machinery.progress import console, run_with_progress, wide_console
+from pipelines.machinery.shards import ExecutorConfig
 from pipelines.query import format_table, query
-from pipelines.shards import ExecutorConfig
 from pipelines.view import Sink, view_dataset
 
 PLACEMENT = "wide"
@@ -220,12 +220,12 @@ def evaluate_stages(
 
 
 def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
-    """Does the data change a policy? (``pipelines.label_downstream``): on one set of expert
+    """Does the data change a policy? (``pipelines.label.downstream``): on one set of expert
     episodes with video, the ``door-state`` recipe trained with and without the handle
     features (the ablation), and on annotated / annotated + IDM-labeled / all true actions
     (label usefulness), all scored on the same wide-placement seeds; the labeled videos are
     also executed by the IDM closed-loop (follow)."""
-    from pipelines.label_downstream import ARMS, DownstreamConfig, run_downstream
+    from pipelines.label.downstream import ARMS, DownstreamConfig, run_downstream
 
     cfg = DownstreamConfig(
         out=out / "policy",

@@ -48,12 +48,18 @@ from evaluators.stats import (
     paired_difference_interval,
     wilson_interval,
 )
-from pipelines.atomic import atomic_output_dir
-from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
-from pipelines.guard import guarded, input_path, output_path
-from pipelines.policy_io import policy_paths
-from pipelines.recordings import merge_recordings
-from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
+from pipelines.machinery.atomic import atomic_output_dir
+from pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
+from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.policy_io import policy_paths
+from pipelines.machinery.recordings import merge_recordings
+from pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    default_shard_size,
+    plan_shards,
+    run_sharded,
+)
 
 
 class EvalError(ValueError):
@@ -137,7 +143,7 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
         import torch
 
         from evaluators.sim_env import make_door_env
-        from pipelines.policy_io import make_policy
+        from pipelines.machinery.policy_io import make_policy
 
         torch.set_num_threads(1)  # same numerics whatever the worker count
         policy = policy or make_policy(cfg.policy)
@@ -254,7 +260,7 @@ def _log_rollouts(
 
 
 def _validate_sim(cfg: SimEvalConfig):
-    from pipelines.policy_io import make_policy
+    from pipelines.machinery.policy_io import make_policy
 
     if cfg.env not in SUPPORTED_ENVS:
         raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
@@ -282,8 +288,8 @@ def _validate_sim(cfg: SimEvalConfig):
 @guarded
 def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None = None) -> dict:
     """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds, as shards of seeds (see
-    ``pipelines.shards``), and write the run folder. ``on_episodes(n, successes)`` is called
-    as each shard finishes."""
+    ``pipelines.machinery.shards``), and write the run folder. ``on_episodes(n, successes)`` is
+    called as each shard finishes."""
     policy, spec = _validate_sim(cfg)
     if cfg.workers <= 1 and cfg.executor == "local":  # shards run here: reuse the policy
         _WORKER.clear()
@@ -660,7 +666,7 @@ def _check_action_width(policy, view: DatasetView) -> int:
 @guarded
 def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
     """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
-    from pipelines.policy_io import make_policy
+    from pipelines.machinery.policy_io import make_policy
 
     view = open_dataset(cfg.dataset)
     episodes = cfg.episodes or [e.index for e in view.episodes]

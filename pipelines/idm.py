@@ -13,9 +13,14 @@ import numpy as np
 from labelers.idm import Episode, IDMConfig, TrainSettings, save_idm, train_idm
 from labelers.idm.infer import resize_frames
 from labelers.idm.model import resolve_device
-from pipelines.atomic import atomic_output_dir
-from pipelines.dataset_io import DatasetError, DatasetView, open_dataset, read_video_frames
-from pipelines.guard import guarded, input_path, output_path
+from pipelines.machinery.atomic import atomic_output_dir
+from pipelines.machinery.dataset_io import (
+    DatasetError,
+    DatasetView,
+    open_dataset,
+    read_video_frames,
+)
+from pipelines.machinery.guard import guarded, input_path, output_path
 
 CAMERA_PREFIX = "observation.images."
 

@@ -39,7 +39,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA
-from pipelines.dataset_io import DatasetError, DatasetView
+from pipelines.machinery.dataset_io import DatasetError, DatasetView
 
 FORMATS = ("table", "csv", "json", "parquet")
 EPISODE_FOLDER = re.compile(r"episode_(\d+)")

@@ -13,7 +13,7 @@ first frame is tracked through the clip by every chosen backend. Output folder::
     summary.json         counts and metrics per backend; README.md: the card
 
 Pixel convention everywhere: ``(x, y)``, ``(0, 0)`` the top-left corner of the top-left
-pixel, at the clip's native resolution. Runs as shards of videos (``pipelines.shards``).
+pixel, at the clip's native resolution. Runs as shards of videos (``pipelines.machinery.shards``).
 """
 
 from __future__ import annotations
@@ -34,15 +34,21 @@ from data_cards.card import command_line, tool_versions
 from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from labelers.tracking.registry import BACKENDS, make_tracker
-from pipelines.dataset_io import (
+from pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
     dataset_fingerprint,
     open_dataset,
     read_video_frames,
 )
-from pipelines.guard import check_outputs, guarded, input_path, output_path
-from pipelines.shards import ExecutorConfig, Shard, default_shard_size, plan_shards, run_sharded
+from pipelines.machinery.guard import check_outputs, guarded, input_path, output_path
+from pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    default_shard_size,
+    plan_shards,
+    run_sharded,
+)
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
 IMAGE_PREFIX = "observation.images."
@@ -581,7 +587,7 @@ def write_track_features(
     """``--as-features``: a copy of the LeRobot dataset ``source`` with per-frame
     ``observation.tracks.<camera>`` (2N: x, y per point) and ``observation.tracks_visible.
     <camera>`` (N) from ``backend``'s tracks in ``tracks_dir``, through augment's feature
-    path (see ``pipelines.tracks_source``)."""
+    path (see ``pipelines.sources.tracks``)."""
     from pipelines.augment import AugmentConfig, augment
 
     check_outputs([Path(out)], [Path(source), Path(tracks_dir)])

@@ -17,9 +17,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipelines.atomic import atomic_output_dir
-from pipelines.dataset_io import VIDEO_BACKEND
-from pipelines.guard import guarded, input_path, output_path
+from pipelines.machinery.atomic import atomic_output_dir
+from pipelines.machinery.dataset_io import VIDEO_BACKEND
+from pipelines.machinery.guard import guarded, input_path, output_path
 
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 NO_NETWORK = {"pretrained_backbone_weights": None}  # never fetch ImageNet weights
@@ -221,7 +221,7 @@ def train_side_by_side(configs: dict[str, TrainConfig]) -> dict[str, Path]:
     run; returns each run's checkpoint folder."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from pipelines.progress import progress_bar
+    from pipelines.machinery.progress import progress_bar
 
     with progress_bar() as bar, ThreadPoolExecutor(len(configs)) as pool:
         futures = {}

@@ -18,8 +18,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipelines.dataset_io import DatasetView, open_dataset, read_video_frames
-from pipelines.guard import output_guard, output_path
+from pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
+from pipelines.machinery.guard import output_guard, output_path
 
 HANDLE_KEYS = (
     "observation.handle_pos",

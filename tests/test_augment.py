@@ -14,9 +14,9 @@ from extractors.episode_features import Overrides
 from extractors.handle_features import HANDLE_FEATURE_NAMES
 from extractors.scene import read_model_xml
 from pipelines.augment import AugmentConfig, augment
-from pipelines.cli_types import SpecError, parse_episode_spec
-from pipelines.dataset_io import load_lerobot, open_dataset
-from pipelines.shards import ShardError
+from pipelines.cli.types import SpecError, parse_episode_spec
+from pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from pipelines.machinery.shards import ShardError
 from tests.test_dataset_io import make_v21_copy
 
 NEW_FEATURES = list(HANDLE_FEATURE_NAMES)
@@ -288,8 +288,8 @@ def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
     target door from ep_meta's fixture reference."""
     import mujoco
 
-    from pipelines.dataset_io import write_dataset
-    from pipelines.extras import write_episode_extras
+    from pipelines.machinery.dataset_io import write_dataset
+    from pipelines.machinery.extras import write_episode_extras
     from tests.test_extractors import HINGE_CABINET
 
     model = mujoco.MjModel.from_xml_string(HINGE_CABINET)

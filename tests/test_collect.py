@@ -12,9 +12,9 @@ from evaluators.sim_env import ACTION_NAMES, STATE_NAMES
 from extractors.doors import discover_doors, find_eef
 from extractors.replay import replay
 from extractors.scene import load_model
-from pipelines.atomic import OutputExistsError
 from pipelines.collect import TASK, CollectConfig, collect
-from pipelines.dataset_io import load_lerobot, open_dataset
+from pipelines.machinery.atomic import OutputExistsError
+from pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from tests.conftest import SMALL_ENV
 
 
@@ -133,7 +133,7 @@ def test_encoded_videos_are_checked_against_the_rendered_frames(tmp_path):
         rollout_frames,
         video_problem,
     )
-    from pipelines.dataset_io import write_dataset
+    from pipelines.machinery.dataset_io import write_dataset
 
     rollout = expert_rollout(SMALL_ENV, seed=3, max_steps=8, settle_steps=10)
     root = tmp_path / "ds"
@@ -158,8 +158,8 @@ def test_a_corrupt_recording_is_recorded_again_from_a_new_env(tmp_path, monkeypa
     import logging
 
     import pipelines.collect as collect_module
-    from pipelines.dataset_io import open_dataset, read_video_frames
-    from pipelines.shards import ShardError
+    from pipelines.machinery.dataset_io import open_dataset, read_video_frames
+    from pipelines.machinery.shards import ShardError
 
     real_rollout, glitches = collect_module.expert_rollout, []
 

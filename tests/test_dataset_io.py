@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipelines.dataset_io import DatasetError, open_dataset
-from pipelines.extras import ExtrasError
+from pipelines.machinery.dataset_io import DatasetError, open_dataset
+from pipelines.machinery.extras import ExtrasError
 
 
 def make_v21_copy(v3_root: Path, out: Path) -> Path:
@@ -21,7 +21,7 @@ def make_v21_copy(v3_root: Path, out: Path) -> Path:
     from lerobot.datasets.video_utils import encode_video_frames
     from PIL import Image
 
-    from pipelines.dataset_io import load_lerobot
+    from pipelines.machinery.dataset_io import load_lerobot
 
     view = open_dataset(v3_root)
     lerobot_ds = load_lerobot(v3_root)

@@ -146,7 +146,7 @@ def test_live_observation_matches_augment_features(door_dataset, tmp_path):
     from evaluators.policies.expert import DoorExpert
     from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
     from pipelines.augment import AugmentConfig, augment
-    from pipelines.dataset_io import open_dataset
+    from pipelines.machinery.dataset_io import open_dataset
 
     augmented = tmp_path / "aug"
     augment(AugmentConfig(source=door_dataset, out=augmented, episodes=[0], concat_state=True))
@@ -196,8 +196,8 @@ def test_offline_errors_each_under_its_own_name(act_checkpoint, door_dataset, tm
     import numpy as np
 
     from evaluators.policies.lerobot_policy import LeRobotPolicy
-    from pipelines.dataset_io import open_dataset
     from pipelines.evaluate import _dataset_observations
+    from pipelines.machinery.dataset_io import open_dataset
 
     summary = eval_offline(
         OfflineEvalConfig(
@@ -305,8 +305,8 @@ def test_compare_prints_a_table_and_json_on_request(tmp_path):
 
 
 def test_training_episodes_follow_lerobots_eval_split(door_dataset):
-    from pipelines.dataset_io import open_dataset
     from pipelines.evaluate import TrainingRecord, _trained_episodes
+    from pipelines.machinery.dataset_io import open_dataset
 
     view = open_dataset(door_dataset)
     record = TrainingRecord(Path("train_config.json"), door_dataset, None, 0.34)

@@ -183,7 +183,7 @@ def test_asset_paths_are_rewritten_to_this_machine(tmp_path):
 
 
 def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
-    from pipelines.dataset_io import open_dataset
+    from pipelines.machinery.dataset_io import open_dataset
 
     extras = open_dataset(door_dataset).extras(0)
     from extractors.scene import load_model

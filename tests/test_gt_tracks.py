@@ -15,7 +15,7 @@ from extractors.gt_tracks import (
 )
 from extractors.scene import load_model
 from labelers.tracking.clips import query_grid
-from pipelines.dataset_io import open_dataset, read_video_frames
+from pipelines.machinery.dataset_io import open_dataset, read_video_frames
 
 SIZE = 48  # the fixture's video size
 

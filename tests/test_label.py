@@ -13,7 +13,6 @@ from typer.testing import CliRunner
 
 from labelers.idm import IDMLoadError, TrainSettings, load_idm
 from pipelines.cli import app
-from pipelines.dataset_io import load_lerobot, open_dataset
 from pipelines.idm import IDMTrainConfig, train_on_dataset
 from pipelines.label import (
     GROUND_TRUTH,
@@ -25,8 +24,9 @@ from pipelines.label import (
     read_ground_truth,
     score_labels,
 )
-from pipelines.label_downstream import label_usefulness
-from pipelines.shards import ShardError
+from pipelines.label.downstream import label_usefulness
+from pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from pipelines.machinery.shards import ShardError
 
 runner = CliRunner()
 # a floor well under what this tiny model reaches on its own training episodes, far above
@@ -276,7 +276,7 @@ def test_score_refuses_ground_truth_of_another_action_dimension(labeled, action_
 
 
 def test_two_workers_label_exactly_as_one(labeled, action_free, idm_model, tmp_path):
-    from pipelines.shards import ExecutorConfig
+    from pipelines.machinery.shards import ExecutorConfig
 
     out = tmp_path / "w2"
     executor = ExecutorConfig(workers=2)
@@ -342,7 +342,7 @@ def test_follow_executes_the_video_closed_loop_from_the_matching_view(
     from evaluators.rollout import run_episode
     from evaluators.sim_env import make_door_env
     from pipelines.label import _follow_env_config, _sim_env_config
-    from pipelines.label_follow import FollowPolicy, follow_jobs
+    from pipelines.label.follow import FollowPolicy, follow_jobs
 
     view = open_dataset(labeled)
     env_cfg = _follow_env_config(view, _sim_env_config(view), idm_model[0])

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipelines.dataset_io import open_dataset
 from pipelines.label import read_ground_truth
-from pipelines.label_downstream import DownstreamConfig, label_usefulness, run_downstream
-from pipelines.shards import ExecutorConfig
+from pipelines.label.downstream import DownstreamConfig, label_usefulness, run_downstream
+from pipelines.machinery.dataset_io import open_dataset
+from pipelines.machinery.shards import ExecutorConfig
 
 
 def test_every_arm_is_trained_and_scored_on_the_same_seeds(tmp_path):

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from evaluators.sim_env import DoorEnvConfig, flat_state, make_door_env, reset_door_env
 from evaluators.visual_shift import VISUAL_SHIFTS, apply_visual_shift
 from pipelines.cli import app
-from pipelines.dataset_io import load_lerobot
+from pipelines.machinery.dataset_io import load_lerobot
 
 runner = CliRunner()
 

@@ -19,8 +19,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from labelers.tracking.clips import ClipSpec
-from pipelines.atomic import OWNER_FILE, NotOursError, OutputExistsError, claim, remove_leftovers
 from pipelines.demo import DEMO_MARK, prepare_demo_folder, run_demo
+from pipelines.machinery.atomic import (
+    OWNER_FILE,
+    NotOursError,
+    OutputExistsError,
+    claim,
+    remove_leftovers,
+)
 from pipelines.track import TrackConfig, track
 
 DEMOFORGE = Path(sys.executable).with_name("demoforge")
@@ -181,7 +187,7 @@ def test_outputs_inside_inputs_are_refused(ds, tmp_path):
 HOLD_LOCK = textwrap.dedent(
     """
     import sys
-    from pipelines.guard import output_lock
+    from pipelines.machinery.guard import output_lock
     with output_lock(sys.argv[1]):
         print("locked", flush=True)
         sys.stdin.read()

@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.dataset_io import open_dataset
+from pipelines.machinery.dataset_io import open_dataset
 from pipelines.query import QueryError, query
 from tests.test_dataset_io import make_v21_copy
 

@@ -25,7 +25,7 @@ from extractors.episode_features import (
     episode_features,
 )
 from extractors.scene import load_model
-from pipelines.dataset_io import DatasetView, open_dataset
+from pipelines.machinery.dataset_io import DatasetView, open_dataset
 
 EEF_NAMES = ["eef_pos_x", "eef_pos_y", "eef_pos_z"]
 

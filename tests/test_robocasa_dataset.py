@@ -28,8 +28,8 @@ from extractors.state_layout import (
 from pipelines.augment import AugmentConfig, augment
 from pipelines.cards import check_card
 from pipelines.cli import app
-from pipelines.dataset_io import load_lerobot, open_dataset
-from pipelines.shards import ShardError
+from pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from pipelines.machinery.shards import ShardError
 from tests.robocasa_layout import (
     BAR_OFFSET_M,
     FRAMES,

@@ -192,7 +192,7 @@ def test_augment_cli_target_door(model, tmp_path):
     """``demoforge augment --target-door``: the default writes the opened door's handle; an
     override by name writes the other one."""
     from pipelines.cli import app
-    from pipelines.dataset_io import open_dataset
+    from pipelines.machinery.dataset_io import open_dataset
 
     src = _two_door_dataset(tmp_path / "cabinet", model)
     runner = CliRunner()

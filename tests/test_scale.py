@@ -16,10 +16,10 @@ import pytest
 
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
-from pipelines.dataset_io import data_files, load_lerobot, open_dataset, read_stats
 from pipelines.evaluate import SimEvalConfig, eval_sim
-from pipelines.merge import replicate_dataset
-from pipelines.shards import ExecutorConfig, ShardError
+from pipelines.machinery.dataset_io import data_files, load_lerobot, open_dataset, read_stats
+from pipelines.machinery.merge import replicate_dataset
+from pipelines.machinery.shards import ExecutorConfig, ShardError
 from tests.conftest import SMALL_ENV
 
 EXECUTORS = {

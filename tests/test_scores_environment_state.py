@@ -17,8 +17,8 @@ from evaluators.policies.expert import DoorExpert
 from evaluators.sim_env import STATE_NAMES, DoorEnvConfig, make_door_env, reset_door_env
 from extractors.handle_features import HANDLE_FEATURE_NAMES
 from pipelines.augment import AugmentConfig, augment
-from pipelines.dataset_io import open_dataset
 from pipelines.evaluate import _dataset_observations
+from pipelines.machinery.dataset_io import open_dataset
 
 # what a LeRobot policy config declares: a shape, no names
 POLICY_FEATURES = {

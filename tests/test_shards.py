@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.shards import (
+from pipelines.machinery.shards import (
     ExecutorConfig,
     ResumeError,
     Shard,
@@ -118,7 +118,7 @@ def test_a_changed_or_missing_shard_file_redoes_that_shard(tmp_path, caplog):
     (shards / "shard-00001" / "squares.json").unlink()
     bad.unlink()
     log.write_text("")
-    with caplog.at_level("WARNING", logger="pipelines.shards"):
+    with caplog.at_level("WARNING", logger="pipelines.machinery.shards"):
         run(out, job, resume=True)
     assert sorted(log.read_text().split()) == ["shard-00000", "shard-00001", "shard-00002"]
     assert "shard-00000: squares.json changed since the shard finished" in caplog.text

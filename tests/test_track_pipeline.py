@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from labelers.tracking.clips import ClipSpec
 from pipelines.cli import app
-from pipelines.dataset_io import open_dataset, read_video_frames
+from pipelines.machinery.dataset_io import open_dataset, read_video_frames
 from pipelines.track import TrackConfig, TrackError, track
 from tests.test_tracking import texture_video
 
@@ -212,8 +212,8 @@ def test_tracks_as_per_frame_features_of_a_dataset_copy(tracked, door_dataset, t
     -1 / invisible outside the clips."""
     import pyarrow.parquet as pq
 
-    from pipelines.dataset_io import load_lerobot, open_dataset
-    from pipelines.shards import ExecutorConfig
+    from pipelines.machinery.dataset_io import load_lerobot, open_dataset
+    from pipelines.machinery.shards import ExecutorConfig
     from pipelines.track import write_track_features
 
     _, report = tracked

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from evaluators.sim_env import DoorEnvConfig
 from pipelines.cli import app
 from pipelines.collect import CollectConfig, collect
-from pipelines.dataset_io import load_lerobot, open_dataset
+from pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from pipelines.train import PRESETS, TrainConfig, read_log_progress, thread_env, train_command
 
 runner = CliRunner()

@@ -26,9 +26,9 @@ from evaluators.policies.base import (
 from evaluators.policies.lerobot_policy import CheckpointError, InputNotConsumedWarning
 from evaluators.policies.registry import PolicySpecError, make_policy, spec_usage
 from pipelines.cli import app
-from pipelines.dataset_io import open_dataset
 from pipelines.evaluate import OfflineEvalConfig, eval_offline
-from pipelines.policy_io import read_recorded_episode
+from pipelines.machinery.dataset_io import open_dataset
+from pipelines.machinery.policy_io import read_recorded_episode
 from pipelines.train import TrainConfig, train_policy
 
 

@@ -16,7 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.dataset_io import open_dataset
+from pipelines.machinery.dataset_io import open_dataset
 from pipelines.query import QueryError, query
 
 SECRET = "top-secret-contents-7f3a"

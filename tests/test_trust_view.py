@@ -15,7 +15,7 @@ from rerun.experimental import RrdReader
 from typer.testing import CliRunner
 
 from pipelines.cli import app
-from pipelines.dataset_io import DatasetError, open_dataset
+from pipelines.machinery.dataset_io import DatasetError, open_dataset
 from pipelines.view import Sink, grpc_server, rerun_executable, view_dataset
 
 

@@ -7,7 +7,7 @@ import pytest
 from rerun.experimental import RrdReader
 
 from pipelines.augment import AugmentConfig, augment
-from pipelines.dataset_io import open_dataset
+from pipelines.machinery.dataset_io import open_dataset
 from pipelines.view import Sink, view_dataset
 
 

@@ -5,7 +5,7 @@ Specs: ``expert``, ``zero``, ``random``, ``replay:DATASET[:EPISODE]``, ``lerobot
 ``python:module:factory`` (a user's own policy, imported only when named).
 
 Reading datasets is pipelines' job: ``make_policy`` takes the reader a ``replay:`` policy
-needs (``read_episode(dataset, episode) -> RecordedEpisode``); ``pipelines.policy_io``
+needs (``read_episode(dataset, episode) -> RecordedEpisode``); ``pipelines.machinery.policy_io``
 passes it.
 """
 
@@ -70,7 +70,8 @@ def _replay(arg: str, options: LoadOptions) -> Policy:
         raise PolicySpecError("replay needs a dataset: replay:DATASET[:EPISODE]")
     if options.read_episode is None:
         raise PolicySpecError(
-            "replay:DATASET needs a dataset reader: build it with pipelines.policy_io.make_policy"
+            "replay:DATASET needs a dataset reader: build it with "
+            "pipelines.machinery.policy_io.make_policy"
         )
     return ReplayPolicy(options.read_episode(Path(dataset), int(episode or 0)))
 

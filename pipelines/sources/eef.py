@@ -12,9 +12,9 @@ import pyarrow as pa
 
 from data_cards.card import FeatureDoc
 from extractors.state_layout import EEF_POS_NAMES
-from pipelines.dataset_io import DatasetError, DatasetView
-from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
-from pipelines.handle_source import recorded_eef
+from pipelines.machinery.dataset_io import DatasetError, DatasetView
+from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
+from pipelines.sources.handles import recorded_eef
 
 EEF_POS = "observation.eef_pos"
 

@@ -24,7 +24,7 @@ are those the marker lists (a changed or missing file redoes the shard, and says
 refuses a partial or finished output of other work, naming the parameters that differ. A
 failed shard fails the run with its items named; every finished shard stays for the next
 ``--resume``. ``OUT.partial`` is deleted only when it holds this tool's owner marker
-(``pipelines.atomic``)."""
+(``pipelines.machinery.atomic``)."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipelines.atomic import (
+from pipelines.machinery.atomic import (
     OutputExistsError,
     atomic_output_dir,
     claim,
@@ -46,7 +46,7 @@ from pipelines.atomic import (
     remove_owned,
     write_text_atomic,
 )
-from pipelines.guard import check_outputs
+from pipelines.machinery.guard import check_outputs
 
 LOG = logging.getLogger(__name__)
 

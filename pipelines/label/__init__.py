@@ -21,9 +21,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
-from pipelines.atomic import atomic_output_dir
 from pipelines.cards import write_card
-from pipelines.dataset_io import (
+from pipelines.machinery.atomic import atomic_output_dir
+from pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
     dataset_fingerprint,
@@ -31,9 +31,9 @@ from pipelines.dataset_io import (
     load_lerobot,
     open_dataset,
 )
-from pipelines.guard import guard_paths, guarded, input_path, output_path
-from pipelines.labels_source import ACTION_STD
-from pipelines.shards import ExecutorConfig, Shard, plan_shards, run_sharded
+from pipelines.machinery.guard import guard_paths, guarded, input_path, output_path
+from pipelines.machinery.shards import ExecutorConfig, Shard, plan_shards, run_sharded
+from pipelines.sources.labels import ACTION_STD
 
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
 
@@ -367,7 +367,7 @@ def _merge_dataset(cfg: LabelConfig, loaded, source_fp: str, done, tmp: Path) ->
 def _merge_videos(cfg: LabelConfig, job: LabelJob, loaded, done, tmp: Path) -> None:
     """A new dataset from a folder of mp4 files: one episode per file (re-encoded by lerobot's
     writer: a plain video file has no LeRobot layout to copy into)."""
-    from pipelines.dataset_io import write_dataset
+    from pipelines.machinery.dataset_io import write_dataset
 
     preds = _predictions(done)
     specs = _label_features(loaded.cfg.action_names, loaded.cfg.ensemble)
@@ -630,7 +630,7 @@ def _sim_scores(
     the initial state (and, with ``follow_idm``, the video followed by that IDM closed-loop);
     success and mean / final eef distance (m) to the original episode."""
     from extractors.scene import read_model_xml
-    from pipelines.label_follow import follow_episode, follow_jobs
+    from pipelines.label.follow import follow_episode, follow_jobs
 
     if not view.extras_dir.is_dir():
         raise LabelError(f"{view.extras_dir}: --sim needs extras/ with the saved initial states")
@@ -671,7 +671,7 @@ def _follow_env_config(view: DatasetView, env_cfg, idm: Path):
 
 
 def _run_sim_jobs(view: DatasetView, fn, jobs: list, keys: list, workers: int) -> dict:
-    from pipelines.shards import LocalExecutor
+    from pipelines.machinery.shards import LocalExecutor
 
     results = {}
     for i, result in LocalExecutor(workers).imap_unordered(fn, jobs):
@@ -684,7 +684,7 @@ def _run_sim_jobs(view: DatasetView, fn, jobs: list, keys: list, workers: int) -
 
 
 def _sim_rows(view: DatasetView, pairs: dict, results: dict, kinds: list[str]) -> dict[int, dict]:
-    from pipelines.handle_source import recorded_eef
+    from pipelines.sources.handles import recorded_eef
 
     out = {}
     for e in pairs:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import shlex
 
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
@@ -34,16 +33,3 @@ def parse_episode_spec(spec: str | None) -> list[int] | None:
 
 def parse_cameras(text: str) -> tuple[str, ...]:
     return tuple(c.strip() for c in text.split(",") if c.strip())
-
-
-def cli_command(subcommand: str, *arguments: object, **options: object) -> str:
-    """The ``demoforge`` command line that redoes one step alone: positional ``arguments``,
-    then ``--option value`` for every option (``True`` as a bare flag; None and False left
-    out; underscores as dashes), shell-quoted."""
-    words = ["demoforge", *subcommand.split(), *map(str, arguments)]
-    for name, value in options.items():
-        flag = "--" + name.replace("_", "-")
-        if value is None or value is False:
-            continue
-        words += [flag] if value is True else [flag, str(value)]
-    return " ".join(shlex.quote(w) for w in words)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from evaluators.policies.registry import make_policy as _make_policy
 from evaluators.policies.replay import RecordedEpisode
-from pipelines.dataset_io import open_dataset
+from pipelines.machinery.dataset_io import open_dataset
 
 
 def read_recorded_episode(dataset: Path, episode: int) -> RecordedEpisode:

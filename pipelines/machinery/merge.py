@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipelines.dataset_io import (
+from pipelines.machinery.dataset_io import (
     EPISODES_DIR,
     KNOWN_META_ENTRIES,
     SOURCE_STATS_PATH,
@@ -28,7 +28,7 @@ from pipelines.dataset_io import (
     v3_info,
     write_info,
 )
-from pipelines.extras import episode_dir
+from pipelines.machinery.extras import episode_dir
 
 
 def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
@@ -356,7 +356,7 @@ def replicate_dataset(source: Path, out: Path, copies: int) -> None:
     the same but rewrites its growing output on every copy: minutes at 100 copies.)"""
     import tempfile
 
-    from pipelines.dataset_io import open_dataset
+    from pipelines.machinery.dataset_io import open_dataset
 
     view = open_dataset(source)
     with tempfile.TemporaryDirectory(dir=Path(out).parent, prefix=f".{Path(out).name}.work-") as t:

@@ -28,7 +28,7 @@ from evaluators.sim_env import DoorEnvConfig
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, CollectReport, collect
 from pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim
-from pipelines.shards import ExecutorConfig
+from pipelines.machinery.shards import ExecutorConfig
 from pipelines.train import TrainConfig, train_side_by_side
 
 ARMS = {

@@ -24,8 +24,8 @@ from extractors.handle_features import (
     split_handle_features,
 )
 from extractors.state_layout import RULE_NAMES, recorded_eef_from_state
-from pipelines.dataset_io import DatasetError, DatasetView
-from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
+from pipelines.machinery.dataset_io import DatasetError, DatasetView
+from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 OPENNESS_ALL = "observation.door_openness_all"
 HANDLE_DEFINITIONS = {

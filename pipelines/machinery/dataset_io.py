@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from extractors.state_layout import ElementNames, element_names
-from pipelines.extras import EpisodeExtras, read_dataset_meta, read_episode_extras
+from pipelines.machinery.extras import EpisodeExtras, read_dataset_meta, read_episode_extras
 
 VIDEO_BACKEND = "pyav"  # torchcodec needs system FFmpeg libraries; pyav is self-contained
 INFO_PATH = Path("meta") / "info.json"

@@ -24,7 +24,7 @@ from dataclasses import MISSING, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from pipelines.atomic import (
+from pipelines.machinery.atomic import (
     LEFTOVER_KINDS,
     OWNER_FILE,
     NotOursError,

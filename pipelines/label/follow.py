@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from evaluators.sim_env import reset_to_state
-from pipelines.dataset_io import DatasetView
+from pipelines.machinery.dataset_io import DatasetView
 
 _FOLLOW_ENVS: dict = {}
 
@@ -73,7 +73,7 @@ def follow_jobs(view: DatasetView, episodes: list[int], idm: Path, env_cfg) -> l
     """One ``follow_episode`` job per episode: its video at the dataset's resolution."""
     from extractors.scene import read_model_xml
     from labelers.idm import load_idm
-    from pipelines.dataset_io import read_video_frames
+    from pipelines.machinery.dataset_io import read_video_frames
 
     camera = load_idm(Path(idm)).cfg.camera
     jobs = []

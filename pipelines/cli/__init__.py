@@ -25,9 +25,9 @@ from rich.text import Text  # noqa: E402
 
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
-from pipelines.cli_types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
-from pipelines.feature_sources import FEATURE_SOURCES  # noqa: E402
-from pipelines.progress import console, loss_ticker, progress_bar, run_with_progress  # noqa: E402
+from pipelines.cli.types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
+from pipelines.machinery.progress import console, loss_ticker, progress_bar, run_with_progress  # noqa: E402
+from pipelines.sources import FEATURE_SOURCES  # noqa: E402
 
 FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
@@ -77,7 +77,7 @@ def user_errors() -> Iterator[None]:
 
 
 def executor_config(kind: str, workers: int, ray_address: str | None, gpus_per_shard: float = 0.0):
-    from pipelines.shards import ExecutorConfig
+    from pipelines.machinery.shards import ExecutorConfig
 
     return ExecutorConfig(
         kind=kind, workers=workers, ray_address=ray_address, gpus_per_shard=gpus_per_shard
@@ -166,7 +166,7 @@ def collect(
     from evaluators.visual_shift import VISUAL_SHIFTS
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
-    from pipelines.guard import check_config
+    from pipelines.machinery.guard import check_config
 
     if env not in SUPPORTED_ENVS:
         _fail(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
@@ -286,8 +286,8 @@ def augment(
     from extractors.episode_features import Overrides
     from pipelines.augment import AugmentConfig
     from pipelines.augment import augment as run_augment
-    from pipelines.dataset_io import open_dataset
-    from pipelines.guard import check_config
+    from pipelines.machinery.dataset_io import open_dataset
+    from pipelines.machinery.guard import check_config
 
     with user_errors():
         if handle_point not in HANDLE_POINTS:
@@ -343,7 +343,7 @@ def card(
 ) -> None:
     """Regenerate a dataset's card (README.md) from its files and provenance, or check it."""
     from pipelines.cards import check_card, write_card
-    from pipelines.dataset_io import DatasetError
+    from pipelines.machinery.dataset_io import DatasetError
 
     try:
         if check:
@@ -402,7 +402,7 @@ def view(
     simulator ground truth."""
     from contextlib import nullcontext
 
-    from pipelines.dataset_io import DatasetError
+    from pipelines.machinery.dataset_io import DatasetError
     from pipelines.view import (
         ServeError,
         Sink,
@@ -568,7 +568,7 @@ def eval_sim_cmd(
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
-    from pipelines.guard import check_config
+    from pipelines.machinery.guard import check_config
 
     cfg = SimEvalConfig(
         policy=policy,
@@ -635,7 +635,7 @@ def eval_offline_cmd(
 
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
-    from pipelines.guard import check_config
+    from pipelines.machinery.guard import check_config
 
     cfg = OfflineEvalConfig(
         policy=policy,
@@ -783,7 +783,7 @@ def train(
     No hub, no wandb, no pretrained backbone; evaluate the result with
     lerobot:OUT/pretrained_model. lerobot-train's log is written to OUT/train_log.txt as it
     runs. Options given explicitly override the preset's."""
-    from pipelines.guard import check_config
+    from pipelines.machinery.guard import check_config
     from pipelines.train import (
         PRESETS,
         TrainConfig,
@@ -882,8 +882,8 @@ def idm_train_cmd(
     validation checkpoint of each member is kept. Writes model.safetensors, config.json,
     metrics.json and train_log.jsonl."""
     from labelers.idm import TrainSettings
-    from pipelines.guard import check_config
     from pipelines.idm import IDMTrainConfig, train_on_dataset
+    from pipelines.machinery.guard import check_config
 
     if threads:
         import torch
@@ -983,9 +983,9 @@ def label_cmd(
     dataset (videos copied) with action (the training dataset's names and order), action.std
     (ensemble spread, K > 1), provenance and the model's validation metrics on the card."""
     from labelers.idm import IDMLoadError
-    from pipelines.guard import check_config
     from pipelines.label import LabelConfig, label
-    from pipelines.shards import ResumeError, ShardError
+    from pipelines.machinery.guard import check_config
+    from pipelines.machinery.shards import ResumeError, ShardError
 
     try:
         gpus = 0.0 if device == "cpu" else float(executor == "ray" and _cuda_available())
@@ -1153,8 +1153,8 @@ def track(
     ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
     corner of the top-left pixel."""
     from labelers.tracking.registry import describe_backends
-    from pipelines.guard import check_config, check_outputs
-    from pipelines.shards import ResumeError, ShardError
+    from pipelines.machinery.guard import check_config, check_outputs
+    from pipelines.machinery.shards import ResumeError, ShardError
     from pipelines.track import ClipSpec, TrackConfig
     from pipelines.track import track as run_track
 
@@ -1232,7 +1232,3 @@ def demo(
 
     with user_errors():
         run_demo(out, episodes=episodes, workers=workers, overwrite=overwrite)
-
-
-if __name__ == "__main__":
-    app()

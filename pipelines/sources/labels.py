@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow as pa
 
 from data_cards.card import FeatureDoc
-from pipelines.dataset_io import DatasetError, DatasetView
-from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
+from pipelines.machinery.dataset_io import DatasetError, DatasetView
+from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 ACTION_STD = "action.std"
 

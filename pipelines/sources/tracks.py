@@ -19,8 +19,8 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from data_cards.card import FeatureDoc
-from pipelines.dataset_io import DatasetError, DatasetView
-from pipelines.feature_sources import CardSection, EpisodeColumns, FeatureColumn
+from pipelines.machinery.dataset_io import DatasetError, DatasetView
+from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 OUTSIDE = -1.0  # position of a point in a frame that no clip covers
 

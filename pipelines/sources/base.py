@@ -1,14 +1,8 @@
-"""Per-episode feature sources for ``demoforge augment``, and their registry.
-
-A feature source turns one episode of a dataset into new per-frame feature columns:
-``source.episode(view, episode, frames) -> EpisodeColumns``. ``augment`` does everything generic
-around it (shards, writing through lerobot, stats, extras, card). A new source is one module
-with a class that follows ``FeatureSource`` plus one entry in ``FEATURE_SOURCES``.
-"""
+"""What a feature source is and gives: the ``FeatureSource`` protocol and the columns,
+records and card section it returns (the registry is ``pipelines.sources``)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -16,7 +10,7 @@ import numpy as np
 import pyarrow as pa
 
 from data_cards.card import FeatureDoc
-from pipelines.dataset_io import DatasetView
+from pipelines.machinery.dataset_io import DatasetView
 
 
 @dataclass
@@ -78,41 +72,3 @@ class FeatureSource(Protocol):
         ...
 
     def card(self, records: list[dict]) -> CardSection: ...
-
-
-def _handle_source(**options) -> FeatureSource:
-    from pipelines.handle_source import HandleFeatureSource
-
-    return HandleFeatureSource(**options)
-
-
-def _eef_source(**_options) -> FeatureSource:
-    from pipelines.eef_source import EefFeatureSource
-
-    return EefFeatureSource()
-
-
-def _tracks_source(**options) -> FeatureSource:
-    from pipelines.tracks_source import TrackFeatureSource
-
-    return TrackFeatureSource(**options)
-
-
-def _labels_source(**options) -> FeatureSource:
-    from pipelines.labels_source import LabelFeatureSource
-
-    return LabelFeatureSource(**options)
-
-
-FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {
-    "handles": _handle_source,
-    "eef": _eef_source,
-    "tracks": _tracks_source,
-    "labels": _labels_source,
-}
-
-
-def make_feature_source(name: str, **options) -> FeatureSource:
-    if name not in FEATURE_SOURCES:
-        raise ValueError(f"unknown feature source {name!r}; choose {', '.join(FEATURE_SOURCES)}")
-    return FEATURE_SOURCES[name](**options)

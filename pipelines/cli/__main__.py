@@ -1,0 +1,5 @@
+"""``python -m pipelines.cli``: the ``demoforge`` command."""
+
+from pipelines.cli import app
+
+app()
