@@ -45,8 +45,22 @@ def test_shift_changes_pixels_not_physics_and_is_seeded(kind, env, reference):
     env.demoforge_visual_shift = "none"
 
 
-def test_config_carries_the_shift_to_the_env():
-    assert DoorEnvConfig(visual_shift="camera").to_dict()["visual_shift"] == "camera"
+def test_config_carries_the_shift_to_the_env(env, reference):
+    """make_door_env applies the config's shift at each reset: the same images as the shift set
+    by hand above, a different image from the unshifted env, the same physics."""
+    image0, state0 = reference
+    shifted = make_door_env(DoorEnvConfig(image_size=48, visual_shift="camera"))
+    try:
+        image = reset_door_env(shifted, 7)["agentview_image"]
+        np.testing.assert_array_equal(flat_state(shifted), state0)
+    finally:
+        shifted.close()
+    assert not np.array_equal(image, image0)
+    env.demoforge_visual_shift = "camera"
+    try:
+        np.testing.assert_array_equal(image, reset_door_env(env, 7)["agentview_image"])
+    finally:
+        env.demoforge_visual_shift = "none"
 
 
 def test_unknown_shift_is_an_error():
