@@ -30,6 +30,27 @@ def test_every_subcommand_has_help():
         assert "Usage" in result.stdout
 
 
+def test_messages_stay_one_line_whatever_the_terminal_width(door_dataset, tmp_path):
+    """Output that is not a terminal is never wrapped by rich: a message after a long path
+    stays one line, so nothing that reads it depends on the terminal's width."""
+    import shutil
+
+    deep = tmp_path / ("a-long-folder-name-" * 5) / "ds"
+    shutil.copytree(door_dataset, deep)
+    for columns in ("40", "200"):
+        result = runner.invoke(app, ["card", "--check", str(deep)], env={"COLUMNS": columns})
+        assert result.exit_code == 0, result.output
+        line = f"{deep / 'README.md'} matches the data (figures recomputed from the data)"
+        assert line in result.output.splitlines(), result.output
+        refused = runner.invoke(
+            app, ["augment", str(deep), str(deep / "sub")], env={"COLUMNS": columns}
+        )
+        assert refused.exit_code == 2
+        assert [line for line in refused.output.splitlines() if line.strip()] == [
+            f"error: {deep / 'sub'}: the output lies inside the input {deep}; choose a folder outside it"
+        ], refused.output
+
+
 def test_unknown_env_is_a_clear_error(tmp_path):
     result = runner.invoke(app, ["collect", "--env", "kitchen", "--out", str(tmp_path / "x")])
     assert result.exit_code == 2
@@ -77,7 +98,7 @@ def test_errors_are_one_plain_line_even_for_names_with_markup(tmp_path):
     weird = tmp_path / "[/red]ds"
     result = runner.invoke(app, ["augment", str(weird), str(tmp_path / "out")])
     assert result.exit_code == 2
-    assert "error:" in result.output and "[/red]ds" in result.output.replace("\n", "")
+    assert "error:" in result.output and str(weird) in result.output
     assert "Traceback" not in result.output
 
 
@@ -94,5 +115,5 @@ def test_bad_episode_specs_are_clear_errors(door_dataset, tmp_path):
 def test_output_inside_the_input_is_refused_by_the_cli(door_dataset, tmp_path):
     result = runner.invoke(app, ["augment", str(door_dataset), str(door_dataset / "sub")])
     assert result.exit_code == 2
-    assert "lies inside the input" in result.output.replace("\n", " ")
+    assert "lies inside the input" in result.output
     assert not (door_dataset / "sub").exists()

@@ -50,7 +50,7 @@ def demoforge(*args: object, cwd: Path | None = None) -> subprocess.CompletedPro
         text=True,
         timeout=300,
         cwd=cwd,
-        env={**os.environ, "COLUMNS": "100"},
+        env={**os.environ, "COLUMNS": "40"},  # a narrow terminal: errors stay one line
     )
 
 

@@ -106,7 +106,7 @@ def test_video_folder_without_ground_truth(tmp_path):
         ],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    assert "2 clips from 2 videos (1 too short for a clip)" in " ".join(result.output.split())
+    assert "2 clips from 2 videos (1 too short for a clip)" in result.output
     clips = pq.read_table(tmp_path / "out" / "clips.parquet").to_pylist()
     assert [c["source"] for c in clips] == ["a_long.mkv", "a_long.mkv"]
     assert [c["start_frame"] for c in clips] == [0, 10]
@@ -151,7 +151,7 @@ def test_bad_input_is_named_and_nothing_is_written(door_dataset, tmp_path):
             track(cfg)
         assert _nothing_written(out)
     result = CliRunner().invoke(app, ["track", str(door_dataset), str(out), "--grid", "0"])
-    assert result.exit_code == 2 and "--grid must be" in " ".join(result.output.split())
+    assert result.exit_code == 2 and "--grid must be" in result.output
     assert _nothing_written(out)
 
 

@@ -67,7 +67,7 @@ def test_processor_step_naming_os_system_does_not_run(copy, tmp_path):
         app,
         ["eval", "sim", "--policy", f"lerobot:{copy}", "--out", str(tmp_path / "run")],
     )
-    assert result.exit_code == 2 and "--trust-remote-code" in "".join(result.output.split())
+    assert result.exit_code == 2 and "--trust-remote-code" in result.output
     assert not marker.exists() and not (tmp_path / "run").exists()
     # what the gate prevents: lerobot itself imports and calls what the step names
     with pytest.raises(CheckpointError, match="cannot load the processors"):

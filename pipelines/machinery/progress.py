@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from rich.console import Console
+from rich.console import Console, ConsoleDimensions
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -14,8 +14,39 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-console = Console(stderr=True)
-wide_console = Console(stderr=True, width=max(Console().width, 150))
+# Width where the output is not a terminal: wide enough that a table never squeezes a column.
+PIPED_WIDTH = 1000
+
+
+class OutputConsole(Console):
+    """rich's ``Console``, except where its output is not a terminal (a pipe, a file, a test's
+    capture): there it never breaks a line itself (soft wrap) and lays renderables out
+    ``PIPED_WIDTH`` wide, so that a message stays one line, whatever paths it holds, and what
+    a script reads does not depend on a terminal's width. Decided at each print: a test runner
+    may swap stderr after import."""
+
+    @property
+    def soft_wrap(self) -> bool:
+        return self._soft_wrap or not self.is_terminal
+
+    @soft_wrap.setter
+    def soft_wrap(self, value: bool) -> None:
+        self._soft_wrap = value
+
+    @property
+    def size(self) -> ConsoleDimensions:
+        size = Console.size.fget(self)
+        if self.is_terminal:
+            return size
+        return ConsoleDimensions(max(size.width, PIPED_WIDTH), size.height)
+
+    @size.setter
+    def size(self, new_size: tuple[int, int]) -> None:
+        Console.size.fset(self, new_size)
+
+
+console = OutputConsole(stderr=True)
+wide_console = OutputConsole(stderr=True, width=max(Console().width, 150))
 
 
 def progress_bar() -> Progress:
