@@ -30,6 +30,27 @@ def test_every_subcommand_has_help():
         assert "Usage" in result.stdout
 
 
+def _commands(group, prefix=()):
+    for name, command in group.commands.items():
+        yield (*prefix, name), command
+        if hasattr(command, "commands"):
+            yield from _commands(command, (*prefix, name))
+
+
+def test_help_reads_well():
+    """Each command's summary in the command list is its help's first paragraph: one short
+    line; --version shows as a flag."""
+    import typer.main
+
+    for name, command in _commands(typer.main.get_command(app)):
+        summary = (command.help or "").split("\n\n")[0].strip()
+        assert summary and "\n" not in summary and len(summary) <= 90, (name, summary)
+    result = runner.invoke(app, ["--help"], env={"COLUMNS": "100"})
+    assert result.exit_code == 0
+    version_row = next(line for line in result.output.splitlines() if "--version" in line)
+    assert "<bool>" not in version_row and "Print the version and exit." in version_row
+
+
 def test_messages_stay_one_line_whatever_the_terminal_width(door_dataset, tmp_path):
     """Output that is not a terminal is never wrapped by rich: a message after a long path
     stays one line, so nothing that reads it depends on the terminal's width."""

@@ -51,7 +51,11 @@ def main(
     version: Annotated[
         bool,
         typer.Option(
-            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+            "--version",
+            callback=_version,
+            is_eager=True,
+            metavar="",
+            help="Print the version and exit.",
         ),
     ] = False,
 ) -> None:
@@ -158,10 +162,11 @@ def collect(
         ),
     ] = False,
 ) -> None:
-    """Record scripted-expert demonstrations of a door task as a LeRobot v3.0 dataset with
-    RoboCasa-style extras/ (saved MuJoCo states, model XML, episode metadata) and a data card.
+    """Record scripted-expert demonstrations of a door task as a LeRobot dataset.
 
-    Runs as shards of seeds; --resume continues an interrupted run of the same options."""
+    A LeRobot v3.0 dataset with RoboCasa-style extras/ (saved MuJoCo states, model XML, episode
+    metadata) and a data card. Runs as shards of seeds; --resume continues an interrupted run
+    of the same options."""
     from evaluators.sim_env import SUPPORTED_ENVS, DoorEnvConfig
     from evaluators.visual_shift import VISUAL_SHIFTS
     from pipelines.collect import CollectConfig
@@ -277,9 +282,9 @@ def augment(
         ),
     ] = None,
 ) -> None:
-    """Replay the saved MuJoCo states of every episode and write a new dataset with handle
-    features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction.
+    """Replay each episode's saved MuJoCo states into a new dataset with handle features.
 
+    The features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction.
     Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
     continues an interrupted run of the same input and options."""
     from extractors.doors import HANDLE_POINTS
@@ -394,9 +399,11 @@ def view(
         str | None, typer.Option(help="Tracker backend to show (track outputs).")
     ] = None,
 ) -> None:
-    """Show a dataset episode in Rerun: camera frames, named state/action series on the
-    frame_index and timestamp timelines, and for augmented datasets the handle, end effector,
-    the eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
+    """Show a dataset episode, an eval run or a track output in Rerun.
+
+    For a dataset episode: camera frames, named state/action series on the frame_index and
+    timestamp timelines, and for augmented datasets the handle, end effector, the
+    eef-to-handle arrow, the hinge axis (from extras/) and the door openness. For an eval
     run folder: per-episode success and door openness, and the run summary. For a track
     output: a clip with its tracks (visible green, occluded red, short tails) beside the
     simulator ground truth."""
@@ -562,8 +569,10 @@ def eval_sim_cmd(
     ] = None,
     trust_remote_code: TrustRemoteCode = False,
 ) -> None:
-    """Roll a policy out on seeded episodes; writes episodes.parquet and summary.json (success
-    rate with a Wilson 95% interval), videos and a Rerun recording when asked."""
+    """Roll a policy out in simulation on seeded episodes and measure its success rate.
+
+    Writes episodes.parquet and summary.json (success rate with a Wilson 95% interval), videos
+    and a Rerun recording when asked."""
     from evaluators.policies.registry import PolicySpecError
 
     _trust_remote_code(trust_remote_code)
@@ -627,10 +636,12 @@ def eval_offline_cmd(
         ),
     ] = False,
 ) -> None:
-    """Score a policy's actions against recorded ones of held-out episodes (checked against
-    the checkpoint's train_config.json): one-step, whole-chunk-at-every-frame and open-loop
-    queue errors, per dimension in action units and normalised, gripper accuracy and balanced
-    accuracy, and the constant-predictor baseline beside each."""
+    """Score a policy's actions against the recorded ones of held-out episodes.
+
+    The episodes are checked against the checkpoint's train_config.json. One-step,
+    whole-chunk-at-every-frame and open-loop queue errors, per dimension in action units and
+    normalised, gripper accuracy and balanced accuracy, and the constant-predictor baseline
+    beside each."""
     from evaluators.policies.registry import PolicySpecError
 
     _trust_remote_code(trust_remote_code)
@@ -683,8 +694,10 @@ def eval_compare_cmd(
     run_b: Annotated[Path, typer.Argument(help="Second eval run folder.")],
     format: Annotated[str, typer.Option(help="table or json.")] = "table",
 ) -> None:
-    """Paired comparison on shared seeds: success difference with Newcombe's 95% interval and
-    the exact McNemar p-value; for offline runs, per-dimension error differences."""
+    """Compare two eval runs, paired on the seeds (or episodes) they share.
+
+    Sim runs: success difference with Newcombe's 95% interval and the exact McNemar p-value;
+    offline runs: per-dimension error differences."""
     import json
 
     from rich.table import Table
@@ -878,9 +891,10 @@ def idm_train_cmd(
         int, typer.Option(min=0, help="torch CPU threads (0: torch's default).")
     ] = 0,
 ) -> None:
-    """Train UniPi's inverse-dynamics model on a dataset's episodes that have actions; the best
-    validation checkpoint of each member is kept. Writes model.safetensors, config.json,
-    metrics.json and train_log.jsonl."""
+    """Train UniPi's inverse-dynamics model on a dataset's episodes that have actions.
+
+    The best validation checkpoint of each member is kept. Writes model.safetensors,
+    config.json, metrics.json and train_log.jsonl."""
     from labelers.idm import TrainSettings
     from pipelines.idm import IDMTrainConfig, train_on_dataset
     from pipelines.machinery.guard import check_config
@@ -946,8 +960,9 @@ class _LabelGroup(typer.core.TyperGroup):
 label_app = typer.Typer(
     cls=_LabelGroup,
     no_args_is_help=True,
-    help="Label action-free videos with an IDM (label SOURCE OUT --idm MODEL), and score labels "
-    "(label score LABELED --ground-truth PATH [--sim]).",
+    help="Label action-free videos with an IDM, and score labels.\n\n"
+    "label SOURCE OUT --idm MODEL labels videos; "
+    "label score LABELED --ground-truth PATH [--sim] scores the labels.",
 )
 app.add_typer(label_app, name="label")
 
@@ -979,9 +994,11 @@ def label_cmd(
         ),
     ] = None,
 ) -> None:
-    """Predict the action of every frame transition of every video and write a LeRobot v3.0
-    dataset (videos copied) with action (the training dataset's names and order), action.std
-    (ensemble spread, K > 1), provenance and the model's validation metrics on the card."""
+    """Label every frame transition of every video with the IDM's predicted action.
+
+    Writes a LeRobot v3.0 dataset (videos copied) with action (the training dataset's names
+    and order), action.std (ensemble spread, K > 1), provenance and the model's validation
+    metrics on the card."""
     from labelers.idm import IDMLoadError
     from pipelines.label import LabelConfig, label
     from pipelines.machinery.guard import check_config
@@ -1065,7 +1082,9 @@ def label_score_cmd(
         typer.Option(help="IDM for --follow (default: the one the card says labeled LABELED)."),
     ] = None,
 ) -> None:
-    """Per-dimension R², MSE and gripper accuracy against the true actions; with --sim, success
+    """Score labels against the true actions, and optionally in simulation.
+
+    Per-dimension R², MSE and gripper accuracy against the true actions; with --sim, success
     and end-effector error of the labels executed open-loop from each episode's saved initial
     state, beside the true actions (upper bound) and zero actions (lower bound). Writes
     score.parquet (per episode) and summary.json, queryable with demoforge query."""
@@ -1148,10 +1167,11 @@ def track(
         ),
     ] = None,
 ) -> None:
-    """Cut videos into clips, track a grid of points on each clip's first frame through it
-    (Track2Act style), keep first/last frames, and score each tracker against simulator
-    ground truth when the dataset has saved states. Pixel (x, y), (0, 0) at the top-left
-    corner of the top-left pixel."""
+    """Cut videos into clips and track a grid of points through each clip (Track2Act style).
+
+    The grid is put on each clip's first frame, first and last frames are kept, and each
+    tracker is scored against simulator ground truth when the dataset has saved states. Pixel
+    (x, y), (0, 0) at the top-left corner of the top-left pixel."""
     from labelers.tracking.registry import describe_backends
     from pipelines.machinery.guard import check_config, check_outputs
     from pipelines.machinery.shards import ResumeError, ShardError
