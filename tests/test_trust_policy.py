@@ -26,9 +26,9 @@ from evaluators.policies.base import (
 from evaluators.policies.lerobot_policy import CheckpointError, InputNotConsumedWarning
 from evaluators.policies.registry import PolicySpecError, make_policy, spec_usage
 from pipelines.cli import app
-from pipelines.dataset_io import open_dataset
 from pipelines.evaluate import OfflineEvalConfig, eval_offline
-from pipelines.policy_io import read_recorded_episode
+from pipelines.machinery.dataset_io import open_dataset
+from pipelines.machinery.policy_io import read_recorded_episode
 from pipelines.train import TrainConfig, train_policy
 
 
@@ -67,7 +67,7 @@ def test_processor_step_naming_os_system_does_not_run(copy, tmp_path):
         app,
         ["eval", "sim", "--policy", f"lerobot:{copy}", "--out", str(tmp_path / "run")],
     )
-    assert result.exit_code == 2 and "--trust-remote-code" in "".join(result.output.split())
+    assert result.exit_code == 2 and "--trust-remote-code" in result.output
     assert not marker.exists() and not (tmp_path / "run").exists()
     # what the gate prevents: lerobot itself imports and calls what the step names
     with pytest.raises(CheckpointError, match="cannot load the processors"):
