@@ -28,7 +28,7 @@ import pytest
 from PIL import Image
 from rerun.experimental import RrdReader
 
-from pipelines.dataset_io import open_dataset
+from pipelines.machinery.dataset_io import open_dataset
 from pipelines.view import rerun_executable
 from tests.browser import Browser, chromium_executable, save
 from tests.test_trust_view import _free_port, _listening_addresses
