@@ -45,7 +45,10 @@ from pipelines.view import Sink, view_dataset
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
 POLICY_SEEDS = 60  # expert seeds recorded for the policies (failures dropped)
+POLICY_IMAGE_SIZE = 48  # their video: the IDM's own input size (no resize)
 ANNOTATED = 10  # of them, the episodes that keep their actions for the IDM and arm (a)
+IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 at 1125 steps
+FOLLOW_EPISODES = 5  # labeled episodes also replayed open-loop and followed in simulation
 POLICY_EVAL_SEEDS = 30  # sim seeds shared by every policy
 TRACK_EPISODES = [0, 1, 2]
 DEMO_MARK = "demoforge demo"  # the owner marker's fingerprint in a demo folder
@@ -74,7 +77,7 @@ class Stages:
 
 
 def run_demo(
-    out: Path, episodes: int = 16, workers: int = 2, overwrite: bool = True
+    out: Path, episodes: int = 12, workers: int = 2, overwrite: bool = True
 ) -> list[StageResult]:
     """Run every stage into ``out``: a new folder, or (``overwrite``) one an earlier demo made;
     any other existing folder is refused, never deleted."""
@@ -231,6 +234,9 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
         out=out / "policy",
         seeds=POLICY_SEEDS,
         annotated=ANNOTATED,
+        image_size=POLICY_IMAGE_SIZE,
+        idm_steps=IDM_STEPS,
+        follow_episodes=FOLLOW_EPISODES,
         eval_seeds=POLICY_EVAL_SEEDS,
         executor=executor,
     )

@@ -1290,7 +1290,7 @@ def demo(
     ),
     episodes: Annotated[
         int, typer.Option(min=6, help="Episodes of the demo dataset (the last 4 are held out).")
-    ] = 16,
+    ] = 12,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes for simulation.")] = 2,
     overwrite: Annotated[
         bool,
