@@ -11,7 +11,9 @@ Writes the table to docs/results/policy_families.md with the commit and the mach
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,6 +83,46 @@ def datasets(out: Path, seeds: int, executor: ExecutorConfig) -> dict[str, Path]
     return made
 
 
+def training_key(cfg: TrainConfig) -> str:
+    """Arms that differ only in ``n_action_steps`` train the same model (it is used only when
+    the policy acts): they share one training."""
+    kwargs = {k: v for k, v in cfg.policy_kwargs.items() if k != "n_action_steps"}
+    return json.dumps([str(cfg.dataset), cfg.policy, cfg.steps, kwargs], sort_keys=True)
+
+
+def with_action_steps(source: Path, out: Path, n_action_steps: int) -> Path:
+    """A copy of the checkpoint folder ``source`` that executes ``n_action_steps`` actions per
+    call (lerobot reads it from the checkpoint's config.json)."""
+    if not out.exists():
+        shutil.copytree(source, out)
+        config = out / "pretrained_model" / "config.json"
+        config.write_text(
+            json.dumps({**json.loads(config.read_text()), "n_action_steps": n_action_steps})
+        )
+    return out / "pretrained_model"
+
+
+def train_once(configs: dict[str, TrainConfig], parallel: int) -> dict[str, Path]:
+    """One lerobot-train run per training key (``parallel`` at a time; a checkpoint already
+    on disk is reused), then each arm's checkpoint with its own ``n_action_steps``."""
+    first: dict[str, str] = {}
+    for name, cfg in configs.items():
+        first.setdefault(training_key(cfg), name)
+    todo = [n for n in first.values() if not (configs[n].out / "pretrained_model").exists()]
+    for start in range(0, len(todo), parallel):
+        train_side_by_side({n: configs[n] for n in todo[start : start + parallel]})
+    checkpoints = {}
+    for name, cfg in configs.items():
+        trained = configs[first[training_key(cfg)]].out
+        steps = cfg.policy_kwargs["n_action_steps"]
+        checkpoints[name] = (
+            trained / "pretrained_model"
+            if trained == cfg.out
+            else with_action_steps(trained, cfg.out, steps)
+        )
+    return checkpoints
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=60)
@@ -104,10 +146,7 @@ def main() -> None:
         )
         for name in names
     }
-    checkpoints = {}
-    for start in range(0, len(names), args.parallel):
-        batch = {n: configs[n] for n in names[start : start + args.parallel]}
-        checkpoints |= train_side_by_side(batch)
+    checkpoints = train_once(configs, args.parallel)
     lines = [
         f"{args.seeds} expert seeds (wide placement, failures dropped), {args.steps} steps, "
         f"batch 64, one thread each; {args.eval_seeds} sim seeds from 1000",
