@@ -49,7 +49,12 @@ from evaluators.stats import (
     wilson_interval,
 )
 from pipelines.machinery.atomic import atomic_output_dir
-from pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
+from pipelines.machinery.dataset_io import (
+    DatasetView,
+    format_episode_spec,
+    open_dataset,
+    read_video_frames,
+)
 from pipelines.machinery.guard import guarded, input_path, output_path
 from pipelines.machinery.policy_io import policy_paths
 from pipelines.machinery.recordings import merge_recordings
@@ -620,9 +625,9 @@ def held_out_check(cfg: OfflineEvalConfig, view: DatasetView, episodes: list[int
     overlap = sorted(set(trained) & set(episodes))
     if overlap and not cfg.allow_training_episodes:
         raise EvalError(
-            f"{record.path}: the checkpoint was trained on episodes {_spec(overlap)} of "
+            f"{record.path}: the checkpoint was trained on episodes {format_episode_spec(overlap)} of "
             f"{cfg.dataset}, which are among the scored ones; score held-out episodes "
-            f"(not {_spec(trained)}) or pass --allow-training-episodes"
+            f"(not {format_episode_spec(trained)}) or pass --allow-training-episodes"
         )
     return {
         "checked": True,
@@ -631,18 +636,6 @@ def held_out_check(cfg: OfflineEvalConfig, view: DatasetView, episodes: list[int
         "scored_training_episodes": overlap,
         "train_config": str(record.path),
     }
-
-
-def _spec(episodes: list[int]) -> str:
-    """``0-3,7`` for [0, 1, 2, 3, 7]."""
-    parts, start = [], None
-    for i, ep in enumerate(episodes):
-        if start is None:
-            start = ep
-        if i + 1 == len(episodes) or episodes[i + 1] != ep + 1:
-            parts.append(str(start) if start == ep else f"{start}-{ep}")
-            start = None
-    return ",".join(parts)
 
 
 def _action_stats(view: DatasetView) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ from pipelines.machinery.dataset_io import (
     DatasetView,
     dataset_fingerprint,
     episode_meta_files,
+    format_episode_spec,
     load_lerobot,
     open_dataset,
 )
@@ -282,10 +283,6 @@ def _label_features(names: list[str], ensemble: int) -> dict[str, dict]:
     return features
 
 
-def _spec(episodes: list[int]) -> str:
-    return ",".join(map(str, sorted(episodes)))
-
-
 def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: int) -> None:
     meta = read_card_meta(cfg.source) if (Path(cfg.source) / "meta").is_dir() else None
     from data_cards.card import CardMeta
@@ -307,7 +304,7 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
         "`action` is a model's label, not a recorded command; see the IDM's validation "
         "metrics in the provenance."
         + (
-            f" Episodes {_spec(cfg.annotated)} are annotated: they keep their recorded actions."
+            f" Episodes {format_episode_spec(sorted(cfg.annotated))} are annotated: they keep their recorded actions."
             if cfg.annotated
             else ""
         )

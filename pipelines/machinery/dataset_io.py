@@ -582,3 +582,15 @@ def read_video_frames(path: Path, from_s: float, to_s: float) -> np.ndarray:
     if not frames:
         raise DatasetError(f"{path}: no video frames between {from_s:.3f} s and {to_s:.3f} s")
     return np.stack(frames)
+
+
+def format_episode_spec(episodes: list[int]) -> str:
+    """``0-3,7`` for [0, 1, 2, 3, 7] (ascending): the form ``--episodes`` parses."""
+    parts, start = [], None
+    for i, ep in enumerate(episodes):
+        if start is None:
+            start = ep
+        if i + 1 == len(episodes) or episodes[i + 1] != ep + 1:
+            parts.append(str(start) if start == ep else f"{start}-{ep}")
+            start = None
+    return ",".join(parts)

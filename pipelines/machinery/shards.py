@@ -40,9 +40,12 @@ from pathlib import Path
 from typing import Any
 
 from pipelines.machinery.atomic import (
+    OWNER_FILE,
+    NotOursError,
     OutputExistsError,
     atomic_output_dir,
     claim,
+    owner,
     remove_leftovers,
     remove_owned,
     write_text_atomic,
@@ -150,6 +153,11 @@ def _check_resumable(where: Path, recorded: dict, current: dict, what: str) -> N
 def _prepare_partial(partial: Path, fingerprint: dict, resume: bool) -> None:
     run_file = partial / RUN_FILE
     if partial.exists() and resume and run_file.exists():
+        if owner(partial) is None:
+            raise NotOursError(
+                f"{partial}: has a run.json but no {OWNER_FILE}: demoforge did not create it, "
+                "so it is neither resumed nor deleted: move or remove it yourself"
+            )
         _check_resumable(
             partial,
             json.loads(run_file.read_text())["fingerprint"],
@@ -312,14 +320,14 @@ def run_sharded(
     done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
     _check_shard_files(done_shards)
     _merge_into_place(out, merge, done_shards, fingerprint)
-    shutil.rmtree(partial, ignore_errors=True)
+    remove_owned(partial)
     return [summaries[s.index] for s in shards]
 
 
 def _failure_message(errors: list[str], kept: int, partial: Path) -> str:
     shown = " | ".join(errors[:3]) + (f" | and {len(errors) - 3} more" if len(errors) > 3 else "")
     if not kept:  # nothing to resume
-        shutil.rmtree(partial, ignore_errors=True)
+        remove_owned(partial)
         return f"{len(errors)} shard(s) failed: {shown}"
     return (
         f"{len(errors)} shard(s) failed: {shown}. {kept} finished shard(s) are kept in "
