@@ -78,6 +78,7 @@ class TrainConfig:
     seed: int = 0
     episodes: list[int] | None = None  # None: every episode
     threads: int = 1  # torch threads of the training process
+    cache_items: bool = True  # a state-only dataset's items kept in memory (machinery.cached_items)
     policy_kwargs: dict = field(default_factory=dict)  # over the preset's
 
     def __post_init__(self) -> None:
@@ -139,7 +140,9 @@ def train_command(cfg: TrainConfig, output_dir: Path) -> list[str]:
     policy, steps, batch_size, kwargs = cfg.resolved()
     kwargs = checked_policy_kwargs(policy, kwargs)
     args = [
-        str(Path(sys.executable).with_name("lerobot-train")),
+        sys.executable,
+        "-m",
+        "pipelines.machinery.cached_items" if cfg.cache_items else "lerobot.scripts.lerobot_train",
         f"--policy.type={policy}",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from evaluators.sim_env import DoorEnvConfig
@@ -134,3 +135,64 @@ def test_drop_failed_with_no_success_writes_nothing(tmp_path):
     with pytest.raises(ValueError, match="every expert episode failed"):
         collect(cfg)
     assert not (tmp_path / "none").exists()
+
+
+@pytest.fixture(scope="module")
+def state_dataset(door_dataset, tmp_path_factory):
+    """The door dataset with handle features as environment state and no video."""
+    from pipelines.augment import AugmentConfig, augment
+
+    out = tmp_path_factory.mktemp("state") / "door_state"
+    augment(AugmentConfig(door_dataset, out, as_environment_state=True, videos=False))
+    return out
+
+
+def _same_item(a: dict, b: dict) -> bool:
+    return set(a) == set(b) and all(
+        torch.equal(a[k], b[k]) if isinstance(a[k], torch.Tensor) else a[k] == b[k] for k in a
+    )
+
+
+def test_cached_items_equal_lerobots_own_at_every_index(state_dataset):
+    """Chunk windows padded at episode ends, an episode filter, and a second (cached) read."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from pipelines.machinery.cached_items import ItemCache, cache_items
+
+    window = {"action": [i / 20 for i in range(10)], "observation.state": [-0.05, 0.0]}
+    for episodes in (None, [1, 2]):
+        plain = LeRobotDataset("local/s", root=state_dataset, delta_timestamps=window,
+                               episodes=episodes)  # fmt: skip
+        cached = cache_items(
+            LeRobotDataset(
+                "local/s", root=state_dataset, delta_timestamps=window, episodes=episodes
+            )  # fmt: skip
+        )
+        assert isinstance(cached, ItemCache) and len(cached) == len(plain)
+        assert cached.meta.total_episodes == plain.meta.total_episodes  # attributes pass through
+        for _ in range(2):  # the first read fills the cache, the second is served from it
+            for i in range(len(plain)):
+                assert _same_item(cached[i], plain[i]), (episodes, i)
+        assert plain[len(plain) - 1]["action_is_pad"].any()  # the padding was exercised
+
+
+def test_cache_is_skipped_for_video_and_over_the_limit(door_dataset, state_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from pipelines.machinery.cached_items import ItemCache, cache_items
+
+    assert not isinstance(cache_items(LeRobotDataset("local/v", root=door_dataset)), ItemCache)
+    small = LeRobotDataset("local/s", root=state_dataset)
+    assert not isinstance(cache_items(small, max_bytes=100), ItemCache)
+
+
+def test_training_runs_through_the_item_cache(state_dataset, tmp_path):
+    """lerobot-train's own loop with the cached dataset: it trains and says it cached."""
+    from pipelines.train import train_policy
+
+    cfg = TrainConfig(state_dataset, tmp_path / "ckpt", preset="door-state", steps=3,
+                      batch_size=8)  # fmt: skip
+    assert "pipelines.machinery.cached_items" in train_command(cfg, tmp_path / "run")
+    checkpoint = train_policy(cfg)
+    assert (checkpoint / "model.safetensors").exists()
+    assert "items cached in memory" in (tmp_path / "ckpt" / "train_log.txt").read_text()
