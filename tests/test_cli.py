@@ -138,3 +138,21 @@ def test_output_inside_the_input_is_refused_by_the_cli(door_dataset, tmp_path):
     assert result.exit_code == 2
     assert "lies inside the input" in result.output
     assert not (door_dataset / "sub").exists()
+
+
+def test_progress_prints_lines_where_the_output_is_a_log(monkeypatch):
+    """rich draws no live bar into a file; a log still gets a line at each tenth."""
+    import io
+
+    from rich.console import Console
+
+    from pipelines.machinery import progress
+
+    log = io.StringIO()
+    monkeypatch.setattr(progress, "console", Console(file=log, width=200))
+    with progress.progress_bar() as bar:
+        task = bar.add_task("work", total=50, status="")
+        for _ in range(50):
+            bar.update(task, advance=1, status="ok")
+    lines = [line for line in log.getvalue().splitlines() if line.startswith("work: ")]
+    assert [line.split(",")[0] for line in lines] == [f"work: {5 * i}/50" for i in range(1, 11)]

@@ -250,6 +250,8 @@ def test_cli_idm_train_and_its_bad_input(door_dataset, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["settings"]["steps"] == 20 and metrics["val_episodes"] == [2]
     assert "validation R²" in result.output
+    # not a terminal: progress lines at each tenth, for a log (rich draws nothing live there)
+    assert "idm train: 2/20, " in result.output and "idm train: 20/20, " in result.output
 
 
 def test_a_with_state_model_labels_from_the_source_state(action_free, door_dataset, tmp_path):

@@ -74,6 +74,7 @@ def test_collect_action_free_with_a_visual_shift(tmp_path):
     args += ["--max-steps", "20", "--action-free", "--visual-shift", "light"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
+    assert "collect: 1/1, " in result.output  # the progress line a log gets
     info = json.loads((out / "meta" / "info.json").read_text())
     assert "action" not in info["features"]
     assert load_lerobot(out).meta.total_frames == 20

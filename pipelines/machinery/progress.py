@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 from rich.console import Console, ConsoleDimensions
@@ -9,6 +10,7 @@ from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
+    TaskID,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
@@ -49,8 +51,37 @@ console = OutputConsole(stderr=True)
 wide_console = OutputConsole(stderr=True, width=max(Console().width, 150))
 
 
+LOG_EVERY_S = 30.0  # where the output is a log: a progress line at least this often
+
+
+class LoggedProgress(Progress):
+    """rich's ``Progress``. Where the console is not a terminal (output sent to a log file)
+    rich draws nothing until the end, so this also prints one line per task at each tenth of
+    its total, and at least every ``LOG_EVERY_S`` seconds while it moves."""
+
+    def __init__(self, *columns, **kwargs) -> None:
+        super().__init__(*columns, **kwargs)
+        self._logged: dict[TaskID, tuple[int, float]] = {}  # task -> (tenth, time) last logged
+
+    def update(self, task_id: TaskID, **kwargs) -> None:
+        super().update(task_id, **kwargs)
+        if not self.console.is_terminal:
+            self._log_line(task_id)
+
+    def _log_line(self, task_id: TaskID) -> None:
+        task, now = self._tasks[task_id], time.monotonic()
+        tenth = int(10 * task.completed / task.total) if task.total else 0
+        last_tenth, last_time = self._logged.setdefault(task_id, (0, now))
+        if tenth > last_tenth or now - last_time >= LOG_EVERY_S:
+            self._logged[task_id] = (tenth, now)
+            total = f"/{task.total:.0f}" if task.total else ""
+            status = task.fields.get("status", "")
+            line = f"{task.description}: {task.completed:.0f}{total}, {task.elapsed or 0:.0f} s"
+            self.console.print(line + (f", {status}" if status else ""), markup=False)
+
+
 def progress_bar() -> Progress:
-    return Progress(
+    return LoggedProgress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
