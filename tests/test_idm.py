@@ -229,3 +229,16 @@ def test_binary_action_labels_are_snapped_to_their_training_values():
     np.testing.assert_array_equal(snapped[:, 1], [1.0, -1.0, 1.0])
     np.testing.assert_array_equal(snapped[:, 0], predicted[:, 0])
     assert IDMConfig.from_dict(cfg.to_dict()).discrete_actions == discrete
+
+
+def test_random_shift_moves_both_frames_of_a_pair_alike():
+    from labelers.idm.train import random_shift
+
+    gen = torch.Generator().manual_seed(0)
+    frame = torch.rand(4, 3, 16, 16)
+    pairs = torch.cat([frame, frame], dim=1)  # identical frames: no motion
+    shifted = random_shift(pairs, 3, gen)
+    assert shifted.shape == pairs.shape
+    assert torch.equal(shifted[:, :3], shifted[:, 3:])  # the same offset for both frames
+    assert not torch.equal(shifted, pairs)  # some pair was moved
+    assert random_shift(pairs, 0, gen) is pairs

@@ -48,6 +48,7 @@ class TrainSettings:
     seed: int = 0
     ensemble: int = 1
     device: str = "cpu"
+    shift: int = 0  # random-shift augmentation: frames moved by up to this many px (DrQ)
 
 
 @dataclass
@@ -90,6 +91,21 @@ class _Windows:
         pair = torch.cat([self.frames[a], self.frames[b]], dim=1)
         states = None if self.states is None else torch.cat([self.states[a], self.states[b]], 1)
         return pair, states, self.targets[rows]
+
+
+def random_shift(pairs: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """DrQ's augmentation: each (B, C, H, W) pair edge-padded by ``pad`` px and cropped back to
+    H x W at a random offset, the same offset for both frames of a pair (their difference, the
+    motion, is kept). ``pad`` 0 returns ``pairs``."""
+    if pad == 0:
+        return pairs
+    b, _, h, w = pairs.shape
+    padded = torch.nn.functional.pad(pairs, (pad, pad, pad, pad), mode="replicate")
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, b), generator=generator).tolist()
+    crops = [
+        padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(zip(dy, dx, strict=True))
+    ]
+    return torch.stack(crops)
 
 
 def validate(
@@ -162,6 +178,7 @@ def train_member(
     for step in range(1, settings.steps + 1):
         rows = torch.randint(len(windows), (settings.batch,), generator=gen).to(device)
         frames, states, target = windows.batch(rows)
+        frames = random_shift(frames, settings.shift, gen)
         loss = torch.nn.functional.mse_loss(model(frames, states), target)
         opt.zero_grad(set_to_none=True)
         loss.backward()

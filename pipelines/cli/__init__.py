@@ -931,6 +931,12 @@ def idm_train_cmd(
     val_every: Annotated[int, typer.Option(min=1, help="Validate every N steps.")] = 250,
     image_size: Annotated[int, typer.Option(min=8, help="Frames are resized to this square.")] = 32,
     channels: Annotated[int, typer.Option(min=1, help="Convolution channels.")] = 32,
+    shift: Annotated[
+        int,
+        typer.Option(
+            min=0, help="Random-shift augmentation: both frames moved by up to N px (0: none)."
+        ),
+    ] = 0,
     with_state: Annotated[
         bool, typer.Option(help="Also feed observation.state of both frames.")
     ] = False,
@@ -964,6 +970,7 @@ def idm_train_cmd(
         seed=seed,
         ensemble=ensemble,
         device=_parse_device(device),
+        shift=shift,
     )
     with user_errors():
         cfg = IDMTrainConfig(
