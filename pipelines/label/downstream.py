@@ -45,10 +45,12 @@ class DownstreamConfig:
     out: Path
     seeds: int = 60  # expert seeds recorded with video (failed episodes dropped)
     annotated: int = 10  # the first kept episodes keep their actions; the rest are labeled
+    camera: str = "agentview"  # the one camera recorded, which the IDM learns from
     image_size: int = 64  # camera resolution of the recording, px
     idm_image_size: int = 48  # the IDM's input resolution, px
     idm_steps: int = 1500
     idm_lr: float = 1e-3
+    idm_shift: int = 0  # random-shift augmentation of the IDM's frames, px
     preset: str = "door-state"
     train_steps: int | None = None  # None: the preset's
     eval_seeds: int = 30
@@ -73,7 +75,7 @@ class DownstreamResult:
 
 
 def _record(cfg: DownstreamConfig, root: Path) -> CollectReport:
-    env = DoorEnvConfig(placement=cfg.placement, image_size=cfg.image_size)
+    env = DoorEnvConfig(placement=cfg.placement, image_size=cfg.image_size, cameras=(cfg.camera,))
     report = collect(
         CollectConfig(
             root / "videos",
@@ -100,7 +102,9 @@ def _label(cfg: DownstreamConfig, root: Path, videos: Path, annotated: list[int]
     from pipelines.idm import IDMTrainConfig, train_on_dataset
     from pipelines.label import LabelConfig, ScoreConfig, label, make_action_free, score_labels
 
-    settings = TrainSettings(steps=cfg.idm_steps, lr=cfg.idm_lr, val_every=cfg.idm_steps // 4)
+    settings = TrainSettings(
+        steps=cfg.idm_steps, lr=cfg.idm_lr, val_every=cfg.idm_steps // 4, shift=cfg.idm_shift
+    )
     idm = root / "idm"
     train_on_dataset(
         IDMTrainConfig(
