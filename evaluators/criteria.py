@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from demoforge.errors import OptionError
+
 DEFAULT_CRITERION = "target-door"
 DEFAULT_THRESHOLD = 0.9  # fraction of the hinge range
 
@@ -64,7 +66,7 @@ USES_THRESHOLD = {"target-door": True, "any-door": True, "all-doors": True, "env
 
 def get_criterion(name: str) -> Criterion:
     if name not in CRITERIA:
-        raise ValueError(
+        raise OptionError(
             f"unknown success criterion {name!r}; choose one of: {', '.join(CRITERIA)}"
         )
     return CRITERIA[name]
@@ -73,9 +75,9 @@ def get_criterion(name: str) -> Criterion:
 def check_threshold(threshold: float) -> float:
     """``threshold`` when it is a finite fraction in (0, 1]; else a ValueError that says so."""
     if not (isinstance(threshold, int | float) and math.isfinite(threshold)):
-        raise ValueError(f"--threshold must be a number in (0, 1], got {threshold!r}")
+        raise OptionError(f"--threshold must be a number in (0, 1], got {threshold!r}")
     if not 0.0 < threshold <= 1.0:
-        raise ValueError(
+        raise OptionError(
             f"--threshold must be in (0, 1] (a fraction of the hinge range), got {threshold}"
         )
     return float(threshold)

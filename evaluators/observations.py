@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from demoforge.errors import DemoforgeError
 from evaluators.sim_env import STATE_NAMES, camera_frames, mujoco_of, proprio_state
 from extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
 from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
@@ -17,7 +18,7 @@ ENVIRONMENT_STATE = "observation.environment_state"  # LeRobot's slot for privil
 HANDLE_NAMES = [n for names in HANDLE_FEATURE_NAMES.values() for n in names]
 
 
-class ObservationError(ValueError):
+class ObservationError(DemoforgeError, ValueError):
     """A policy or dataset asks for observations this env cannot provide."""
 
 

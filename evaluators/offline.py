@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from demoforge.errors import InputError
+
 PHASES = ("approach", "grasp", "door moving")
 DOOR_MOVING_OPENNESS = 0.02  # fraction of the hinge range
 
@@ -107,7 +109,7 @@ def score_actions(
     dataset's per-dimension action standard deviation (action units), for normalising.
     """
     if predicted.shape != recorded.shape or recorded.shape[1] != len(names):
-        raise ValueError(
+        raise InputError(
             f"predicted actions {predicted.shape}, recorded {recorded.shape} and "
             f"{len(names)} action names do not agree"
         )

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from demoforge.errors import OptionError
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
@@ -64,7 +66,7 @@ class DoorEnvConfig:
 
     def __post_init__(self) -> None:
         if self.placement not in PLACEMENTS:
-            raise ValueError(
+            raise OptionError(
                 f"unknown placement {self.placement!r}; choose one of: {', '.join(PLACEMENTS)}"
             )
 

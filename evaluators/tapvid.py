@@ -29,11 +29,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from demoforge.errors import DemoforgeError
+
 THRESHOLDS: tuple[int, ...] = (1, 2, 4, 8, 16)
 METRIC_SIZE = 256
 
 
-class MetricsError(ValueError):
+class MetricsError(DemoforgeError, ValueError):
     """Arrays that do not fit together."""
 
 

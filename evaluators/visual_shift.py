@@ -16,6 +16,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from demoforge.errors import InputError, OptionError
 from evaluators.sim_env import mujoco_of
 
 VISUAL_SHIFTS = ("none", "light", "camera", "texture")
@@ -55,7 +56,7 @@ def _material_ids(model: mujoco.MjModel, names: tuple[str, ...]) -> list[int]:
 def _shift_texture(model: mujoco.MjModel, rng: np.random.Generator) -> None:
     table, door = _material_ids(model, TABLE_MATERIALS), _material_ids(model, DOOR_MATERIALS)
     if not table or not door:
-        raise ValueError("texture shift: the model has no table or door materials to swap")
+        raise InputError("texture shift: the model has no table or door materials to swap")
     for t, d in zip(table, rng.permutation(door), strict=False):
         model.mat_texid[[t, d]] = model.mat_texid[[d, t]]
     for mat in table + door:
@@ -69,7 +70,7 @@ def apply_visual_shift(env, kind: str, seed: int) -> None:
     """Apply shift ``kind`` (one of ``VISUAL_SHIFTS``) to ``env``'s live MuJoCo model, drawn
     from ``seed``; ``none`` does nothing. Call it after ``env.reset()`` and re-render."""
     if kind not in VISUAL_SHIFTS:
-        raise ValueError(f"unknown visual shift {kind!r}; choose {', '.join(VISUAL_SHIFTS)}")
+        raise OptionError(f"unknown visual shift {kind!r}; choose {', '.join(VISUAL_SHIFTS)}")
     if kind == "none":
         return
     _SHIFTS[kind](mujoco_of(env)[0], np.random.default_rng([seed, VISUAL_SHIFTS.index(kind)]))

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from demoforge.errors import OptionError
 from extractors.replay import StateError
 
 ALIGNMENTS = ("first", "last")
@@ -63,7 +64,7 @@ class StateAlignment:
 def frame_rows(num_rows: int, num_frames: int, alignment: str) -> slice:
     """The rows (a slice) of ``num_rows`` saved states that are the ``num_frames`` frames."""
     if alignment not in ALIGNMENTS:
-        raise ValueError(f"unknown state alignment {alignment!r}; expected one of {ALIGNMENTS}")
+        raise OptionError(f"unknown state alignment {alignment!r}; expected one of {ALIGNMENTS}")
     start = num_rows - num_frames if alignment == "last" else 0
     return slice(start, start + num_frames)
 

@@ -26,6 +26,8 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
+from demoforge.errors import DemoforgeError
+
 EEF_CANDIDATES = ("gripper0_right_grip_site", "gripper0_right_eef", "gripper0_eef", "eef")
 _HANDLE_KIND_PREFERENCE = ("site", "body", "geom")
 HANDLE_POINTS = ("auto", "site", "body", "geom")
@@ -42,7 +44,7 @@ _OBJ = {
 }
 
 
-class DiscoveryError(ValueError):
+class DiscoveryError(DemoforgeError, ValueError):
     """A door, handle or end effector could not be found, or an override names nothing."""
 
 

@@ -31,12 +31,14 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from demoforge.errors import DemoforgeError
+
 DEPTH_RATIO = 0.99  # Kubric's tolerance: occluded when rendered depth < 0.99 x point depth
 # robosuite's camera renders hide group 0 (collision geoms) unless render_collision_mesh is set
 ROBOSUITE_HIDDEN_GEOM_GROUPS = (0,)
 
 
-class GroundTruthError(ValueError):
+class GroundTruthError(DemoforgeError, ValueError):
     """A camera or input the ground-truth renderer cannot use."""
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from demoforge.errors import InputError
 from extractors.doors import Door, Frame
 
 HANDLE_FEATURE_NAMES: dict[str, list[str]] = {
@@ -67,7 +68,7 @@ def door_openness(qpos: np.ndarray, door: Door) -> np.ndarray:
     q = qpos[..., door.qpos_adr]
     span = door.range_hi - door.range_lo
     if span <= 0:
-        raise ValueError(
+        raise InputError(
             f"door joint {door.joint_name!r} has no range (lo={door.range_lo}, hi={door.range_hi})"
         )
     fraction = (q - door.range_lo) / span

@@ -11,11 +11,12 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from demoforge.errors import DemoforgeError
 from extractors.doors import Door, Frame
 from extractors.handle_features import door_openness, frame_pos, stack_features
 
 
-class StateError(ValueError):
+class StateError(DemoforgeError, ValueError):
     """Saved states that do not fit the model or contain non-finite values."""
 
 

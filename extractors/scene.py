@@ -15,11 +15,13 @@ from pathlib import Path
 
 import mujoco
 
+from demoforge.errors import DemoforgeError
+
 _FILE_ATTR = re.compile(r'file="([^"]+)"')
 _PACKAGES_WITH_ASSETS = ("robosuite", "robocasa")
 
 
-class SceneError(ValueError):
+class SceneError(DemoforgeError, ValueError):
     """An episode's model could not be loaded."""
 
 

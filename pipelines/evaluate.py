@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from demoforge.errors import DemoforgeError
 from evaluators.criteria import (
     CRITERIA,
     DEFAULT_CRITERION,
@@ -67,7 +68,7 @@ from pipelines.machinery.shards import (
 )
 
 
-class EvalError(ValueError):
+class EvalError(DemoforgeError, ValueError):
     """Bad evaluation input: unknown env or criterion, missing runs, mismatched runs."""
 
 
@@ -474,7 +475,7 @@ def _dataset_observations(view: DatasetView, episode: int, spec: ObservationSpec
         key = f"observation.images.{cam}"
         if key not in view.features:
             raise ObservationError(f"{view.root}: the policy needs {key}, which the dataset lacks")
-        columns[key] = read_video_frames(*ep.videos[key])
+        columns[key] = read_video_frames(*ep.videos[key], episode=episode)
     return [{k: v[t] for k, v in columns.items()} for t in range(len(state))]
 
 

@@ -66,7 +66,7 @@ def episode_frames(view: DatasetView, episode: int, camera: str, size: int) -> n
     match the episode length."""
     ep = view.episode(episode)
     path, start, stop = ep.videos[CAMERA_PREFIX + camera]
-    frames = read_video_frames(path, start, stop)
+    frames = read_video_frames(path, start, stop, episode=episode)
     if len(frames) != ep.length:
         raise DatasetError(
             f"{path}: episode {episode}: {len(frames)} video frames, metadata says {ep.length}"

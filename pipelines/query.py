@@ -38,6 +38,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from demoforge.errors import DemoforgeError
 from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA
 from pipelines.machinery.dataset_io import DatasetError, DatasetView
 
@@ -45,7 +46,7 @@ FORMATS = ("table", "csv", "json", "parquet")
 EPISODE_FOLDER = re.compile(r"episode_(\d+)")
 
 
-class QueryError(ValueError):
+class QueryError(DemoforgeError, ValueError):
     """A path that is neither a dataset nor an eval run, unreadable metadata, an output that
     would overwrite an input, or SQL that DuckDB rejects."""
 

@@ -31,9 +31,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import command_line, tool_versions
+from demoforge.errors import DemoforgeError
 from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
-from labelers.tracking.registry import BACKENDS, make_tracker
+from labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
 from pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
@@ -55,7 +56,7 @@ IMAGE_PREFIX = "observation.images."
 GROUND_TRUTH_MODES = ("auto", "on", "off")
 
 
-class TrackError(ValueError):
+class TrackError(DemoforgeError, ValueError):
     """Bad track input or settings; the message names the file and episode."""
 
 
@@ -208,7 +209,7 @@ def plan_track(cfg: TrackConfig) -> TrackJob:
     """Check the source and settings and describe the work; raises ``TrackError``."""
     for name in cfg.backends:
         if name not in BACKENDS:
-            raise TrackError(f"unknown tracker backend {name!r}; available: {', '.join(BACKENDS)}")
+            raise TrackError(f"unknown tracker backend {name!r}; available: {describe_backends()}")
     if cfg.ground_truth not in GROUND_TRUTH_MODES:
         raise TrackError(f"--ground-truth must be one of {', '.join(GROUND_TRUTH_MODES)}")
     source = Path(cfg.source)
@@ -264,10 +265,7 @@ def clip_id(episode: int, window: ClipWindow) -> str:
 
 def _read_video(job: TrackJob, video: VideoItem) -> np.ndarray:
     """All frames (T, H, W, 3) uint8 of one video; errors name the file and the episode."""
-    try:
-        frames = read_video_frames(Path(video.path), video.from_s, video.to_s)
-    except Exception as exc:  # PyAV raises many types for broken files
-        raise TrackError(f"{video.path}: episode {video.episode}: cannot decode: {exc}") from exc
+    frames = read_video_frames(Path(video.path), video.from_s, video.to_s, episode=video.episode)
     if np.isfinite(video.to_s) and len(frames) != video.frames:
         raise TrackError(
             f"{video.path}: episode {video.episode}: decoded {len(frames)} frames, "

@@ -18,6 +18,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from demoforge.errors import DemoforgeError, InputError, OptionError
 from pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
 from pipelines.machinery.guard import output_guard, output_path
 
@@ -200,7 +201,7 @@ def log_episode(view: DatasetView, episode: int, rec: rr.RecordingStream) -> dic
     hinge = _hinge(view, episode) if has_handle else None
     if has_handle:
         rec.log("door", rr.SeriesLines(names=["door_openness"]), static=True)
-    videos = {key: read_video_frames(*ep.videos[key]) for key in view.video_keys}
+    videos = {key: read_video_frames(*ep.videos[key], episode=episode) for key in view.video_keys}
     rows: dict[str, int] = {}
 
     def log(path: str, archetype) -> None:
@@ -246,7 +247,7 @@ class Sink:
 LOCALHOST = "127.0.0.1"
 
 
-class ServeError(RuntimeError):
+class ServeError(DemoforgeError, RuntimeError):
     """The ``rerun`` gRPC server could not be started."""
 
 
@@ -438,7 +439,7 @@ def view_dataset(root: Path, episode: int = 0, sink: Sink = Sink()) -> dict[str,
         return log_episode(view, episode, rec)
 
 
-class EvalRunError(ValueError):
+class EvalRunError(DemoforgeError, ValueError):
     """An eval run folder whose summary or episode table cannot be read."""
 
 
@@ -503,11 +504,11 @@ def view_labeled(
 
     view = open_dataset(root)
     if "action" not in view.features:
-        raise ValueError(f"{root}: no action column: not a labeled dataset")
+        raise InputError(f"{root}: no action column: not a labeled dataset")
     names = _names(view, "action")
     truth, truth_names = read_ground_truth(ground_truth)
     if truth_names != names or episode not in truth:
-        raise ValueError(
+        raise InputError(
             f"{ground_truth}: no true actions named {names} for episode {episode} of {root}"
         )
     predicted, true = view.column(episode, "action"), truth[episode]
@@ -527,7 +528,9 @@ def view_labeled(
                 rr.SeriesLines(names="predicted", colors=[255, 140, 0]),
                 static=True,
             )
-        videos = {key: read_video_frames(*ep.videos[key]) for key in view.video_keys}
+        videos = {
+            key: read_video_frames(*ep.videos[key], episode=episode) for key in view.video_keys
+        }
         for t in range(ep.length):
             rec.set_time("frame_index", sequence=t)
             for key, video in videos.items():
@@ -557,7 +560,10 @@ def _clip_frames(track_dir: Path, clip: dict) -> np.ndarray:
             f"observation.images.{clip['camera']}"
         ]
         frames = read_video_frames(
-            path, start + clip["start_time"], start + clip["end_time"] + 0.5 / clip["fps"]
+            path,
+            start + clip["start_time"],
+            start + clip["end_time"] + 0.5 / clip["fps"],
+            episode=clip["episode"],
         )
     else:
         frames = read_video_frames(
@@ -590,14 +596,14 @@ def view_track_clip(
     clips = pq.read_table(track_dir / "clips.parquet").to_pylist()
     clip = next((c for c in clips if clip_id in (None, c["clip_id"])), None)
     if clip is None:
-        raise ValueError(
+        raise OptionError(
             f"{track_dir}: no clip {clip_id!r}; it has {[c['clip_id'] for c in clips][:10]}"
         )
     rows = ds.dataset(track_dir / "tracks").to_table(filter=pc.field("clip_id") == clip["clip_id"])
     backends = list(dict.fromkeys(rows["backend"].to_pylist()))
     backend = backend or backends[0]
     if backend not in backends:
-        raise ValueError(f"{track_dir}: no tracks of backend {backend!r}; it has {backends}")
+        raise OptionError(f"{track_dir}: no tracks of backend {backend!r}; it has {backends}")
     table = rows.filter(pc.field("backend") == backend).sort_by(
         [("point_id", "ascending"), ("frame", "ascending")]
     )

@@ -27,13 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
+from demoforge.errors import DemoforgeError
 from evaluators.observations import IMAGE_PREFIX, ObservationSpec
 
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 TRAIN_CONFIG = "train_config.json"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DemoforgeError, ValueError):
     """The path holds no loadable, trustworthy LeRobot checkpoint; the message names the file."""
 
 

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from demoforge.errors import DemoforgeError
 from evaluators.policies.base import Policy, missing_methods
 from evaluators.policies.replay import RecordedEpisode
 
@@ -25,7 +26,7 @@ EpisodeReader = Callable[[Path, int], RecordedEpisode]
 TRUST_REMOTE_CODE_ENV = "DEMOFORGE_TRUST_REMOTE_CODE"
 
 
-class PolicySpecError(ValueError):
+class PolicySpecError(DemoforgeError, ValueError):
     """A policy spec that names no known adapter, or whose target cannot be loaded."""
 
 

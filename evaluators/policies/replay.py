@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from demoforge.errors import InputError
 from evaluators.sim_env import reset_to_state
 
 
@@ -33,7 +34,7 @@ class ReplayPolicy:
 
     def __init__(self, recorded: RecordedEpisode):
         if recorded.actions.ndim != 2 or recorded.states.ndim != 2 or not len(recorded.states):
-            raise ValueError(
+            raise InputError(
                 f"{recorded.dataset}: episode {recorded.episode}: expected actions (T, A) and "
                 f"states (S, 1+nq+nv), got {recorded.actions.shape} and {recorded.states.shape}"
             )

@@ -6,10 +6,11 @@ import cv2
 import numpy as np
 import torch
 
+from demoforge.errors import DemoforgeError, InputError
 from labelers.idm.model import IDMConfig, InverseDynamicsModel, snap_discrete
 
 
-class VideoTooShortError(ValueError):
+class VideoTooShortError(DemoforgeError, ValueError):
     """A video has too few frames for the model's frame gap."""
 
 
@@ -100,7 +101,7 @@ def label_video(
     s = None
     if cfg.state_dim:
         if states is None:
-            raise ValueError(f"this model needs states {cfg.state_names}; none were given")
+            raise InputError(f"this model needs states {cfg.state_names}; none were given")
         s = (
             torch.as_tensor(states, dtype=torch.float32) - torch.tensor(norm.state_mean)
         ) / torch.tensor(norm.state_std)

@@ -13,6 +13,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from demoforge.errors import DemoforgeError
 from labelers.idm.model import IDMConfig, InverseDynamicsModel
 
 WEIGHTS = "model.safetensors"
@@ -21,7 +22,7 @@ METRICS = "metrics.json"
 TRAIN_LOG = "train_log.jsonl"
 
 
-class IDMLoadError(ValueError):
+class IDMLoadError(DemoforgeError, ValueError):
     """A model folder is missing files, is corrupt or does not match its config."""
 
 

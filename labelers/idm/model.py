@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from demoforge.errors import InputError, OptionError
+
 CONFIG_VERSION = 1
 
 
@@ -80,10 +82,10 @@ class IDMConfig:
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(raw) - known)
         if unknown:
-            raise ValueError(f"unknown IDM config fields {unknown}")
+            raise InputError(f"unknown IDM config fields {unknown}")
         cfg = cls(**raw, normalisation=Normalisation(**norm) if norm else None)
         if cfg.version != CONFIG_VERSION:
-            raise ValueError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
+            raise InputError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
         return cfg
 
 
@@ -160,7 +162,7 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name not in ("cpu", "cuda"):
-        raise ValueError(f"unknown device {name!r}; use auto, cpu or cuda")
+        raise OptionError(f"unknown device {name!r}; use auto, cpu or cuda")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available")
+        raise OptionError("--device cuda: no CUDA device is available")
     return torch.device(name)

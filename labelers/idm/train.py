@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from demoforge.errors import InputError
 from labelers.idm.infer import frames_to_tensor, label_video, resize_frames
 from labelers.idm.metrics import action_metrics
 from labelers.idm.model import (
@@ -110,24 +111,24 @@ def validate(
 
 def _check_episodes(episodes: list[Episode], cfg: IDMConfig, what: str) -> None:
     if not episodes:
-        raise ValueError(f"no {what} episodes")
+        raise InputError(f"no {what} episodes")
     for ep in episodes:
         if len(ep.frames) != len(ep.actions):
-            raise ValueError(
+            raise InputError(
                 f"{what} episode {ep.index}: {len(ep.frames)} frames but {len(ep.actions)} actions"
             )
         if len(ep.frames) < cfg.frame_gap + 1:
-            raise ValueError(
+            raise InputError(
                 f"{what} episode {ep.index}: {len(ep.frames)} frames; frame gap "
                 f"{cfg.frame_gap} needs at least {cfg.frame_gap + 1}"
             )
         if ep.actions.shape[1] != cfg.action_dim:
-            raise ValueError(
+            raise InputError(
                 f"{what} episode {ep.index}: actions have {ep.actions.shape[1]} dims, "
                 f"config names {cfg.action_dim}"
             )
         if cfg.state_dim and (ep.states is None or ep.states.shape[1] != cfg.state_dim):
-            raise ValueError(f"{what} episode {ep.index}: needs {cfg.state_dim}-d states")
+            raise InputError(f"{what} episode {ep.index}: needs {cfg.state_dim}-d states")
 
 
 def fit_normalisation(cfg: IDMConfig, train: list[Episode]) -> IDMConfig:

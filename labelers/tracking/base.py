@@ -16,8 +16,10 @@ from typing import ClassVar
 
 import numpy as np
 
+from demoforge.errors import DemoforgeError
 
-class TrackerError(ValueError):
+
+class TrackerError(DemoforgeError, ValueError):
     """Input a tracker cannot take (wrong shape or dtype), or an unknown backend."""
 
 

@@ -11,8 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from demoforge.errors import DemoforgeError
 
-class ClipError(ValueError):
+
+class ClipError(DemoforgeError, ValueError):
     """Clip or grid settings that cannot work."""
 
 

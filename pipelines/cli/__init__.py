@@ -15,14 +15,19 @@ import logging  # noqa: E402
 # lerobot logs a long traceback when torchcodec cannot load FFmpeg; we pick pyav explicitly.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Annotated  # noqa: E402
+from typing import Annotated, Any, NoReturn  # noqa: E402
 
+import click  # noqa: E402
 import typer  # noqa: E402
+import typer.core  # noqa: E402
 from rich.text import Text  # noqa: E402
 
+from demoforge.errors import user_error_message  # noqa: E402
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli.types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
@@ -31,8 +36,18 @@ from pipelines.sources import FEATURE_SOURCES  # noqa: E402
 
 FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
+
+class _Commands(typer.core.TyperGroup):
+    """The root command group: every command runs under ``user_errors``."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        with user_errors():
+            return super().invoke(ctx)
+
+
 app = typer.Typer(
     name="demoforge",
+    cls=_Commands,
     help="Turn demonstrations and videos into training-ready LeRobot datasets, and score policies.",
     no_args_is_help=True,
     add_completion=False,
@@ -62,22 +77,69 @@ def main(
     """demoforge: dataset engineering and offline evaluation for robot learning."""
 
 
-def _fail(message: str) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     """One short error line, printed as text (never as markup: paths may contain brackets)."""
-    console.print(Text.assemble(("error: ", "bold red"), str(message)), soft_wrap=True)
-    raise typer.Exit(code=2)
+    line = "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
+    console.print(Text.assemble(("error: ", "bold red"), line), soft_wrap=True)
+    raise typer.Exit(code=code)
+
+
+LOG_DIR_ENV = "DEMOFORGE_LOG_DIR"
+
+
+def bug_log_dir() -> Path:
+    """Where tracebacks of bugs go: ``$DEMOFORGE_LOG_DIR``, else ``demoforge-logs`` in the
+    system's temporary folder."""
+    return Path(os.environ.get(LOG_DIR_ENV) or Path(tempfile.gettempdir()) / "demoforge-logs")
+
+
+def _report_bug(exc: BaseException) -> NoReturn:
+    """A bug (any exception that is no user error): exit status 1, one line, and the
+    traceback in a log file that the line names."""
+    import time
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    try:
+        folder = bug_log_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        log = folder / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+        log.write_text(f"demoforge {__version__}\nargv: {sys.argv}\n\n{text}", encoding="utf-8")
+        where = f"traceback in {log}"
+    except OSError as error:
+        sys.stderr.write(text)
+        where = f"traceback above (no log file: {error})"
+    summary = (str(exc).strip().splitlines() or [""])[0][:300]
+    _fail(
+        f"internal error (a bug in demoforge, not a problem with your input): "
+        f"{type(exc).__name__}: {summary}; {where}",
+        code=1,
+    )
+
+
+_CLICK_EXITS = (
+    click.exceptions.Exit,
+    click.ClickException,
+    click.exceptions.Abort,
+    typer.Exit,
+    typer.Abort,
+)
 
 
 @contextmanager
 def user_errors() -> Iterator[None]:
-    """Every user error (bad input, bad option, existing output) becomes ``_fail``: one
-    message naming the file, episode and frame, exit status 2, no traceback."""
-    from evaluators.policies.registry import PolicySpecError
-
+    """User errors (``DemoforgeError``, OS errors about the user's paths) become one line
+    naming the file, episode and frame, exit status 2; any other exception is a bug
+    (``_report_bug``: exit status 1, the traceback in a log file)."""
     try:
         yield
-    except (ValueError, FileExistsError, PolicySpecError) as exc:
-        _fail(str(exc))
+    except _CLICK_EXITS:
+        raise
+    except Exception as exc:
+        message = user_error_message(exc)
+        if message is None:
+            _report_bug(exc)
+        _fail(message)
 
 
 def executor_config(kind: str, workers: int, ray_address: str | None, gpus_per_shard: float = 0.0):
@@ -296,7 +358,7 @@ def augment(
 
     with user_errors():
         if handle_point not in HANDLE_POINTS:
-            raise ValueError(
+            raise SpecError(
                 f"--handle-point {handle_point!r}: expected one of {', '.join(HANDLE_POINTS)}"
             )
         cfg = AugmentConfig(
@@ -348,9 +410,8 @@ def card(
 ) -> None:
     """Regenerate a dataset's card (README.md) from its files and provenance, or check it."""
     from pipelines.cards import check_card, write_card
-    from pipelines.machinery.dataset_io import DatasetError
 
-    try:
+    with user_errors():
         if check:
             diff = check_card(path)
             if diff:
@@ -365,8 +426,6 @@ def card(
             )
             return
         console.print(f"wrote {write_card(path)}", markup=False)
-    except (DatasetError, ValueError) as exc:
-        _fail(str(exc))
 
 
 @app.command()
@@ -422,9 +481,7 @@ def view(
     simulator ground truth. Every recording carries its layout (a Rerun blueprint)."""
     from contextlib import nullcontext
 
-    from pipelines.machinery.dataset_io import DatasetError
     from pipelines.view import (
-        ServeError,
         Sink,
         grpc_server,
         view_dataset,
@@ -437,7 +494,7 @@ def view(
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT, --web")
     is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
     is_track = (path / "clips.parquet").exists()
-    try:
+    with user_errors():
         server = (
             grpc_server(serve, host)
             if serve is not None
@@ -479,8 +536,6 @@ def view(
                 typer.prompt("press enter to stop serving", default="", show_default=False)
             if web:
                 _serve_until_interrupted(served)
-    except (DatasetError, ServeError, ValueError, OSError) as exc:
-        _fail(str(exc))
 
 
 def _serve_until_interrupted(viewer) -> None:
@@ -539,20 +594,18 @@ def query(
 
       demoforge query runs/demo/door_demo -q "SELECT success, avg(length) FROM episodes GROUP BY 1"
     """
-    from pipelines.query import FORMATS, QueryError, check_output_path, format_table
+    from pipelines.query import FORMATS, check_output_path, format_table
     from pipelines.query import query as run_query
 
     if format not in FORMATS:
         _fail(f"unknown format {format!r}; use {', '.join(FORMATS)}")
     if format == "parquet" and out is None:
         _fail("--format parquet needs --out FILE")
-    try:
+    with user_errors():
         if out is not None:
             check_output_path(out, paths)
         table = run_query(paths, sql, allow_external_access=allow_external_access)
         text = format_table(table, format, out, inputs=paths)
-    except (QueryError, ValueError, OSError) as exc:
-        _fail(str(exc))
     if text:
         typer.echo(text)
 
@@ -625,8 +678,6 @@ def eval_sim_cmd(
 
     Writes episodes.parquet and summary.json (success rate with a Wilson 95% interval), videos
     and a Rerun recording when asked."""
-    from evaluators.policies.registry import PolicySpecError
-
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
     from pipelines.machinery.guard import check_config
@@ -650,13 +701,11 @@ def eval_sim_cmd(
         shard_size=shard_size,
         placement=placement,
     )
-    try:
+    with user_errors():
         check_config(cfg)
         summary = run_with_progress(
             f"eval {cfg.policy}", cfg.episodes, lambda tick: eval_sim(cfg, on_episodes=tick)
         )
-    except (ValueError, FileExistsError, PolicySpecError) as exc:
-        _fail(str(exc))
     low, high = summary["success_rate_wilson95"]
     progress = summary["progress"]
     criterion = summary["criterion"] + (
@@ -694,8 +743,6 @@ def eval_offline_cmd(
     whole-chunk-at-every-frame and open-loop queue errors, per dimension in action units and
     normalised, gripper accuracy and balanced accuracy, and the constant-predictor baseline
     beside each."""
-    from evaluators.policies.registry import PolicySpecError
-
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
     from pipelines.machinery.guard import check_config
@@ -707,14 +754,12 @@ def eval_offline_cmd(
         episodes=parse_episode_spec(episodes),
         allow_training_episodes=allow_training_episodes,
     )
-    try:
+    with user_errors():
         check_config(cfg)
         with progress_bar() as bar:
             total = len(cfg.episodes) if cfg.episodes else None
             task = bar.add_task(f"offline {policy}", total=total, status="")
             summary = eval_offline(cfg, on_episode=lambda ep: bar.update(task, advance=1))
-    except (ValueError, FileExistsError, PolicySpecError) as exc:
-        _fail(str(exc))
     console.print(offline_report(summary, out), markup=False)
 
 
@@ -759,10 +804,8 @@ def eval_compare_cmd(
 
     if format not in ("table", "json"):
         _fail(f"unknown format {format!r}; use table or json")
-    try:
+    with user_errors():
         result = compare_runs(run_a, run_b)
-    except (ValueError, OSError) as exc:
-        _fail(str(exc))
     if format == "json":
         typer.echo(json.dumps(result, indent=2))
         return
@@ -881,15 +924,21 @@ def train(
             threads=threads,
             policy_kwargs=kwargs,
         )
-        policy_type, total, _, resolved = cfg.resolved()
-        checked_policy_kwargs(policy_type, resolved)
-    try:
+        try:  # train.py's checks raise ValueError: here they are option errors
+            policy_type, total, _, resolved = cfg.resolved()
+            checked_policy_kwargs(policy_type, resolved)
+        except ValueError as exc:
+            raise SpecError(str(exc)) from exc
+    with user_errors():
         check_config(cfg)
-        path = run_with_progress(
-            f"lerobot-train {policy_type}", total, lambda tick: train_policy(cfg, loss_ticker(tick))
-        )
-    except (TrainError, ValueError, FileExistsError) as exc:
-        _fail(str(exc))
+        try:
+            path = run_with_progress(
+                f"lerobot-train {policy_type}",
+                total,
+                lambda tick: train_policy(cfg, loss_ticker(tick)),
+            )
+        except TrainError as exc:  # lerobot-train's own failure: its output's end is the message
+            _fail(str(exc))
     console.print(f"wrote {path}", markup=False)
 
 
@@ -978,7 +1027,7 @@ def idm_train_cmd(
             settings=settings,
             episodes=parse_episode_spec(episodes),
         )
-    try:
+    with user_errors():
         check_config(cfg)
         with progress_bar() as bar:
             task = bar.add_task("idm train", total=steps * ensemble, status="")
@@ -990,8 +1039,6 @@ def idm_train_cmd(
                 bar.update(task, advance=1, status=status)
 
             metrics = train_on_dataset(cfg, on_step=tick)
-    except (ValueError, FileExistsError) as exc:
-        _fail(str(exc))
     ens, const = metrics["ensemble"], metrics["constant_mean"]
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in ens["r2"].items() if v is not None)
     console.print(
@@ -1051,12 +1098,10 @@ def label_cmd(
     Writes a LeRobot v3.0 dataset (videos copied) with action (the training dataset's names
     and order), action.std (ensemble spread, K > 1), provenance and the model's validation
     metrics on the card."""
-    from labelers.idm import IDMLoadError
     from pipelines.label import LabelConfig, label
     from pipelines.machinery.guard import check_config
-    from pipelines.machinery.shards import ResumeError, ShardError
 
-    try:
+    with user_errors():
         gpus = 0.0 if device == "cpu" else float(executor == "ray" and _cuda_available())
         cfg = LabelConfig(
             source=source,
@@ -1080,8 +1125,6 @@ def label_cmd(
                 ),
                 on_plan=lambda n: bar.update(task, total=n),
             )
-    except (ValueError, FileExistsError, IDMLoadError, ShardError, ResumeError) as exc:
-        _fail(str(exc))
     frames = sum(s["frames"] for s in summaries)
     console.print(f"wrote {out}: {frames} frames labeled in {len(summaries)} shards")
 
@@ -1143,7 +1186,7 @@ def label_score_cmd(
     from pipelines.label import ScoreConfig, score_labels
 
     out = out or labeled.with_name(f"{labeled.name}_score")
-    try:
+    with user_errors():
         with console.status("scoring labels" + (" (simulating)" if sim else "")):
             if follow and not sim:
                 raise SpecError("--follow executes videos in simulation: add --sim")
@@ -1157,8 +1200,6 @@ def label_score_cmd(
                 follow_idm=(idm or labeling_idm(labeled)) if follow else None,
             )
             summary = score_labels(cfg)
-    except (ValueError, FileExistsError) as exc:
-        _fail(str(exc))
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in summary["r2"].items() if v is not None)
     console.print(
         f"wrote {out}: R² {r2}; MSE {summary['mse_mean']:.3g}; "
@@ -1224,13 +1265,11 @@ def track(
     The grid is put on each clip's first frame, first and last frames are kept, and each
     tracker is scored against simulator ground truth when the dataset has saved states. Pixel
     (x, y), (0, 0) at the top-left corner of the top-left pixel."""
-    from labelers.tracking.registry import describe_backends
     from pipelines.machinery.guard import check_config, check_outputs
-    from pipelines.machinery.shards import ResumeError, ShardError
     from pipelines.track import ClipSpec, TrackConfig
     from pipelines.track import track as run_track
 
-    try:
+    with user_errors():
         cfg = TrackConfig(
             source=source,
             out=out,
@@ -1257,11 +1296,6 @@ def track(
                     task, advance=len(shard.items), status=f"{summary['clips']} clips"
                 ),
             )
-    except (ValueError, FileExistsError, ResumeError, ShardError) as exc:
-        message = str(exc)
-        if "backend" in message:
-            message += f" ({describe_backends()})"
-        _fail(message)
     if report.skipped:
         console.print(f"{out} is complete already (--resume): nothing to do")
         return

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import re
 
+from demoforge.errors import OptionError
+
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
 
-class SpecError(ValueError):
+class SpecError(OptionError):
     """A command-line value that does not parse."""
 
 

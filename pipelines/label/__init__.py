@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from demoforge.errors import DemoforgeError, VideoDecodeError
 from pipelines.cards import write_card
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import (
@@ -39,7 +40,7 @@ from pipelines.sources.labels import ACTION_STD
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
 
 
-class LabelError(ValueError):
+class LabelError(DemoforgeError, ValueError):
     """Label input that cannot be used: wrong camera, missing files, mismatched actions."""
 
 
@@ -194,13 +195,17 @@ def read_mp4(path: Path) -> tuple[np.ndarray, float]:
     """All frames (T, H, W, 3) uint8 RGB of a video file and its frame rate (Hz)."""
     import av
 
+    frames: list[np.ndarray] = []
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             fps = float(stream.average_rate or 0) or 20.0
-            frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+            frames.extend(f.to_ndarray(format="rgb24") for f in container.decode(stream))
     except (av.error.FFmpegError, IndexError) as exc:
-        raise LabelError(f"{path}: cannot decode video: {exc}") from exc
+        reason = "no video stream" if isinstance(exc, IndexError) else exc.strerror or exc
+        raise VideoDecodeError(
+            f"cannot decode the video ({reason})", file=path, frame=len(frames)
+        ) from exc
     if not frames:
         raise LabelError(f"{path}: video has no frames")
     return np.stack(frames), fps

@@ -67,7 +67,7 @@ def follow_jobs(view: DatasetView, episodes: list[int], idm: Path, env_cfg) -> l
     for e in episodes:
         path, start, stop = view.episode(e).videos[f"observation.images.{camera}"]
         extras = view.extras(e)
-        video = read_video_frames(path, start, stop)
+        video = read_video_frames(path, start, stop, episode=e)
         jobs.append(
             (env_cfg, str(idm), camera, video, read_model_xml(extras.model_path), extras.states[0])
         )

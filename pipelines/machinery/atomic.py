@@ -17,15 +17,17 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from demoforge.errors import DemoforgeError
+
 OWNER_FILE = ".demoforge-owner.json"
 TOOL = "demoforge"
 
 
-class OutputExistsError(FileExistsError):
+class OutputExistsError(DemoforgeError, FileExistsError):
     """The output path exists and we were not asked to overwrite or resume it."""
 
 
-class NotOursError(FileExistsError):
+class NotOursError(DemoforgeError, FileExistsError):
     """A folder in the way of a run was not created by this tool, so it is not deleted."""
 
 
@@ -84,7 +86,7 @@ def atomic_output_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
         shutil.rmtree(work, ignore_errors=True)
 
 
-class OverlapError(ValueError):
+class OverlapError(DemoforgeError, ValueError):
     """An output would be written inside an input, or an input lies inside the output."""
 
 

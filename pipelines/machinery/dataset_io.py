@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from demoforge.errors import DemoforgeError, VideoDecodeError
 from extractors.state_layout import ElementNames, element_names
 from pipelines.machinery.extras import EpisodeExtras, read_dataset_meta, read_episode_extras
 
@@ -50,7 +51,7 @@ KNOWN_META_ENTRIES = frozenset(
 )
 
 
-class DatasetError(ValueError):
+class DatasetError(DemoforgeError, ValueError):
     """A dataset on disk is missing files or has files that cannot be read."""
 
 
@@ -563,25 +564,44 @@ def write_frames_dataset(
     write_stats(aggregate_stats(episode_stats), root)
 
 
-def read_video_frames(path: Path, from_s: float, to_s: float) -> np.ndarray:
+def read_video_frames(
+    path: Path, from_s: float, to_s: float, episode: int | None = None
+) -> np.ndarray:
     """Decoded RGB frames (T, H, W, 3) uint8 of ``path`` with ``from_s <= pts < to_s``
-    (seconds), as an episode's slice of a LeRobot video file."""
+    (seconds), as an episode's slice of a LeRobot video file. A file that does not decode is a
+    ``VideoDecodeError`` naming the file, the ``episode`` and the frame (in the episode)."""
     import av
 
-    frames = []
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        container.seek(max(int(from_s / stream.time_base) - 1, 0), stream=stream, backward=True)
-        for frame in container.decode(stream):
-            t = float(frame.pts * stream.time_base)
-            if t < from_s - 1e-4:
-                continue
-            if t >= to_s - 1e-4:
-                break
-            frames.append(frame.to_ndarray(format="rgb24"))
+    frames: list[np.ndarray] = []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            container.seek(max(int(from_s / stream.time_base) - 1, 0), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                t = float(frame.pts * stream.time_base)
+                if t < from_s - 1e-4:
+                    continue
+                if t >= to_s - 1e-4:
+                    break
+                frames.append(frame.to_ndarray(format="rgb24"))
+    except (av.FFmpegError, IndexError) as exc:
+        raise VideoDecodeError(
+            f"cannot decode the video ({_av_reason(exc)})",
+            file=path,
+            episode=episode,
+            frame=len(frames),
+        ) from exc
     if not frames:
         raise DatasetError(f"{path}: no video frames between {from_s:.3f} s and {to_s:.3f} s")
     return np.stack(frames)
+
+
+def _av_reason(exc: BaseException) -> str:
+    """PyAV's message without the FFmpeg call it came from: ``Invalid data found when
+    processing input``."""
+    if isinstance(exc, IndexError):
+        return "no video stream"
+    return getattr(exc, "strerror", None) or str(exc)
 
 
 def format_episode_spec(episodes: list[int]) -> str:

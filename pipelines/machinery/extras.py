@@ -18,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from demoforge.errors import DemoforgeError
 from extractors.alignment import frame_rows
 
 
-class ExtrasError(ValueError):
+class ExtrasError(DemoforgeError, ValueError):
     """The ``extras/`` folder is missing, incomplete or does not match the dataset."""
 
 

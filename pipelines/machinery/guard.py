@@ -24,6 +24,7 @@ from dataclasses import MISSING, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from demoforge.errors import DemoforgeError, os_error_message
 from pipelines.machinery.atomic import (
     LEFTOVER_KINDS,
     OWNER_FILE,
@@ -39,7 +40,11 @@ ROLE = "role"
 INPUT, OUTPUT = "input", "output"
 
 
-class OutputLockedError(FileExistsError):
+class OutputWriteError(DemoforgeError):
+    """Writing an output failed for a reason of the machine (disk full, file-size limit)."""
+
+
+class OutputLockedError(DemoforgeError, FileExistsError):
     """Another run holds the lock of the output."""
 
 
@@ -166,7 +171,13 @@ def guard_paths(
         for out in outputs:
             stack.enter_context(output_lock(out))
         check_outputs(outputs, inputs, may_exist)  # again: another run may have just finished
-        yield
+        try:
+            yield
+        except OSError as exc:  # a write that names no file (disk full, file-size limit)
+            message = None if exc.filename else os_error_message(exc, ", ".join(map(str, outputs)))
+            if message is None:
+                raise
+            raise OutputWriteError(f"writing {message}") from exc
 
 
 def check_config(cfg: Any) -> None:

@@ -7,13 +7,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from demoforge.errors import DemoforgeError
+
 
 def rerun_binary() -> str:
     """The ``rerun`` executable of this environment (shipped in the rerun-sdk wheel)."""
     beside = Path(sys.executable).parent / "rerun"
     found = str(beside) if beside.exists() else shutil.which("rerun")
     if not found:
-        raise RuntimeError("the rerun executable (from rerun-sdk) is not on PATH")
+        raise DemoforgeError("the rerun executable (from rerun-sdk) is not on PATH")
     return found
 
 

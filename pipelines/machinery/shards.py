@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
 from pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
@@ -59,11 +60,16 @@ DONE_FILE = "done.json"
 FINISHED_FILE = ".demoforge-run.json"
 
 
-class ShardError(ValueError):
+class ShardError(DemoforgeError, ValueError):
     """A shard failed. The message names the shard and its items (episodes, seeds, clips)."""
 
 
-class ResumeError(ValueError):
+class ShardBugError(RuntimeError):
+    """A shard failed with an exception that is no user error (a bug); ``__cause__`` holds
+    the first such exception, with the worker's traceback."""
+
+
+class ResumeError(DemoforgeError, ValueError):
     """``--resume`` found work of another configuration or input."""
 
 
@@ -89,7 +95,7 @@ class Shard:
 def plan_shards(items: Sequence[int], size: int) -> list[Shard]:
     """Consecutive groups of ``size`` items; depends only on ``items`` and ``size``."""
     if size < 1:
-        raise ValueError(f"shard size must be >= 1, got {size}")
+        raise OptionError(f"shard size must be >= 1, got {size}")
     items = list(items)
     return [
         Shard(i, tuple(items[start : start + size]))
@@ -115,9 +121,9 @@ class ExecutorConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in EXECUTORS:
-            raise ValueError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
+            raise OptionError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise OptionError(f"workers must be >= 1, got {self.workers}")
 
 
 def fingerprint_digest(fingerprint: dict) -> str:
@@ -306,17 +312,26 @@ def run_sharded(
         if on_shard:
             on_shard(shard, done, True)
     errors: list[str] = []
+    bugs: list[BaseException] = []
     jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
     for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
         shard = todo[position]
         if isinstance(result, BaseException):
-            errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
+            message = user_error_message(result) if not isinstance(result, OSError) else None
+            message = message or os_error_message(result, shards_dir / shard.id)
+            if message is None:
+                bugs.append(result)
+                message = f"{type(result).__name__}: {result}"
+            errors.append(f"{shard.describe(noun)}: {message}")
             continue
         summaries[shard.index] = result
         if on_shard:
             on_shard(shard, result, False)
     if errors:
-        raise ShardError(_failure_message(errors, len(summaries), partial))
+        message = _failure_message(errors, len(summaries), partial)
+        if bugs:  # not the input's fault: the traceback of the first goes with it
+            raise ShardBugError(message) from bugs[0]
+        raise ShardError(message)
     done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
     _check_shard_files(done_shards)
     _merge_into_place(out, merge, done_shards, fingerprint)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from demoforge.errors import OptionError
 from pipelines.sources.base import FeatureSource
 
 
@@ -49,5 +50,5 @@ FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {
 
 def make_feature_source(name: str, **options) -> FeatureSource:
     if name not in FEATURE_SOURCES:
-        raise ValueError(f"unknown feature source {name!r}; choose {', '.join(FEATURE_SOURCES)}")
+        raise OptionError(f"unknown feature source {name!r}; choose {', '.join(FEATURE_SOURCES)}")
     return FEATURE_SOURCES[name](**options)
