@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import shutil
 import time
 from collections.abc import Callable
@@ -205,13 +206,34 @@ def _check_clips(cfg: TrackConfig, videos: dict[int, VideoItem]) -> None:
         )
 
 
-def plan_track(cfg: TrackConfig) -> TrackJob:
-    """Check the source and settings and describe the work; raises ``TrackError``."""
+def check_settings(cfg: TrackConfig) -> None:
+    """The options alone (before the source is read): ``TrackError`` names the option."""
+    if not cfg.backends:
+        raise TrackError(f"--backend: no tracker backend given; available: {describe_backends()}")
     for name in cfg.backends:
         if name not in BACKENDS:
             raise TrackError(f"unknown tracker backend {name!r}; available: {describe_backends()}")
     if cfg.ground_truth not in GROUND_TRUTH_MODES:
         raise TrackError(f"--ground-truth must be one of {', '.join(GROUND_TRUTH_MODES)}")
+    if cfg.grid < 1:
+        raise TrackError(f"--grid must be at least 1, got {cfg.grid}")
+    if not 0 <= cfg.jitter < 1:
+        raise TrackError(f"--jitter must be in [0, 1), got {cfg.jitter}")
+    if cfg.margin is not None and not (math.isfinite(cfg.margin) and cfg.margin >= 0):
+        raise TrackError(f"--margin must be a finite number of pixels >= 0, got {cfg.margin}")
+
+
+def check_as_features(source: Path, tracks_dir: Path, out: Path) -> None:
+    """``--as-features OUT``: refused before any work when OUT overlaps the source or the
+    tracks, exists, or when the source is a video folder (there is no dataset to copy)."""
+    check_outputs([Path(out)], [Path(source), Path(tracks_dir)])
+    if not (Path(source) / "meta" / "info.json").exists():
+        raise TrackError(f"{source}: --as-features needs a LeRobot dataset, not a video folder")
+
+
+def plan_track(cfg: TrackConfig) -> TrackJob:
+    """Check the source and settings and describe the work; raises ``TrackError``."""
+    check_settings(cfg)
     source = Path(cfg.source)
     if not source.is_dir():
         raise TrackError(f"{source}: no such folder")
@@ -588,9 +610,7 @@ def write_track_features(
     path (see ``pipelines.sources.tracks``)."""
     from pipelines.augment import AugmentConfig, augment
 
-    check_outputs([Path(out)], [Path(source), Path(tracks_dir)])
-    if not (Path(source) / "meta" / "info.json").exists():
-        raise TrackError(f"{source}: --as-features needs a LeRobot dataset, not a video folder")
+    check_as_features(source, tracks_dir, out)
     clips = pq.read_table(Path(tracks_dir) / "clips.parquet", columns=["camera"])
     cameras = sorted(set(clips["camera"].to_pylist()))
     if len(cameras) != 1:

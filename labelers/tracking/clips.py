@@ -7,6 +7,7 @@ and y down, ``(0, 0)`` the top-left corner of the top-left pixel, so the centre 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,10 @@ class ClipSpec:
     min_seconds: float = 4.0
 
     def __post_init__(self) -> None:
+        for name in ("clip_seconds", "stride_seconds", "min_seconds"):
+            value = getattr(self, name)
+            if value is not None and not math.isfinite(value):
+                raise ClipError(f"--{name.replace('_', '-')} must be a finite number, got {value}")
         if self.clip_seconds <= 0:
             raise ClipError(f"--clip-seconds must be positive, got {self.clip_seconds}")
         if self.stride_seconds is not None and self.stride_seconds <= 0:
@@ -87,10 +92,10 @@ def query_grid(
     """
     if grid < 1:
         raise ClipError(f"--grid must be at least 1, got {grid}")
-    if not 0 <= jitter < 1:
+    if not 0 <= jitter < 1:  # nan too
         raise ClipError(f"jitter must be in [0, 1), got {jitter}")
     margin = 0.05 * min(width, height) if margin is None else float(margin)
-    if margin < 0 or 2 * margin >= min(width, height):
+    if not (0 <= margin and 2 * margin < min(width, height)):  # nan too
         raise ClipError(f"--margin {margin} px leaves no room in a {width}x{height} image")
     cell_x, cell_y = (width - 2 * margin) / grid, (height - 2 * margin) / grid
     cols, rows = np.meshgrid(np.arange(grid), np.arange(grid))

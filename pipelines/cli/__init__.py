@@ -1265,8 +1265,8 @@ def track(
     The grid is put on each clip's first frame, first and last frames are kept, and each
     tracker is scored against simulator ground truth when the dataset has saved states. Pixel
     (x, y), (0, 0) at the top-left corner of the top-left pixel."""
-    from pipelines.machinery.guard import check_config, check_outputs
-    from pipelines.track import ClipSpec, TrackConfig
+    from pipelines.machinery.guard import check_config
+    from pipelines.track import ClipSpec, TrackConfig, check_as_features, check_settings
     from pipelines.track import track as run_track
 
     with user_errors():
@@ -1285,9 +1285,10 @@ def track(
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
         )
+        check_settings(cfg)
         check_config(cfg)
         if as_features is not None:  # the tracks written to OUT are read by --as-features
-            check_outputs([as_features], [source, out])
+            check_as_features(source, out, as_features)
         with progress_bar() as bar:
             task = bar.add_task("track", total=None, status="")
             report = run_track(

@@ -72,7 +72,7 @@ def atomic_output_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
     replaces ``out``, on any error it is removed and ``out`` is left as it was."""
     out = Path(out)
     if out.exists() and not overwrite:
-        raise OutputExistsError(f"{out} already exists; choose another output or pass --overwrite")
+        raise OutputExistsError(f"{out} already exists; choose another output")
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_leftovers(out)
     work = claim(out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
