@@ -27,7 +27,7 @@ import typer  # noqa: E402
 import typer.core  # noqa: E402
 from rich.text import Text  # noqa: E402
 
-from demoforge.errors import user_error_message  # noqa: E402
+from demoforge.errors import os_error_message, user_error_message  # noqa: E402
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli.types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
@@ -127,16 +127,19 @@ _CLICK_EXITS = (
 
 
 @contextmanager
-def user_errors() -> Iterator[None]:
+def user_errors(writing: Path | None = None) -> Iterator[None]:
     """User errors (``DemoforgeError``, OS errors about the user's paths) become one line
     naming the file, episode and frame, exit status 2; any other exception is a bug
-    (``_report_bug``: exit status 1, the traceback in a log file)."""
+    (``_report_bug``: exit status 1, the traceback in a log file). An OS error that names no
+    file (a full disk, a file-size limit) names ``writing``, the output being written."""
     try:
         yield
     except _CLICK_EXITS:
         raise
     except Exception as exc:
         message = user_error_message(exc)
+        if writing is not None and isinstance(exc, OSError) and not exc.filename:
+            message = os_error_message(exc, writing) or message
         if message is None:
             _report_bug(exc)
         _fail(message)
@@ -601,7 +604,7 @@ def query(
         _fail(f"unknown format {format!r}; use {', '.join(FORMATS)}")
     if format == "parquet" and out is None:
         _fail("--format parquet needs --out FILE")
-    with user_errors():
+    with user_errors(writing=out):
         if out is not None:
             check_output_path(out, paths)
         table = run_query(paths, sql, allow_external_access=allow_external_access)

@@ -40,6 +40,10 @@ ROLE = "role"
 INPUT, OUTPUT = "input", "output"
 
 
+class OutputPathError(DemoforgeError, NotADirectoryError):
+    """The output cannot be created where it is asked for (a file where a folder must be)."""
+
+
 class OutputWriteError(DemoforgeError):
     """Writing an output failed for a reason of the machine (disk full, file-size limit)."""
 
@@ -95,6 +99,7 @@ def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bo
     """Refuse (before any work) outputs that overlap an input or, unless ``may_exist``, exist."""
     inputs = [Path(p) for p in inputs]
     for out in map(Path, outputs):
+        check_parent_folders(out)
         check_disjoint(out, inputs)
         for source in inputs:
             if _working_folder_of(source, out):
@@ -105,6 +110,17 @@ def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bo
         if not may_exist and (out.exists() or out.is_symlink()):
             raise OutputExistsError(f"{out} already exists; choose another output")
         check_working_folders(out)
+
+
+def check_parent_folders(out: Path) -> None:
+    """Refuse an output whose nearest existing parent is not a folder (``FILE/out``)."""
+    for parent in Path(out).absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputPathError(
+                    f"{out}: {parent} is a file, not a folder; the output cannot be made there"
+                )
+            return
 
 
 def check_working_folders(out: Path) -> None:
