@@ -215,8 +215,6 @@ def check_settings(cfg: TrackConfig) -> None:
             raise TrackError(f"unknown tracker backend {name!r}; available: {describe_backends()}")
     if cfg.ground_truth not in GROUND_TRUTH_MODES:
         raise TrackError(f"--ground-truth must be one of {', '.join(GROUND_TRUTH_MODES)}")
-    if cfg.grid < 1:
-        raise TrackError(f"--grid must be at least 1, got {cfg.grid}")
     if not 0 <= cfg.jitter < 1:
         raise TrackError(f"--jitter must be in [0, 1), got {cfg.jitter}")
     if cfg.margin is not None and not (math.isfinite(cfg.margin) and cfg.margin >= 0):
