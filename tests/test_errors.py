@@ -31,7 +31,9 @@ ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 
 
-def demoforge(*args: object, file_limit: int | None = None, timeout: float = 300):
+def demoforge(
+    *args: object, file_limit: int | None = None, timeout: float = 300, env: dict | None = None
+) -> subprocess.CompletedProcess:
     def limit() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (file_limit, file_limit))
 
@@ -40,7 +42,7 @@ def demoforge(*args: object, file_limit: int | None = None, timeout: float = 300
         capture_output=True,
         text=True,
         timeout=timeout,
-        env={**os.environ, "COLUMNS": "40"},
+        env={**(os.environ if env is None else env), "COLUMNS": "40"},
         preexec_fn=limit if file_limit is not None else None,
     )
 

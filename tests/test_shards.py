@@ -7,10 +7,12 @@ from pathlib import Path
 
 import pytest
 
+from demoforge.errors import InputError
 from pipelines.machinery.shards import (
     ExecutorConfig,
     ResumeError,
     Shard,
+    ShardBugError,
     ShardError,
     default_shard_size,
     plan_shards,
@@ -24,7 +26,7 @@ def square_shard(job: dict, shard: Shard, shard_dir: Path) -> dict:
     bad = Path(job["bad"]).read_text() if job.get("bad") and Path(job["bad"]).exists() else ""
     for item in shard.items:
         if item == job.get("fail") or str(item) == bad:
-            raise ValueError(f"episode {item}: bad input")
+            raise InputError(f"episode {item}: bad input")
     (shard_dir / "squares.json").write_text(json.dumps([i * i for i in shard.items]))
     log = job.get("log")
     if log:
@@ -124,3 +126,25 @@ def test_a_changed_or_missing_shard_file_redoes_that_shard(tmp_path, caplog):
     assert "shard-00000: squares.json changed since the shard finished" in caplog.text
     assert "shard-00001: squares.json is missing" in caplog.text
     assert json.loads((out / "squares.json").read_text()) == [i * i for i in range(10)]
+
+
+def buggy_shard(job: dict, shard: Shard, shard_dir: Path) -> dict:
+    return {"n": list(zip(shard.items, [], strict=True))}  # a bug, not the input's fault
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_bug_in_a_shard_stays_a_bug(tmp_path, workers):
+    """A shard that fails with an exception that is no ``DemoforgeError`` fails the run as a
+    bug (``ShardBugError``: the CLI exits 1 with the traceback), naming the shard; the
+    worker's own traceback travels with it."""
+    import traceback
+
+    out = tmp_path / "out"
+    with pytest.raises(ShardBugError, match=r"shard-00000 \(items 0-2\): ValueError: zip") as e:
+        run_sharded(
+            out, {"input": "x"}, plan_shards(range(4), 3), buggy_shard, {}, merge_squares,
+            executor=ExecutorConfig(workers=workers), resume=False,
+        )  # fmt: skip
+    assert not isinstance(e.value, ValueError)
+    assert "buggy_shard" in "".join(traceback.format_exception(e.value))
+    assert not out.exists()

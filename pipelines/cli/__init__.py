@@ -162,8 +162,9 @@ ExecutorOpt = Annotated[
 RayAddressOpt = Annotated[
     str | None,
     typer.Option(
-        help="Ray cluster to connect to (e.g. ray://head:10001 or auto); without it, --executor "
-        "ray starts a local Ray with --workers CPUs."
+        help="Ray cluster to connect to: HOST:PORT (its GCS, e.g. head:6379), auto (the one "
+        "this machine runs) or ray://HOST:10001 (Ray Client: needs ray[client], not installed "
+        "by demoforge); without it, --executor ray starts a local Ray with --workers CPUs."
     ),
 ]
 ShardSizeOpt = Annotated[

@@ -52,6 +52,7 @@ from pipelines.machinery.atomic import (
     write_text_atomic,
 )
 from pipelines.machinery.guard import check_outputs
+from pipelines.machinery.ray_address import check_ray_address, check_ray_reachable, init_ray
 
 LOG = logging.getLogger(__name__)
 
@@ -124,6 +125,9 @@ class ExecutorConfig:
             raise OptionError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
         if self.workers < 1:
             raise OptionError(f"workers must be >= 1, got {self.workers}")
+        if self.ray_address is not None and self.kind != "ray":
+            raise OptionError(f"--ray-address {self.ray_address}: add --executor ray")
+        check_ray_address(self.ray_address)
 
 
 def fingerprint_digest(fingerprint: dict) -> str:
@@ -298,6 +302,8 @@ def run_sharded(
             return []
         raise OutputExistsError(f"{out} already exists; choose another output")
     digest = fingerprint_digest(fingerprint)
+    if executor.kind == "ray":  # a dead address fails now, before OUT.partial exists
+        check_ray_reachable(executor.ray_address)
     _prepare_partial(partial, fingerprint, resume)
     shards_dir = partial / "shards"
     summaries: dict[int, dict] = {}
@@ -435,8 +441,8 @@ class RayExecutor:
         started = not ray.is_initialized()
         if started:
             env = {k: os.environ[k] for k in _RAY_ENV if k in os.environ}
-            ray.init(
-                address=self.address,
+            init_ray(
+                self.address,
                 num_cpus=None if self.address else self.workers,
                 include_dashboard=False,
                 log_to_driver=False,
