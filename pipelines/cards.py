@@ -23,6 +23,7 @@ from data_cards.card import (
     render_card,
     write_card_meta,
 )
+from demoforge.errors import VideoDecodeError
 from pipelines.machinery.atomic import write_text_atomic
 from pipelines.machinery.dataset_io import DatasetError, DatasetView, open_dataset
 from pipelines.machinery.extras import episode_dir
@@ -67,9 +68,15 @@ def _video_shape(view: DatasetView, key: str) -> tuple[int, ...] | None:
     path = view.episodes[0].videos[key][0] if view.episodes else None
     if path is None or not path.exists():
         return None
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        return (int(stream.codec_context.height), int(stream.codec_context.width), 3)
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            return (int(stream.codec_context.height), int(stream.codec_context.width), 3)
+    except (av.FFmpegError, IndexError) as exc:
+        reason = "no video stream" if isinstance(exc, IndexError) else exc.strerror or exc
+        raise VideoDecodeError(
+            f"cannot read the video ({reason})", file=path, episode=view.episodes[0].index
+        ) from exc
 
 
 def _update_last_frames(last: dict[int, tuple[int, object]], table: pa.Table, key: str) -> None:

@@ -52,6 +52,9 @@ def feature_names(view: DatasetView, key: str) -> list[str]:
 def pick_camera(view: DatasetView, camera: str | None) -> str:
     """The camera name (without ``observation.images.``); the only one when not given."""
     cameras = [k.removeprefix(CAMERA_PREFIX) for k in view.video_keys]
+    if not cameras:
+        option = f"--camera {camera}: " if camera is not None else ""
+        raise DatasetError(f"{view.root}: {option}the dataset has no cameras (no video features)")
     if camera is None:
         if len(cameras) != 1:
             raise DatasetError(f"{view.root}: choose --camera among {cameras}")

@@ -290,3 +290,41 @@ def test_user_errors_carry_their_place_through_a_worker():
     again = pickle.loads(pickle.dumps(error))
     assert type(again) is VideoDecodeError and isinstance(again, DemoforgeError)
     assert str(again) == str(error) == "a.mp4: episode 3, frame 7: cannot decode the video"
+
+
+# --- small things: plain messages ---------------------------------------------------------
+
+
+def test_camera_options_on_a_dataset_without_cameras_say_it_has_none(door_dataset, tmp_path):
+    from pipelines.augment import AugmentConfig, augment
+
+    states = tmp_path / "states"
+    augment(AugmentConfig(source=door_dataset, out=states, videos=False))
+    result = demoforge("idm", "train", states, tmp_path / "m1", "--steps", 1)
+    refused(result, f"{states}: the dataset has no cameras (no video features)")
+    result = demoforge("idm", "train", states, tmp_path / "m2", "--camera", "agentview")
+    line = refused(result, "--camera agentview: the dataset has no cameras")
+    assert "among []" not in line
+    refused(demoforge("track", states, tmp_path / "t"), "the dataset has no video streams")
+
+
+def test_an_idm_config_below_idm_trains_minimum_is_refused_by_label(door_dataset, tmp_path):
+    model = tmp_path / "idm"
+    args = ["--steps", 2, "--val-every", 1, "--warmup", 0, "--image-size", 8]
+    result = demoforge("idm", "train", door_dataset, model, *args)
+    assert result.returncode == 0, result.stdout + result.stderr
+    config = model / "config.json"
+    config.write_text(config.read_text().replace('"image_size": 8', '"image_size": 4'))
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    path = open_dataset(door_dataset).episode(0).videos["observation.images.agentview"][0]
+    shutil.copy(path, videos / "0.mp4")
+    result = demoforge("label", videos, tmp_path / "labeled", "--idm", model)
+    refused(result, f"{config}: invalid IDM config: image_size 4: must be an integer >= 8")
+    assert not (tmp_path / "labeled").exists()
+
+
+def test_card_check_on_a_zeroed_video_names_it(ds):
+    path = open_dataset(ds).episode(0).videos["observation.images.agentview"][0]
+    path.write_bytes(b"\0" * 64)
+    refused(demoforge("card", "--check", ds), f"{path}: episode 0: cannot read the video")

@@ -41,6 +41,9 @@ class Normalisation:
         return cls(a_mean, a_std, s_mean, s_std)
 
 
+MIN_IMAGE_SIZE = 8  # idm train --image-size's minimum
+
+
 @dataclass
 class IDMConfig:
     """Everything needed to rebuild a model and feed it the right inputs.
@@ -86,7 +89,16 @@ class IDMConfig:
         cfg = cls(**raw, normalisation=Normalisation(**norm) if norm else None)
         if cfg.version != CONFIG_VERSION:
             raise InputError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
+        cfg.check_sizes()
         return cfg
+
+    def check_sizes(self) -> None:
+        """The sizes ``idm train`` accepts (a hand-edited config.json may hold others)."""
+        lows = {"image_size": MIN_IMAGE_SIZE, "frame_gap": 1, "channels": 1, "hidden": 1}
+        for name, low in (lows | {"ensemble": 1, "residual_blocks": 0}).items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputError(f"{name} {value!r}: must be an integer >= {low} (as idm train)")
 
 
 def discrete_action_values(actions: np.ndarray, names: list[str]) -> dict[str, list[float]]:
