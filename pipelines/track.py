@@ -44,6 +44,7 @@ from pipelines.machinery.dataset_io import (
     read_video_frames,
 )
 from pipelines.machinery.guard import check_outputs, guarded, input_path, output_path
+from pipelines.machinery.memory import check_memory
 from pipelines.machinery.shards import (
     ExecutorConfig,
     Shard,
@@ -76,6 +77,7 @@ class TrackConfig:
     shard_size: int | None = None  # videos per shard; default: about 64 shards
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     resume: bool = False
+    max_memory: int | None = None  # bytes; default: half of the machine's RAM
 
 
 @dataclass(frozen=True)
@@ -204,6 +206,39 @@ def _check_clips(cfg: TrackConfig, videos: dict[int, VideoItem]) -> None:
             f"the longest is {longest.frames / longest.fps:.2f} s ({longest.path}, episode "
             f"{longest.episode}); lower --min-seconds / --clip-seconds"
         )
+
+
+# bytes per query point, clip frame and backend at a shard's peak: its long-table row (about
+# 50 B: ids, x, y, visibility, ground truth) and the transient copies that build it
+TRACK_BYTES_PER_POINT_FRAME = 80
+
+
+def shard_memory(job: TrackJob, shard: Shard) -> float:
+    """Estimated peak bytes of one track shard: every track row of its clips, held until the
+    shard writes them, plus the decoded frames of its largest video."""
+    rows, frames = 0, 0
+    for episode in shard.items:
+        video = job.videos[episode]
+        clip_frames = sum(w.frames for w in cut_clips(video.frames, video.fps, job.clips))
+        rows += clip_frames * job.grid**2 * len(job.backends)
+        frames = max(frames, video.frames * video.width * video.height * 3)
+    return rows * TRACK_BYTES_PER_POINT_FRAME + frames
+
+
+def check_track_memory(cfg: TrackConfig, job: TrackJob, shards: list[Shard]) -> None:
+    """Refuse, before any shard runs, work whose concurrent shards exceed the memory budget."""
+    if not shards:
+        return
+    peaks = sorted(((shard_memory(job, s), s) for s in shards), key=lambda p: p[0])
+    concurrent = peaks[-min(cfg.executor.workers, len(shards)) :]
+    worst = concurrent[-1][1]
+    check_memory(
+        sum(p for p, _ in concurrent),
+        f"track: {len(concurrent)} concurrent shard(s) ({worst.describe('episodes')} holds "
+        f"{job.grid**2} points x their clip frames x {len(job.backends)} backend(s))",
+        "--grid, --shard-size or --workers",
+        cfg.max_memory,
+    )
 
 
 def check_settings(cfg: TrackConfig) -> None:
@@ -575,6 +610,7 @@ def track(
     shard_size = cfg.shard_size or default_shard_size(len(job.videos))
     fingerprint_ = job_fingerprint(cfg, job, shard_size)
     shards = plan_shards(sorted(job.videos), shard_size)
+    check_track_memory(cfg, job, shards)
     summaries = run_sharded(
         Path(cfg.out),
         fingerprint_,

@@ -308,20 +308,79 @@ def test_camera_options_on_a_dataset_without_cameras_say_it_has_none(door_datase
     refused(demoforge("track", states, tmp_path / "t"), "the dataset has no video streams")
 
 
-def test_an_idm_config_below_idm_trains_minimum_is_refused_by_label(door_dataset, tmp_path):
-    model = tmp_path / "idm"
+@pytest.fixture(scope="module")
+def tiny_idm(door_dataset: Path, tmp_path_factory) -> Path:
+    model = tmp_path_factory.mktemp("idm") / "idm"
     args = ["--steps", 2, "--val-every", 1, "--warmup", 0, "--image-size", 8]
     result = demoforge("idm", "train", door_dataset, model, *args)
     assert result.returncode == 0, result.stdout + result.stderr
-    config = model / "config.json"
-    config.write_text(config.read_text().replace('"image_size": 8', '"image_size": 4'))
-    videos = tmp_path / "videos"
-    videos.mkdir()
+    return model
+
+
+@pytest.fixture
+def videos(door_dataset: Path, tmp_path: Path) -> Path:
+    """A folder with one 48x48 video (episode 0's)."""
+    folder = tmp_path / "videos"
+    folder.mkdir()
     path = open_dataset(door_dataset).episode(0).videos["observation.images.agentview"][0]
-    shutil.copy(path, videos / "0.mp4")
+    shutil.copy(path, folder / "0.mp4")
+    return folder
+
+
+def _idm_with_image_size(tiny_idm: Path, folder: Path, size: int) -> Path:
+    shutil.copytree(tiny_idm, folder)
+    config = folder / "config.json"
+    config.write_text(config.read_text().replace('"image_size": 8', f'"image_size": {size}'))
+    return folder
+
+
+def test_an_idm_config_below_idm_trains_minimum_is_refused_by_label(tiny_idm, videos, tmp_path):
+    model = _idm_with_image_size(tiny_idm, tmp_path / "idm4", 4)
     result = demoforge("label", videos, tmp_path / "labeled", "--idm", model)
+    config = model / "config.json"
     refused(result, f"{config}: invalid IDM config: image_size 4: must be an integer >= 8")
     assert not (tmp_path / "labeled").exists()
+
+
+# --- memory is bounded before work --------------------------------------------------------
+
+
+def test_an_idm_image_larger_than_the_video_is_refused(tiny_idm, videos, tmp_path):
+    """The issue's config.json with image_size 4096 grew to 22 GB: now refused at once."""
+    model = _idm_with_image_size(tiny_idm, tmp_path / "idm4096", 4096)
+    result = demoforge("label", videos, tmp_path / "labeled", "--idm", model)
+    refused(result, f"{model}: the IDM's image_size 4096 is larger than the video (48x48, ")
+    assert not (tmp_path / "labeled").exists()
+
+
+def test_label_above_the_memory_budget_is_refused_naming_the_figure(tiny_idm, videos, tmp_path):
+    out = tmp_path / "labeled"
+    result = demoforge("label", videos, out, "--idm", tiny_idm, "--max-memory", "100K")
+    line = refused(result, "label: 1 worker(s), each with ", "above the budget of 100.0 KiB")
+    assert re.search(r"would need about \d+\.\d MiB", line) and "raise --max-memory" in line
+    assert not out.exists()
+    result = demoforge("label", videos, out, "--idm", tiny_idm, "--max-memory", "1G")
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_track_grid_with_more_points_than_pixels_is_refused(door_dataset, tmp_path):
+    """The issue's --grid 10000 grew to 22 GB: 10^8 query points on a 48x48 video."""
+    out = tmp_path / "tracks"
+    line = refused(demoforge("track", door_dataset, out, "--grid", 10_000))
+    assert "--grid 10000: 100000000 query points, more than the 2304 pixels of a 48x48" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_track_above_the_memory_budget_is_refused_naming_the_figure(door_dataset, tmp_path):
+    out = tmp_path / "tracks"
+    short = ["--clip-seconds", 2, "--min-seconds", 1, "--episodes", 0, "--grid", 40]
+    line = refused(demoforge("track", door_dataset, out, *short, "--max-memory", "1M"))
+    assert "track: 1 concurrent shard(s) (shard-00000 (episodes 0) holds 1600 points" in line
+    assert re.search(r"would need about \d+\.\d MiB of memory at its peak", line)
+    assert "lower --grid, --shard-size or --workers, or raise --max-memory" in line
+    assert list(tmp_path.iterdir()) == []
+    for bad in ("1X", "0", "-5G"):
+        refused(demoforge("track", door_dataset, out, "--max-memory", bad), "--max-memory")
 
 
 def test_card_check_on_a_zeroed_video_names_it(ds):

@@ -92,6 +92,11 @@ def query_grid(
     """
     if grid < 1:
         raise ClipError(f"--grid must be at least 1, got {grid}")
+    if grid * grid > width * height:
+        raise ClipError(
+            f"--grid {grid}: {grid * grid} query points, more than the {width * height} pixels "
+            f"of a {width}x{height} video"
+        )
     if not 0 <= jitter < 1:  # nan too
         raise ClipError(f"jitter must be in [0, 1), got {jitter}")
     margin = 0.05 * min(width, height) if margin is None else float(margin)

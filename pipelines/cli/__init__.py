@@ -31,6 +31,7 @@ from demoforge.errors import os_error_message, user_error_message  # noqa: E402
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli.types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
+from pipelines.machinery.memory import parse_memory  # noqa: E402
 from pipelines.machinery.progress import console, loss_ticker, progress_bar, run_with_progress  # noqa: E402
 from pipelines.sources import FEATURE_SOURCES  # noqa: E402
 
@@ -170,6 +171,13 @@ RayAddressOpt = Annotated[
 ShardSizeOpt = Annotated[
     int | None,
     typer.Option(min=1, help="Items (episodes, seeds) per shard; default: about 64 shards."),
+]
+MaxMemoryOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Memory budget, e.g. 8G: work whose estimated peak is above it is refused before it "
+        "starts (default: half of this machine's RAM)."
+    ),
 ]
 ResumeOpt = Annotated[
     bool,
@@ -1096,6 +1104,7 @@ def label_cmd(
             "instead of labels, e.g. 0-17: annotated + labeled data for training a policy."
         ),
     ] = None,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Label every frame transition of every video with the IDM's predicted action.
 
@@ -1118,6 +1127,7 @@ def label_cmd(
             shard_size=shard_size,
             threads=threads,
             annotated=parse_episode_spec(annotated) or [],
+            max_memory=parse_memory(max_memory),
         )
         check_config(cfg)
         with progress_bar() as bar:
@@ -1263,6 +1273,7 @@ def track(
             "and observation.tracks_visible.<camera> of the first backend."
         ),
     ] = None,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Cut videos into clips and track a grid of points through each clip (Track2Act style).
 
@@ -1288,6 +1299,7 @@ def track(
             shard_size=shard_size,
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
+            max_memory=parse_memory(max_memory),
         )
         check_settings(cfg)
         check_config(cfg)

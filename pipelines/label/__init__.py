@@ -34,6 +34,7 @@ from pipelines.machinery.dataset_io import (
     open_dataset,
 )
 from pipelines.machinery.guard import guard_paths, guarded, input_path, output_path
+from pipelines.machinery.memory import check_memory
 from pipelines.machinery.shards import ExecutorConfig, Shard, plan_shards, run_sharded
 from pipelines.sources.labels import ACTION_STD
 
@@ -177,6 +178,7 @@ class LabelConfig:
     # Episodes that keep their recorded actions (read from the source's ground_truth/)
     # instead of labels: the annotated part of a UniPi-style mix of annotated + labeled data.
     annotated: list[int] = field(default_factory=list)
+    max_memory: int | None = None  # bytes; default: half of the machine's RAM
 
 
 _MODELS: dict[tuple[str, str], object] = {}
@@ -455,6 +457,53 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
     return job, list(range(len(videos))), json.dumps(sizes, sort_keys=True)
 
 
+def _video_sizes(job: LabelJob, items: list[int]) -> list[tuple[str, int, int, int]]:
+    """``(what, frames, height, width)`` of every item to label, from metadata (no decoding)."""
+    import av
+
+    if not job.videos:
+        view = open_dataset(job.source)
+        h, w = view.features[f"observation.images.{job.camera}"]["shape"][:2]
+        lengths = {e.index: e.length for e in view.episodes}
+        return [(f"episode {i}", lengths[i], h, w) for i in items if i not in job.annotated]
+    sizes = []
+    for i in items:
+        path = Path(job.source) / job.videos[i]
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                context = stream.codec_context
+                sizes.append((str(path), int(stream.frames), context.height, context.width))
+        except (av.FFmpegError, IndexError) as exc:
+            raise VideoDecodeError("cannot read the video", file=path) from exc
+    return sizes
+
+
+def check_label_memory(cfg: LabelConfig, model, job: LabelJob, items: list[int]) -> None:
+    """Before any shard: the IDM's image is no larger than the video, and one worker's peak
+    (an item's frames, resized, as float32, and one batch through the convolutions) times the
+    workers fits the memory budget."""
+    sizes = _video_sizes(job, items)
+    if not sizes:
+        return
+    what, frames, h, w = max(sizes, key=lambda s: s[1] * s[2] * s[3])
+    if model.image_size > max(h, w):
+        raise LabelError(
+            f"{cfg.idm}: the IDM's image_size {model.image_size} is larger than the video "
+            f"({w}x{h}, {what}): the model cannot have been trained on this camera"
+        )
+    pixels, batch = model.image_size**2, min(job.batch, max(frames - 1, 1))
+    peak = frames * h * w * 3 + frames * pixels * 15 + batch * pixels * (24 + 12 * model.channels)
+    workers = min(cfg.executor.workers, -(-len(items) // cfg.shard_size))
+    check_memory(
+        peak * workers,
+        f"label: {workers} worker(s), each with {what} ({frames} frames of {w}x{h}) at the "
+        f"IDM's {model.image_size}x{model.image_size} x {model.channels} channels",
+        "--workers (or label with a smaller IDM)",
+        cfg.max_memory,
+    )
+
+
 def _check_annotated(cfg: LabelConfig, source: Path, episodes: list[int]) -> None:
     """The annotated episodes exist and have ground-truth actions of their length."""
     if not cfg.annotated:
@@ -484,6 +533,7 @@ def label(
     cfg = LabelConfig(**{**cfg.__dict__, "device": device})
     loaded = load_idm(Path(cfg.idm))  # validates the folder before any shard runs
     job, items, source_fp = _plan_source(cfg, loaded)
+    check_label_memory(cfg, loaded.cfg, job, items)
     shards = plan_shards(items, cfg.shard_size)
     if on_plan:
         on_plan(len(shards))
