@@ -10,6 +10,7 @@ action names in the schema metadata key ``action_names`` (JSON).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from collections.abc import Callable
@@ -32,6 +33,7 @@ from pipelines.machinery.dataset_io import (
     format_episode_spec,
     load_lerobot,
     open_dataset,
+    read_video_frames,
 )
 from pipelines.machinery.guard import guard_paths, guarded, input_path, output_path
 from pipelines.machinery.memory import check_memory
@@ -48,14 +50,35 @@ class LabelError(DemoforgeError, ValueError):
 # --- action-free copies -----------------------------------------------------------------
 
 
+def episode_digests(view: DatasetView, episodes: list[int]) -> dict[int, str]:
+    """A content digest of each episode that an action-free dataset and a labeled copy of it
+    share: its ``observation.state`` values, else its first camera's decoded frames."""
+    digests = {}
+    for e in episodes:
+        h = hashlib.blake2b(digest_size=16)
+        if "observation.state" in view.features:
+            h.update(np.ascontiguousarray(view.column(e, "observation.state"), np.float32).data)
+        elif view.video_keys:
+            path, start, stop = view.episode(e).videos[sorted(view.video_keys)[0]]
+            h.update(read_video_frames(path, start, stop, episode=e).data)
+        else:
+            continue
+        digests[e] = h.hexdigest()
+    return digests
+
+
 def write_ground_truth(path: Path, view: DatasetView, names: list[str]) -> int:
-    """Write every episode's true actions to ``path`` (see the module docstring); returns rows."""
+    """Write every episode's true actions to ``path`` (see the module docstring), bound to
+    their episodes by ``episode_digests``; returns rows."""
     tables = []
     for ep in view.episodes:
         rows = view.frames(ep.index, ["episode_index", "frame_index", "action"])
         tables.append(rows)
     table = pa.concat_tables(tables)
-    table = table.replace_schema_metadata({"action_names": json.dumps(names)})
+    digests = episode_digests(view, [ep.index for ep in view.episodes])
+    table = table.replace_schema_metadata(
+        {"action_names": json.dumps(names), "episode_digests": json.dumps(digests)}
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
     return table.num_rows
@@ -90,6 +113,26 @@ def read_ground_truth(path: Path) -> tuple[dict[int, np.ndarray], list[str]]:
     episodes = table["episode_index"].to_numpy()
     actions = np.asarray(table["action"].to_pylist(), dtype=np.float64)
     return {int(e): actions[episodes == e] for e in np.unique(episodes)}, names
+
+
+def check_ground_truth_source(path: Path, view: DatasetView, episodes: list[int]) -> None:
+    """Refuse ground truth of other episodes than ``view``'s (same lengths or not): the
+    digests it was written with must be those of ``view``'s episodes. Ground truth written
+    before digests existed is not checked."""
+    path = Path(path) / GROUND_TRUTH if Path(path).is_dir() else Path(path)
+    meta = pq.read_schema(path).metadata or {}
+    if b"episode_digests" not in meta:
+        return
+    theirs = json.loads(meta[b"episode_digests"])
+    mine = episode_digests(view, episodes)
+    wrong = [e for e in episodes if e in mine and theirs.get(str(e)) != mine[e]]
+    if wrong:
+        what = "observation.state" if "observation.state" in view.features else "video frames"
+        raise LabelError(
+            f"{path}: the ground truth of episodes {wrong} belongs to other episodes than "
+            f"those of {view.root} (their {what} differ); score against the ground truth of "
+            "the dataset that was labeled"
+        )
 
 
 def _drop_episode_stats(root: Path, key: str) -> None:
@@ -832,6 +875,7 @@ def score_labels(cfg: ScoreConfig) -> dict:
     view = open_dataset(cfg.labeled)
     gt, names = read_ground_truth(cfg.ground_truth)
     pairs = _paired_actions(view, gt, names, str(cfg.ground_truth))
+    check_ground_truth_source(cfg.ground_truth, view, sorted(pairs))
     if cfg.episodes is not None:
         missing = sorted(set(cfg.episodes) - set(pairs))
         if missing:
