@@ -21,6 +21,7 @@ from pipelines.machinery.dataset_io import (
     read_video_frames,
 )
 from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.memory import check_memory
 
 CAMERA_PREFIX = "observation.images."
 
@@ -37,6 +38,7 @@ class IDMTrainConfig:
     with_state: bool = False
     settings: TrainSettings = field(default_factory=TrainSettings)
     episodes: list[int] | None = None  # the episodes to learn from (None: every episode)
+    max_memory: int | None = None  # bytes; default: half of the machine's RAM
 
 
 def feature_names(view: DatasetView, key: str) -> list[str]:
@@ -111,6 +113,30 @@ def split_episodes(
     return train, sorted(val)
 
 
+def check_train_memory(cfg: IDMTrainConfig, view: DatasetView, camera: str, episodes) -> None:
+    """Before any frame is decoded: an image no larger than the video, and the estimated peak
+    (every frame resized as uint8 and float32, one batch's activations and gradients) within
+    the memory budget."""
+    h, w = view.features[CAMERA_PREFIX + camera]["shape"][:2]
+    size = cfg.image_size
+    if size > max(h, w):
+        raise DatasetError(
+            f"{view.root}: --image-size {size} is larger than the {camera} video ({w}x{h}); "
+            f"choose at most {max(h, w)}"
+        )
+    lengths = [view.episode(e).length for e in episodes]
+    pixels, batch = size * size, cfg.settings.batch
+    peak = sum(lengths) * pixels * 15 + max(lengths) * h * w * 3
+    peak += batch * pixels * (24 + 120 * cfg.channels) * cfg.settings.ensemble
+    check_memory(
+        peak,
+        f"idm train: {sum(lengths)} frames at {size}x{size}, batches of {batch} through "
+        f"{cfg.channels} channels",
+        "--image-size, --batch or --channels",
+        cfg.max_memory,
+    )
+
+
 @guarded
 def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None) -> dict:
     """Train on ``cfg.dataset`` and write the model folder ``cfg.out``; returns the metrics."""
@@ -121,6 +147,7 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
         raise DatasetError(f"{cfg.dataset}: --with-state needs observation.state")
     camera = pick_camera(view, cfg.camera)
     train_ids, val_ids = split_episodes(view, cfg.val_episodes, cfg.episodes)
+    check_train_memory(cfg, view, camera, train_ids + val_ids)
     device = resolve_device(cfg.settings.device)
     settings = TrainSettings(**{**asdict(cfg.settings), "device": str(device)})
     load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731

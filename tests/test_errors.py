@@ -387,3 +387,15 @@ def test_card_check_on_a_zeroed_video_names_it(ds):
     path = open_dataset(ds).episode(0).videos["observation.images.agentview"][0]
     path.write_bytes(b"\0" * 64)
     refused(demoforge("card", "--check", ds), f"{path}: episode 0: cannot read the video")
+
+
+def test_idm_train_beyond_the_video_or_the_budget_is_refused_before_decoding(
+    door_dataset, tmp_path
+):
+    out = tmp_path / "idm"
+    line = refused(demoforge("idm", "train", door_dataset, out, "--image-size", 4096))
+    assert "--image-size 4096 is larger than the agentview video (48x48); choose at most 48" in line
+    line = refused(demoforge("idm", "train", door_dataset, out, "--max-memory", "1M"))
+    assert re.search(r"idm train: \d+ frames at 32x32, batches of 32 through 32 channels", line)
+    assert "above the budget of 1.0 MiB (--max-memory); lower --image-size, --batch" in line
+    assert list(tmp_path.iterdir()) == []

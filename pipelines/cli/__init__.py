@@ -1003,6 +1003,7 @@ def idm_train_cmd(
     threads: Annotated[
         int, typer.Option(min=0, help="torch CPU threads (0: torch's default).")
     ] = 0,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Train UniPi's inverse-dynamics model on a dataset's episodes that have actions.
 
@@ -1038,6 +1039,7 @@ def idm_train_cmd(
             with_state=with_state,
             settings=settings,
             episodes=parse_episode_spec(episodes),
+            max_memory=parse_memory(max_memory),
         )
     with user_errors():
         check_config(cfg)
