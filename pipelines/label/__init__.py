@@ -518,7 +518,8 @@ def _video_sizes(job: LabelJob, items: list[int]) -> list[tuple[str, int, int, i
                 context = stream.codec_context
                 sizes.append((str(path), int(stream.frames), context.height, context.width))
         except (av.FFmpegError, IndexError) as exc:
-            raise VideoDecodeError("cannot read the video", file=path) from exc
+            reason = "no video stream" if isinstance(exc, IndexError) else exc.strerror or exc
+            raise VideoDecodeError(f"cannot read the video ({reason})", file=path) from exc
     return sizes
 
 
