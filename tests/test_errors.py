@@ -399,3 +399,28 @@ def test_idm_train_beyond_the_video_or_the_budget_is_refused_before_decoding(
     assert re.search(r"idm train: \d+ frames at 32x32, batches of 32 through 32 channels", line)
     assert "above the budget of 1.0 MiB (--max-memory); lower --image-size, --batch" in line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("lr", ["nan", "inf", "0"])
+def test_a_learning_rate_that_is_not_a_finite_positive_number_is_refused(
+    door_dataset, tmp_path, lr
+):
+    out = tmp_path / "out"
+    refused(demoforge("idm", "train", door_dataset, out, "--lr", lr), "--lr must be a finite")
+    if lr == "inf":  # train's --lr: typer refuses nan (not >= 0); 0 is allowed
+        refused(demoforge("train", door_dataset, out, "--lr", lr), "--lr must be a finite")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_command_lines_own_usage_errors_are_no_bugs(door_dataset, tmp_path, monkeypatch):
+    """typer's parsing errors (its vendored click's) stay usage errors: exit 2, no log."""
+    monkeypatch.setenv("DEMOFORGE_LOG_DIR", str(tmp_path / "logs"))
+    for args in (
+        ["augment", str(door_dataset), str(tmp_path / "out"), "--workers", "0"],
+        ["train", str(door_dataset), str(tmp_path / "out"), "--lr", "nan"],
+        ["track", str(door_dataset), str(tmp_path / "out"), "--no-such-option"],
+    ):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, result.output
+        assert "internal error" not in result.output and "Usage: demoforge" in result.output
+    assert not (tmp_path / "logs").exists()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -12,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from demoforge.errors import InputError
+from demoforge.errors import InputError, OptionError
 from labelers.idm.infer import frames_to_tensor, label_video, resize_frames
 from labelers.idm.metrics import action_metrics
 from labelers.idm.model import (
@@ -49,6 +50,11 @@ class TrainSettings:
     seed: int = 0
     ensemble: int = 1
     device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        for name, value in (("--lr", self.lr), ("grad_clip", self.grad_clip)):
+            if not (math.isfinite(value) and value > 0):
+                raise OptionError(f"{name} must be a finite number > 0, got {value}")
 
 
 @dataclass

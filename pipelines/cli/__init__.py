@@ -11,6 +11,7 @@ os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 (lerobot's default video codec)
 os.environ.setdefault("TQDM_DISABLE", "1")
 
 import logging  # noqa: E402
+import math  # noqa: E402
 
 # lerobot logs a long traceback when torchcodec cannot load FFmpeg; we pick pyav explicitly.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
@@ -25,6 +26,7 @@ from typing import Annotated, Any, NoReturn  # noqa: E402
 import click  # noqa: E402
 import typer  # noqa: E402
 import typer.core  # noqa: E402
+import typer.exceptions  # noqa: E402
 from rich.text import Text  # noqa: E402
 
 from demoforge.errors import os_error_message, user_error_message  # noqa: E402
@@ -118,12 +120,19 @@ def _report_bug(exc: BaseException) -> NoReturn:
     )
 
 
-_CLICK_EXITS = (
+# what the command line's own parsing raises (typer 0.29 vendors click: its usage errors derive
+# from typer.exceptions.TyperException, not from click's): never a bug, click reports them
+_CLICK_EXITS: tuple[type[BaseException], ...] = (
     click.exceptions.Exit,
     click.ClickException,
     click.exceptions.Abort,
     typer.Exit,
     typer.Abort,
+    *(
+        getattr(typer.exceptions, name)
+        for name in ("TyperException",)
+        if hasattr(typer.exceptions, name)
+    ),
 )
 
 
@@ -921,6 +930,8 @@ def train(
     }
     kwargs = {k: v for k, v in named.items() if v is not None}
     kwargs |= parse_policy_options(policy_option or [])
+    if lr is not None and not math.isfinite(lr):
+        _fail(f"--lr must be a finite number, got {lr}")
     with user_errors():
         if preset not in PRESETS:
             raise SpecError(f"unknown preset {preset!r}; choose {', '.join(PRESETS)}")
