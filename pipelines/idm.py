@@ -21,6 +21,7 @@ from pipelines.machinery.dataset_io import (
     read_video_frames,
 )
 from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.memory import check_memory
 
 CAMERA_PREFIX = "observation.images."
 
@@ -37,6 +38,7 @@ class IDMTrainConfig:
     with_state: bool = False
     settings: TrainSettings = field(default_factory=TrainSettings)
     episodes: list[int] | None = None  # the episodes to learn from (None: every episode)
+    max_memory: int | None = None  # bytes; default: half of the machine's RAM
 
 
 def feature_names(view: DatasetView, key: str) -> list[str]:
@@ -52,6 +54,9 @@ def feature_names(view: DatasetView, key: str) -> list[str]:
 def pick_camera(view: DatasetView, camera: str | None) -> str:
     """The camera name (without ``observation.images.``); the only one when not given."""
     cameras = [k.removeprefix(CAMERA_PREFIX) for k in view.video_keys]
+    if not cameras:
+        option = f"--camera {camera}: " if camera is not None else ""
+        raise DatasetError(f"{view.root}: {option}the dataset has no cameras (no video features)")
     if camera is None:
         if len(cameras) != 1:
             raise DatasetError(f"{view.root}: choose --camera among {cameras}")
@@ -66,7 +71,7 @@ def episode_frames(view: DatasetView, episode: int, camera: str, size: int) -> n
     match the episode length."""
     ep = view.episode(episode)
     path, start, stop = ep.videos[CAMERA_PREFIX + camera]
-    frames = read_video_frames(path, start, stop)
+    frames = read_video_frames(path, start, stop, episode=episode)
     if len(frames) != ep.length:
         raise DatasetError(
             f"{path}: episode {episode}: {len(frames)} video frames, metadata says {ep.length}"
@@ -108,6 +113,30 @@ def split_episodes(
     return train, sorted(val)
 
 
+def check_train_memory(cfg: IDMTrainConfig, view: DatasetView, camera: str, episodes) -> None:
+    """Before any frame is decoded: an image no larger than the video, and the estimated peak
+    (every frame resized as uint8 and float32, one batch's activations and gradients) within
+    the memory budget."""
+    h, w = view.features[CAMERA_PREFIX + camera]["shape"][:2]
+    size = cfg.image_size
+    if size > max(h, w):
+        raise DatasetError(
+            f"{view.root}: --image-size {size} is larger than the {camera} video ({w}x{h}); "
+            f"choose at most {max(h, w)}"
+        )
+    lengths = [view.episode(e).length for e in episodes]
+    pixels, batch = size * size, cfg.settings.batch
+    peak = sum(lengths) * pixels * 15 + max(lengths) * h * w * 3
+    peak += batch * pixels * (24 + 120 * cfg.channels) * cfg.settings.ensemble
+    check_memory(
+        peak,
+        f"idm train: {sum(lengths)} frames at {size}x{size}, batches of {batch} through "
+        f"{cfg.channels} channels",
+        "--image-size, --batch or --channels",
+        cfg.max_memory,
+    )
+
+
 @guarded
 def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None) -> dict:
     """Train on ``cfg.dataset`` and write the model folder ``cfg.out``; returns the metrics."""
@@ -118,6 +147,7 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
         raise DatasetError(f"{cfg.dataset}: --with-state needs observation.state")
     camera = pick_camera(view, cfg.camera)
     train_ids, val_ids = split_episodes(view, cfg.val_episodes, cfg.episodes)
+    check_train_memory(cfg, view, camera, train_ids + val_ids)
     device = resolve_device(cfg.settings.device)
     settings = TrainSettings(**{**asdict(cfg.settings), "device": str(device)})
     load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731

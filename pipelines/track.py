@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import shutil
 import time
 from collections.abc import Callable
@@ -31,9 +32,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import command_line, tool_versions
+from demoforge.errors import DemoforgeError
 from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
-from labelers.tracking.registry import BACKENDS, make_tracker
+from labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
 from pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
@@ -42,6 +44,7 @@ from pipelines.machinery.dataset_io import (
     read_video_frames,
 )
 from pipelines.machinery.guard import check_outputs, guarded, input_path, output_path
+from pipelines.machinery.memory import check_memory
 from pipelines.machinery.shards import (
     ExecutorConfig,
     Shard,
@@ -55,7 +58,7 @@ IMAGE_PREFIX = "observation.images."
 GROUND_TRUTH_MODES = ("auto", "on", "off")
 
 
-class TrackError(ValueError):
+class TrackError(DemoforgeError, ValueError):
     """Bad track input or settings; the message names the file and episode."""
 
 
@@ -74,6 +77,7 @@ class TrackConfig:
     shard_size: int | None = None  # videos per shard; default: about 64 shards
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     resume: bool = False
+    max_memory: int | None = None  # bytes; default: half of the machine's RAM
 
 
 @dataclass(frozen=True)
@@ -204,13 +208,65 @@ def _check_clips(cfg: TrackConfig, videos: dict[int, VideoItem]) -> None:
         )
 
 
-def plan_track(cfg: TrackConfig) -> TrackJob:
-    """Check the source and settings and describe the work; raises ``TrackError``."""
+# bytes per query point, clip frame and backend at a shard's peak: its long-table row (about
+# 50 B: ids, x, y, visibility, ground truth) and the transient copies that build it
+TRACK_BYTES_PER_POINT_FRAME = 80
+
+
+def shard_memory(job: TrackJob, shard: Shard) -> float:
+    """Estimated peak bytes of one track shard: every track row of its clips, held until the
+    shard writes them, plus the decoded frames of its largest video."""
+    rows, frames = 0, 0
+    for episode in shard.items:
+        video = job.videos[episode]
+        clip_frames = sum(w.frames for w in cut_clips(video.frames, video.fps, job.clips))
+        rows += clip_frames * job.grid**2 * len(job.backends)
+        frames = max(frames, video.frames * video.width * video.height * 3)
+    return rows * TRACK_BYTES_PER_POINT_FRAME + frames
+
+
+def check_track_memory(cfg: TrackConfig, job: TrackJob, shards: list[Shard]) -> None:
+    """Refuse, before any shard runs, work whose concurrent shards exceed the memory budget."""
+    if not shards:
+        return
+    peaks = sorted(((shard_memory(job, s), s) for s in shards), key=lambda p: p[0])
+    concurrent = peaks[-min(cfg.executor.workers, len(shards)) :]
+    worst = concurrent[-1][1]
+    check_memory(
+        sum(p for p, _ in concurrent),
+        f"track: {len(concurrent)} concurrent shard(s) ({worst.describe('episodes')} holds "
+        f"{job.grid**2} points x their clip frames x {len(job.backends)} backend(s))",
+        "--grid, --shard-size or --workers",
+        cfg.max_memory,
+    )
+
+
+def check_settings(cfg: TrackConfig) -> None:
+    """The options alone (before the source is read): ``TrackError`` names the option."""
+    if not cfg.backends:
+        raise TrackError(f"--backend: no tracker backend given; available: {describe_backends()}")
     for name in cfg.backends:
         if name not in BACKENDS:
-            raise TrackError(f"unknown tracker backend {name!r}; available: {', '.join(BACKENDS)}")
+            raise TrackError(f"unknown tracker backend {name!r}; available: {describe_backends()}")
     if cfg.ground_truth not in GROUND_TRUTH_MODES:
         raise TrackError(f"--ground-truth must be one of {', '.join(GROUND_TRUTH_MODES)}")
+    if not 0 <= cfg.jitter < 1:
+        raise TrackError(f"--jitter must be in [0, 1), got {cfg.jitter}")
+    if cfg.margin is not None and not (math.isfinite(cfg.margin) and cfg.margin >= 0):
+        raise TrackError(f"--margin must be a finite number of pixels >= 0, got {cfg.margin}")
+
+
+def check_as_features(source: Path, tracks_dir: Path, out: Path) -> None:
+    """``--as-features OUT``: refused before any work when OUT overlaps the source or the
+    tracks, exists, or when the source is a video folder (there is no dataset to copy)."""
+    check_outputs([Path(out)], [Path(source), Path(tracks_dir)])
+    if not (Path(source) / "meta" / "info.json").exists():
+        raise TrackError(f"{source}: --as-features needs a LeRobot dataset, not a video folder")
+
+
+def plan_track(cfg: TrackConfig) -> TrackJob:
+    """Check the source and settings and describe the work; raises ``TrackError``."""
+    check_settings(cfg)
     source = Path(cfg.source)
     if not source.is_dir():
         raise TrackError(f"{source}: no such folder")
@@ -264,10 +320,7 @@ def clip_id(episode: int, window: ClipWindow) -> str:
 
 def _read_video(job: TrackJob, video: VideoItem) -> np.ndarray:
     """All frames (T, H, W, 3) uint8 of one video; errors name the file and the episode."""
-    try:
-        frames = read_video_frames(Path(video.path), video.from_s, video.to_s)
-    except Exception as exc:  # PyAV raises many types for broken files
-        raise TrackError(f"{video.path}: episode {video.episode}: cannot decode: {exc}") from exc
+    frames = read_video_frames(Path(video.path), video.from_s, video.to_s, episode=video.episode)
     if np.isfinite(video.to_s) and len(frames) != video.frames:
         raise TrackError(
             f"{video.path}: episode {video.episode}: decoded {len(frames)} frames, "
@@ -557,6 +610,7 @@ def track(
     shard_size = cfg.shard_size or default_shard_size(len(job.videos))
     fingerprint_ = job_fingerprint(cfg, job, shard_size)
     shards = plan_shards(sorted(job.videos), shard_size)
+    check_track_memory(cfg, job, shards)
     summaries = run_sharded(
         Path(cfg.out),
         fingerprint_,
@@ -590,9 +644,7 @@ def write_track_features(
     path (see ``pipelines.sources.tracks``)."""
     from pipelines.augment import AugmentConfig, augment
 
-    check_outputs([Path(out)], [Path(source), Path(tracks_dir)])
-    if not (Path(source) / "meta" / "info.json").exists():
-        raise TrackError(f"{source}: --as-features needs a LeRobot dataset, not a video folder")
+    check_as_features(source, tracks_dir, out)
     clips = pq.read_table(Path(tracks_dir) / "clips.parquet", columns=["camera"])
     cameras = sorted(set(clips["camera"].to_pylist()))
     if len(cameras) != 1:

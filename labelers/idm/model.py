@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from demoforge.errors import InputError, OptionError
+
 CONFIG_VERSION = 1
 
 
@@ -37,6 +39,9 @@ class Normalisation:
         a_mean, a_std = stats(actions)
         s_mean, s_std = stats(states) if states is not None else ([], [])
         return cls(a_mean, a_std, s_mean, s_std)
+
+
+MIN_IMAGE_SIZE = 8  # idm train --image-size's minimum
 
 
 @dataclass
@@ -80,11 +85,20 @@ class IDMConfig:
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(raw) - known)
         if unknown:
-            raise ValueError(f"unknown IDM config fields {unknown}")
+            raise InputError(f"unknown IDM config fields {unknown}")
         cfg = cls(**raw, normalisation=Normalisation(**norm) if norm else None)
         if cfg.version != CONFIG_VERSION:
-            raise ValueError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
+            raise InputError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
+        cfg.check_sizes()
         return cfg
+
+    def check_sizes(self) -> None:
+        """The sizes ``idm train`` accepts (a hand-edited config.json may hold others)."""
+        lows = {"image_size": MIN_IMAGE_SIZE, "frame_gap": 1, "channels": 1, "hidden": 1}
+        for name, low in (lows | {"ensemble": 1, "residual_blocks": 0}).items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputError(f"{name} {value!r}: must be an integer >= {low} (as idm train)")
 
 
 def discrete_action_values(actions: np.ndarray, names: list[str]) -> dict[str, list[float]]:
@@ -160,7 +174,7 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name not in ("cpu", "cuda"):
-        raise ValueError(f"unknown device {name!r}; use auto, cpu or cuda")
+        raise OptionError(f"unknown device {name!r}; use auto, cpu or cuda")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available")
+        raise OptionError("--device cuda: no CUDA device is available")
     return torch.device(name)

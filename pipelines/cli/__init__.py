@@ -11,28 +11,46 @@ os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 (lerobot's default video codec)
 os.environ.setdefault("TQDM_DISABLE", "1")
 
 import logging  # noqa: E402
+import math  # noqa: E402
 
 # lerobot logs a long traceback when torchcodec cannot load FFmpeg; we pick pyav explicitly.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Annotated  # noqa: E402
+from typing import Annotated, Any, NoReturn  # noqa: E402
 
+import click  # noqa: E402
 import typer  # noqa: E402
+import typer.core  # noqa: E402
+import typer.exceptions  # noqa: E402
 from rich.text import Text  # noqa: E402
 
+from demoforge.errors import os_error_message, user_error_message  # noqa: E402
 from evaluators.policies.registry import spec_usage  # noqa: E402
 from pipelines import __version__  # noqa: E402
 from pipelines.cli.types import SpecError, parse_cameras, parse_episode_spec  # noqa: E402
+from pipelines.machinery.memory import parse_memory  # noqa: E402
 from pipelines.machinery.progress import console, loss_ticker, progress_bar, run_with_progress  # noqa: E402
 from pipelines.sources import FEATURE_SOURCES  # noqa: E402
 
 FEATURE_SOURCE_NAMES = tuple(FEATURE_SOURCES)
 
+
+class _Commands(typer.core.TyperGroup):
+    """The root command group: every command runs under ``user_errors``."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        with user_errors():
+            return super().invoke(ctx)
+
+
 app = typer.Typer(
     name="demoforge",
+    cls=_Commands,
     help="Turn demonstrations and videos into training-ready LeRobot datasets, and score policies.",
     no_args_is_help=True,
     add_completion=False,
@@ -62,22 +80,79 @@ def main(
     """demoforge: dataset engineering and offline evaluation for robot learning."""
 
 
-def _fail(message: str) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     """One short error line, printed as text (never as markup: paths may contain brackets)."""
-    console.print(Text.assemble(("error: ", "bold red"), str(message)), soft_wrap=True)
-    raise typer.Exit(code=2)
+    line = "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
+    console.print(Text.assemble(("error: ", "bold red"), line), soft_wrap=True)
+    raise typer.Exit(code=code)
+
+
+LOG_DIR_ENV = "DEMOFORGE_LOG_DIR"
+
+
+def bug_log_dir() -> Path:
+    """Where tracebacks of bugs go: ``$DEMOFORGE_LOG_DIR``, else ``demoforge-logs`` in the
+    system's temporary folder."""
+    return Path(os.environ.get(LOG_DIR_ENV) or Path(tempfile.gettempdir()) / "demoforge-logs")
+
+
+def _report_bug(exc: BaseException) -> NoReturn:
+    """A bug (any exception that is no user error): exit status 1, one line, and the
+    traceback in a log file that the line names."""
+    import time
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    try:
+        folder = bug_log_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        log = folder / f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+        log.write_text(f"demoforge {__version__}\nargv: {sys.argv}\n\n{text}", encoding="utf-8")
+        where = f"traceback in {log}"
+    except OSError as error:
+        sys.stderr.write(text)
+        where = f"traceback above (no log file: {error})"
+    summary = (str(exc).strip().splitlines() or [""])[0][:300]
+    _fail(
+        f"internal error (a bug in demoforge, not a problem with your input): "
+        f"{type(exc).__name__}: {summary}; {where}",
+        code=1,
+    )
+
+
+# what the command line's own parsing raises (typer 0.29 vendors click: its usage errors derive
+# from typer.exceptions.TyperException, not from click's): never a bug, click reports them
+_CLICK_EXITS: tuple[type[BaseException], ...] = (
+    click.exceptions.Exit,
+    click.ClickException,
+    click.exceptions.Abort,
+    typer.Exit,
+    typer.Abort,
+    *(
+        getattr(typer.exceptions, name)
+        for name in ("TyperException",)
+        if hasattr(typer.exceptions, name)
+    ),
+)
 
 
 @contextmanager
-def user_errors() -> Iterator[None]:
-    """Every user error (bad input, bad option, existing output) becomes ``_fail``: one
-    message naming the file, episode and frame, exit status 2, no traceback."""
-    from evaluators.policies.registry import PolicySpecError
-
+def user_errors(writing: Path | None = None) -> Iterator[None]:
+    """User errors (``DemoforgeError``, OS errors about the user's paths) become one line
+    naming the file, episode and frame, exit status 2; any other exception is a bug
+    (``_report_bug``: exit status 1, the traceback in a log file). An OS error that names no
+    file (a full disk, a file-size limit) names ``writing``, the output being written."""
     try:
         yield
-    except (ValueError, FileExistsError, PolicySpecError) as exc:
-        _fail(str(exc))
+    except _CLICK_EXITS:
+        raise
+    except Exception as exc:
+        message = user_error_message(exc)
+        if writing is not None and isinstance(exc, OSError) and not exc.filename:
+            message = os_error_message(exc, writing) or message
+        if message is None:
+            _report_bug(exc)
+        _fail(message)
 
 
 def executor_config(kind: str, workers: int, ray_address: str | None, gpus_per_shard: float = 0.0):
@@ -97,13 +172,21 @@ ExecutorOpt = Annotated[
 RayAddressOpt = Annotated[
     str | None,
     typer.Option(
-        help="Ray cluster to connect to (e.g. ray://head:10001 or auto); without it, --executor "
-        "ray starts a local Ray with --workers CPUs."
+        help="Ray cluster to connect to: HOST:PORT (its GCS, e.g. head:6379), auto (the one "
+        "this machine runs) or ray://HOST:10001 (Ray Client: needs ray[client], not installed "
+        "by demoforge); without it, --executor ray starts a local Ray with --workers CPUs."
     ),
 ]
 ShardSizeOpt = Annotated[
     int | None,
     typer.Option(min=1, help="Items (episodes, seeds) per shard; default: about 64 shards."),
+]
+MaxMemoryOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Memory budget, e.g. 8G: work whose estimated peak is above it is refused before it "
+        "starts (default: half of this machine's RAM)."
+    ),
 ]
 ResumeOpt = Annotated[
     bool,
@@ -296,7 +379,7 @@ def augment(
 
     with user_errors():
         if handle_point not in HANDLE_POINTS:
-            raise ValueError(
+            raise SpecError(
                 f"--handle-point {handle_point!r}: expected one of {', '.join(HANDLE_POINTS)}"
             )
         cfg = AugmentConfig(
@@ -348,9 +431,8 @@ def card(
 ) -> None:
     """Regenerate a dataset's card (README.md) from its files and provenance, or check it."""
     from pipelines.cards import check_card, write_card
-    from pipelines.machinery.dataset_io import DatasetError
 
-    try:
+    with user_errors():
         if check:
             diff = check_card(path)
             if diff:
@@ -365,8 +447,6 @@ def card(
             )
             return
         console.print(f"wrote {write_card(path)}", markup=False)
-    except (DatasetError, ValueError) as exc:
-        _fail(str(exc))
 
 
 @app.command()
@@ -422,9 +502,7 @@ def view(
     simulator ground truth. Every recording carries its layout (a Rerun blueprint)."""
     from contextlib import nullcontext
 
-    from pipelines.machinery.dataset_io import DatasetError
     from pipelines.view import (
-        ServeError,
         Sink,
         grpc_server,
         view_dataset,
@@ -437,7 +515,7 @@ def view(
         _fail("choose exactly one of --rrd OUT, --spawn, --serve PORT, --web")
     is_run = (path / "episodes.parquet").exists() and (path / "summary.json").exists()
     is_track = (path / "clips.parquet").exists()
-    try:
+    with user_errors():
         server = (
             grpc_server(serve, host)
             if serve is not None
@@ -479,8 +557,6 @@ def view(
                 typer.prompt("press enter to stop serving", default="", show_default=False)
             if web:
                 _serve_until_interrupted(served)
-    except (DatasetError, ServeError, ValueError, OSError) as exc:
-        _fail(str(exc))
 
 
 def _serve_until_interrupted(viewer) -> None:
@@ -539,20 +615,18 @@ def query(
 
       demoforge query runs/demo/door_demo -q "SELECT success, avg(length) FROM episodes GROUP BY 1"
     """
-    from pipelines.query import FORMATS, QueryError, check_output_path, format_table
+    from pipelines.query import FORMATS, check_output_path, format_table
     from pipelines.query import query as run_query
 
     if format not in FORMATS:
         _fail(f"unknown format {format!r}; use {', '.join(FORMATS)}")
     if format == "parquet" and out is None:
         _fail("--format parquet needs --out FILE")
-    try:
+    with user_errors(writing=out):
         if out is not None:
             check_output_path(out, paths)
         table = run_query(paths, sql, allow_external_access=allow_external_access)
         text = format_table(table, format, out, inputs=paths)
-    except (QueryError, ValueError, OSError) as exc:
-        _fail(str(exc))
     if text:
         typer.echo(text)
 
@@ -625,8 +699,6 @@ def eval_sim_cmd(
 
     Writes episodes.parquet and summary.json (success rate with a Wilson 95% interval), videos
     and a Rerun recording when asked."""
-    from evaluators.policies.registry import PolicySpecError
-
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import SimEvalConfig, eval_sim
     from pipelines.machinery.guard import check_config
@@ -650,13 +722,11 @@ def eval_sim_cmd(
         shard_size=shard_size,
         placement=placement,
     )
-    try:
+    with user_errors():
         check_config(cfg)
         summary = run_with_progress(
             f"eval {cfg.policy}", cfg.episodes, lambda tick: eval_sim(cfg, on_episodes=tick)
         )
-    except (ValueError, FileExistsError, PolicySpecError) as exc:
-        _fail(str(exc))
     low, high = summary["success_rate_wilson95"]
     progress = summary["progress"]
     criterion = summary["criterion"] + (
@@ -694,8 +764,6 @@ def eval_offline_cmd(
     whole-chunk-at-every-frame and open-loop queue errors, per dimension in action units and
     normalised, gripper accuracy and balanced accuracy, and the constant-predictor baseline
     beside each."""
-    from evaluators.policies.registry import PolicySpecError
-
     _trust_remote_code(trust_remote_code)
     from pipelines.evaluate import OfflineEvalConfig, eval_offline
     from pipelines.machinery.guard import check_config
@@ -707,14 +775,12 @@ def eval_offline_cmd(
         episodes=parse_episode_spec(episodes),
         allow_training_episodes=allow_training_episodes,
     )
-    try:
+    with user_errors():
         check_config(cfg)
         with progress_bar() as bar:
             total = len(cfg.episodes) if cfg.episodes else None
             task = bar.add_task(f"offline {policy}", total=total, status="")
             summary = eval_offline(cfg, on_episode=lambda ep: bar.update(task, advance=1))
-    except (ValueError, FileExistsError, PolicySpecError) as exc:
-        _fail(str(exc))
     console.print(offline_report(summary, out), markup=False)
 
 
@@ -759,10 +825,8 @@ def eval_compare_cmd(
 
     if format not in ("table", "json"):
         _fail(f"unknown format {format!r}; use table or json")
-    try:
+    with user_errors():
         result = compare_runs(run_a, run_b)
-    except (ValueError, OSError) as exc:
-        _fail(str(exc))
     if format == "json":
         typer.echo(json.dumps(result, indent=2))
         return
@@ -866,6 +930,8 @@ def train(
     }
     kwargs = {k: v for k, v in named.items() if v is not None}
     kwargs |= parse_policy_options(policy_option or [])
+    if lr is not None and not math.isfinite(lr):
+        _fail(f"--lr must be a finite number, got {lr}")
     with user_errors():
         if preset not in PRESETS:
             raise SpecError(f"unknown preset {preset!r}; choose {', '.join(PRESETS)}")
@@ -881,15 +947,21 @@ def train(
             threads=threads,
             policy_kwargs=kwargs,
         )
-        policy_type, total, _, resolved = cfg.resolved()
-        checked_policy_kwargs(policy_type, resolved)
-    try:
+        try:  # train.py's checks raise ValueError: here they are option errors
+            policy_type, total, _, resolved = cfg.resolved()
+            checked_policy_kwargs(policy_type, resolved)
+        except ValueError as exc:
+            raise SpecError(str(exc)) from exc
+    with user_errors():
         check_config(cfg)
-        path = run_with_progress(
-            f"lerobot-train {policy_type}", total, lambda tick: train_policy(cfg, loss_ticker(tick))
-        )
-    except (TrainError, ValueError, FileExistsError) as exc:
-        _fail(str(exc))
+        try:
+            path = run_with_progress(
+                f"lerobot-train {policy_type}",
+                total,
+                lambda tick: train_policy(cfg, loss_ticker(tick)),
+            )
+        except TrainError as exc:  # lerobot-train's own failure: its output's end is the message
+            _fail(str(exc))
     console.print(f"wrote {path}", markup=False)
 
 
@@ -948,6 +1020,7 @@ def idm_train_cmd(
     threads: Annotated[
         int, typer.Option(min=0, help="torch CPU threads (0: torch's default).")
     ] = 0,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Train UniPi's inverse-dynamics model on a dataset's episodes that have actions.
 
@@ -984,8 +1057,9 @@ def idm_train_cmd(
             with_state=with_state,
             settings=settings,
             episodes=parse_episode_spec(episodes),
+            max_memory=parse_memory(max_memory),
         )
-    try:
+    with user_errors():
         check_config(cfg)
         with progress_bar() as bar:
             task = bar.add_task("idm train", total=steps * ensemble, status="")
@@ -997,8 +1071,6 @@ def idm_train_cmd(
                 bar.update(task, advance=1, status=status)
 
             metrics = train_on_dataset(cfg, on_step=tick)
-    except (ValueError, FileExistsError) as exc:
-        _fail(str(exc))
     ens, const = metrics["ensemble"], metrics["constant_mean"]
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in ens["r2"].items() if v is not None)
     console.print(
@@ -1052,18 +1124,17 @@ def label_cmd(
             "instead of labels, e.g. 0-17: annotated + labeled data for training a policy."
         ),
     ] = None,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Label every frame transition of every video with the IDM's predicted action.
 
     Writes a LeRobot v3.0 dataset (videos copied) with action (the training dataset's names
     and order), action.std (ensemble spread, K > 1), provenance and the model's validation
     metrics on the card."""
-    from labelers.idm import IDMLoadError
     from pipelines.label import LabelConfig, label
     from pipelines.machinery.guard import check_config
-    from pipelines.machinery.shards import ResumeError, ShardError
 
-    try:
+    with user_errors():
         gpus = 0.0 if device == "cpu" else float(executor == "ray" and _cuda_available())
         cfg = LabelConfig(
             source=source,
@@ -1076,6 +1147,7 @@ def label_cmd(
             shard_size=shard_size,
             threads=threads,
             annotated=parse_episode_spec(annotated) or [],
+            max_memory=parse_memory(max_memory),
         )
         check_config(cfg)
         with progress_bar() as bar:
@@ -1087,8 +1159,6 @@ def label_cmd(
                 ),
                 on_plan=lambda n: bar.update(task, total=n),
             )
-    except (ValueError, FileExistsError, IDMLoadError, ShardError, ResumeError) as exc:
-        _fail(str(exc))
     frames = sum(s["frames"] for s in summaries)
     console.print(f"wrote {out}: {frames} frames labeled in {len(summaries)} shards")
 
@@ -1150,7 +1220,7 @@ def label_score_cmd(
     from pipelines.label import ScoreConfig, score_labels
 
     out = out or labeled.with_name(f"{labeled.name}_score")
-    try:
+    with user_errors():
         with console.status("scoring labels" + (" (simulating)" if sim else "")):
             if follow and not sim:
                 raise SpecError("--follow executes videos in simulation: add --sim")
@@ -1164,8 +1234,6 @@ def label_score_cmd(
                 follow_idm=(idm or labeling_idm(labeled)) if follow else None,
             )
             summary = score_labels(cfg)
-    except (ValueError, FileExistsError) as exc:
-        _fail(str(exc))
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in summary["r2"].items() if v is not None)
     console.print(
         f"wrote {out}: R² {r2}; MSE {summary['mse_mean']:.3g}; "
@@ -1225,19 +1293,18 @@ def track(
             "and observation.tracks_visible.<camera> of the first backend."
         ),
     ] = None,
+    max_memory: MaxMemoryOpt = None,
 ) -> None:
     """Cut videos into clips and track a grid of points through each clip (Track2Act style).
 
     The grid is put on each clip's first frame, first and last frames are kept, and each
     tracker is scored against simulator ground truth when the dataset has saved states. Pixel
     (x, y), (0, 0) at the top-left corner of the top-left pixel."""
-    from labelers.tracking.registry import describe_backends
-    from pipelines.machinery.guard import check_config, check_outputs
-    from pipelines.machinery.shards import ResumeError, ShardError
-    from pipelines.track import ClipSpec, TrackConfig
+    from pipelines.machinery.guard import check_config
+    from pipelines.track import ClipSpec, TrackConfig, check_as_features, check_settings
     from pipelines.track import track as run_track
 
-    try:
+    with user_errors():
         cfg = TrackConfig(
             source=source,
             out=out,
@@ -1252,10 +1319,12 @@ def track(
             shard_size=shard_size,
             executor=executor_config(executor, workers, ray_address),
             resume=resume,
+            max_memory=parse_memory(max_memory),
         )
+        check_settings(cfg)
         check_config(cfg)
         if as_features is not None:  # the tracks written to OUT are read by --as-features
-            check_outputs([as_features], [source, out])
+            check_as_features(source, out, as_features)
         with progress_bar() as bar:
             task = bar.add_task("track", total=None, status="")
             report = run_track(
@@ -1264,11 +1333,6 @@ def track(
                     task, advance=len(shard.items), status=f"{summary['clips']} clips"
                 ),
             )
-    except (ValueError, FileExistsError, ResumeError, ShardError) as exc:
-        message = str(exc)
-        if "backend" in message:
-            message += f" ({describe_backends()})"
-        _fail(message)
     if report.skipped:
         console.print(f"{out} is complete already (--resume): nothing to do")
         return

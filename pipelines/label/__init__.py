@@ -10,6 +10,7 @@ action names in the schema metadata key ``action_names`` (JSON).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from collections.abc import Callable
@@ -21,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from demoforge.errors import DemoforgeError, VideoDecodeError
 from pipelines.cards import write_card
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import (
@@ -31,29 +33,52 @@ from pipelines.machinery.dataset_io import (
     format_episode_spec,
     load_lerobot,
     open_dataset,
+    read_video_frames,
 )
 from pipelines.machinery.guard import guard_paths, guarded, input_path, output_path
+from pipelines.machinery.memory import check_memory
 from pipelines.machinery.shards import ExecutorConfig, Shard, plan_shards, run_sharded
 from pipelines.sources.labels import ACTION_STD
 
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
 
 
-class LabelError(ValueError):
+class LabelError(DemoforgeError, ValueError):
     """Label input that cannot be used: wrong camera, missing files, mismatched actions."""
 
 
 # --- action-free copies -----------------------------------------------------------------
 
 
+def episode_digests(view: DatasetView, episodes: list[int]) -> dict[int, str]:
+    """A content digest of each episode that an action-free dataset and a labeled copy of it
+    share: its ``observation.state`` values, else its first camera's decoded frames."""
+    digests = {}
+    for e in episodes:
+        h = hashlib.blake2b(digest_size=16)
+        if "observation.state" in view.features:
+            h.update(np.ascontiguousarray(view.column(e, "observation.state"), np.float32).data)
+        elif view.video_keys:
+            path, start, stop = view.episode(e).videos[sorted(view.video_keys)[0]]
+            h.update(read_video_frames(path, start, stop, episode=e).data)
+        else:
+            continue
+        digests[e] = h.hexdigest()
+    return digests
+
+
 def write_ground_truth(path: Path, view: DatasetView, names: list[str]) -> int:
-    """Write every episode's true actions to ``path`` (see the module docstring); returns rows."""
+    """Write every episode's true actions to ``path`` (see the module docstring), bound to
+    their episodes by ``episode_digests``; returns rows."""
     tables = []
     for ep in view.episodes:
         rows = view.frames(ep.index, ["episode_index", "frame_index", "action"])
         tables.append(rows)
     table = pa.concat_tables(tables)
-    table = table.replace_schema_metadata({"action_names": json.dumps(names)})
+    digests = episode_digests(view, [ep.index for ep in view.episodes])
+    table = table.replace_schema_metadata(
+        {"action_names": json.dumps(names), "episode_digests": json.dumps(digests)}
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
     return table.num_rows
@@ -88,6 +113,26 @@ def read_ground_truth(path: Path) -> tuple[dict[int, np.ndarray], list[str]]:
     episodes = table["episode_index"].to_numpy()
     actions = np.asarray(table["action"].to_pylist(), dtype=np.float64)
     return {int(e): actions[episodes == e] for e in np.unique(episodes)}, names
+
+
+def check_ground_truth_source(path: Path, view: DatasetView, episodes: list[int]) -> None:
+    """Refuse ground truth of other episodes than ``view``'s (same lengths or not): the
+    digests it was written with must be those of ``view``'s episodes. Ground truth written
+    before digests existed is not checked."""
+    path = Path(path) / GROUND_TRUTH if Path(path).is_dir() else Path(path)
+    meta = pq.read_schema(path).metadata or {}
+    if b"episode_digests" not in meta:
+        return
+    theirs = json.loads(meta[b"episode_digests"])
+    mine = episode_digests(view, episodes)
+    wrong = [e for e in episodes if e in mine and theirs.get(str(e)) != mine[e]]
+    if wrong:
+        what = "observation.state" if "observation.state" in view.features else "video frames"
+        raise LabelError(
+            f"{path}: the ground truth of episodes {wrong} belongs to other episodes than "
+            f"those of {view.root} (their {what} differ); score against the ground truth of "
+            "the dataset that was labeled"
+        )
 
 
 def _drop_episode_stats(root: Path, key: str) -> None:
@@ -176,6 +221,7 @@ class LabelConfig:
     # Episodes that keep their recorded actions (read from the source's ground_truth/)
     # instead of labels: the annotated part of a UniPi-style mix of annotated + labeled data.
     annotated: list[int] = field(default_factory=list)
+    max_memory: int | None = None  # bytes; default: half of the machine's RAM
 
 
 _MODELS: dict[tuple[str, str], object] = {}
@@ -194,13 +240,17 @@ def read_mp4(path: Path) -> tuple[np.ndarray, float]:
     """All frames (T, H, W, 3) uint8 RGB of a video file and its frame rate (Hz)."""
     import av
 
+    frames: list[np.ndarray] = []
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             fps = float(stream.average_rate or 0) or 20.0
-            frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+            frames.extend(f.to_ndarray(format="rgb24") for f in container.decode(stream))
     except (av.error.FFmpegError, IndexError) as exc:
-        raise LabelError(f"{path}: cannot decode video: {exc}") from exc
+        reason = "no video stream" if isinstance(exc, IndexError) else exc.strerror or exc
+        raise VideoDecodeError(
+            f"cannot decode the video ({reason})", file=path, frame=len(frames)
+        ) from exc
     if not frames:
         raise LabelError(f"{path}: video has no frames")
     return np.stack(frames), fps
@@ -450,6 +500,54 @@ def _plan_source(cfg: LabelConfig, loaded) -> tuple[LabelJob, list[int], str]:
     return job, list(range(len(videos))), json.dumps(sizes, sort_keys=True)
 
 
+def _video_sizes(job: LabelJob, items: list[int]) -> list[tuple[str, int, int, int]]:
+    """``(what, frames, height, width)`` of every item to label, from metadata (no decoding)."""
+    import av
+
+    if not job.videos:
+        view = open_dataset(job.source)
+        h, w = view.features[f"observation.images.{job.camera}"]["shape"][:2]
+        lengths = {e.index: e.length for e in view.episodes}
+        return [(f"episode {i}", lengths[i], h, w) for i in items if i not in job.annotated]
+    sizes = []
+    for i in items:
+        path = Path(job.source) / job.videos[i]
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                context = stream.codec_context
+                sizes.append((str(path), int(stream.frames), context.height, context.width))
+        except (av.FFmpegError, IndexError) as exc:
+            reason = "no video stream" if isinstance(exc, IndexError) else exc.strerror or exc
+            raise VideoDecodeError(f"cannot read the video ({reason})", file=path) from exc
+    return sizes
+
+
+def check_label_memory(cfg: LabelConfig, model, job: LabelJob, items: list[int]) -> None:
+    """Before any shard: the IDM's image is no larger than the video, and one worker's peak
+    (an item's frames, resized, as float32, and one batch through the convolutions) times the
+    workers fits the memory budget."""
+    sizes = _video_sizes(job, items)
+    if not sizes:
+        return
+    what, frames, h, w = max(sizes, key=lambda s: s[1] * s[2] * s[3])
+    if model.image_size > max(h, w):
+        raise LabelError(
+            f"{cfg.idm}: the IDM's image_size {model.image_size} is larger than the video "
+            f"({w}x{h}, {what}): the model cannot have been trained on this camera"
+        )
+    pixels, batch = model.image_size**2, min(job.batch, max(frames - 1, 1))
+    peak = frames * h * w * 3 + frames * pixels * 15 + batch * pixels * (24 + 12 * model.channels)
+    workers = min(cfg.executor.workers, -(-len(items) // cfg.shard_size))
+    check_memory(
+        peak * workers,
+        f"label: {workers} worker(s), each with {what} ({frames} frames of {w}x{h}) at the "
+        f"IDM's {model.image_size}x{model.image_size} x {model.channels} channels",
+        "--workers (or label with a smaller IDM)",
+        cfg.max_memory,
+    )
+
+
 def _check_annotated(cfg: LabelConfig, source: Path, episodes: list[int]) -> None:
     """The annotated episodes exist and have ground-truth actions of their length."""
     if not cfg.annotated:
@@ -479,6 +577,7 @@ def label(
     cfg = LabelConfig(**{**cfg.__dict__, "device": device})
     loaded = load_idm(Path(cfg.idm))  # validates the folder before any shard runs
     job, items, source_fp = _plan_source(cfg, loaded)
+    check_label_memory(cfg, loaded.cfg, job, items)
     shards = plan_shards(items, cfg.shard_size)
     if on_plan:
         on_plan(len(shards))
@@ -777,6 +876,7 @@ def score_labels(cfg: ScoreConfig) -> dict:
     view = open_dataset(cfg.labeled)
     gt, names = read_ground_truth(cfg.ground_truth)
     pairs = _paired_actions(view, gt, names, str(cfg.ground_truth))
+    check_ground_truth_source(cfg.ground_truth, view, sorted(pairs))
     if cfg.episodes is not None:
         missing = sorted(set(cfg.episodes) - set(pairs))
         if missing:

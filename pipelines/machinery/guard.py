@@ -24,6 +24,7 @@ from dataclasses import MISSING, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from demoforge.errors import DemoforgeError, os_error_message
 from pipelines.machinery.atomic import (
     LEFTOVER_KINDS,
     OWNER_FILE,
@@ -39,7 +40,15 @@ ROLE = "role"
 INPUT, OUTPUT = "input", "output"
 
 
-class OutputLockedError(FileExistsError):
+class OutputPathError(DemoforgeError, NotADirectoryError):
+    """The output cannot be created where it is asked for (a file where a folder must be)."""
+
+
+class OutputWriteError(DemoforgeError):
+    """Writing an output failed for a reason of the machine (disk full, file-size limit)."""
+
+
+class OutputLockedError(DemoforgeError, FileExistsError):
     """Another run holds the lock of the output."""
 
 
@@ -90,6 +99,7 @@ def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bo
     """Refuse (before any work) outputs that overlap an input or, unless ``may_exist``, exist."""
     inputs = [Path(p) for p in inputs]
     for out in map(Path, outputs):
+        check_parent_folders(out)
         check_disjoint(out, inputs)
         for source in inputs:
             if _working_folder_of(source, out):
@@ -100,6 +110,17 @@ def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bo
         if not may_exist and (out.exists() or out.is_symlink()):
             raise OutputExistsError(f"{out} already exists; choose another output")
         check_working_folders(out)
+
+
+def check_parent_folders(out: Path) -> None:
+    """Refuse an output whose nearest existing parent is not a folder (``FILE/out``)."""
+    for parent in Path(out).absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputPathError(
+                    f"{out}: {parent} is a file, not a folder; the output cannot be made there"
+                )
+            return
 
 
 def check_working_folders(out: Path) -> None:
@@ -166,7 +187,13 @@ def guard_paths(
         for out in outputs:
             stack.enter_context(output_lock(out))
         check_outputs(outputs, inputs, may_exist)  # again: another run may have just finished
-        yield
+        try:
+            yield
+        except OSError as exc:  # a write that names no file (disk full, file-size limit)
+            message = None if exc.filename else os_error_message(exc, ", ".join(map(str, outputs)))
+            if message is None:
+                raise
+            raise OutputWriteError(f"writing {message}") from exc
 
 
 def check_config(cfg: Any) -> None:

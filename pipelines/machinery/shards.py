@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
 from pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
@@ -51,6 +52,7 @@ from pipelines.machinery.atomic import (
     write_text_atomic,
 )
 from pipelines.machinery.guard import check_outputs
+from pipelines.machinery.ray_address import check_ray_address, check_ray_reachable, init_ray
 
 LOG = logging.getLogger(__name__)
 
@@ -59,11 +61,16 @@ DONE_FILE = "done.json"
 FINISHED_FILE = ".demoforge-run.json"
 
 
-class ShardError(ValueError):
+class ShardError(DemoforgeError, ValueError):
     """A shard failed. The message names the shard and its items (episodes, seeds, clips)."""
 
 
-class ResumeError(ValueError):
+class ShardBugError(RuntimeError):
+    """A shard failed with an exception that is no user error (a bug); ``__cause__`` holds
+    the first such exception, with the worker's traceback."""
+
+
+class ResumeError(DemoforgeError, ValueError):
     """``--resume`` found work of another configuration or input."""
 
 
@@ -89,7 +96,7 @@ class Shard:
 def plan_shards(items: Sequence[int], size: int) -> list[Shard]:
     """Consecutive groups of ``size`` items; depends only on ``items`` and ``size``."""
     if size < 1:
-        raise ValueError(f"shard size must be >= 1, got {size}")
+        raise OptionError(f"shard size must be >= 1, got {size}")
     items = list(items)
     return [
         Shard(i, tuple(items[start : start + size]))
@@ -115,9 +122,12 @@ class ExecutorConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in EXECUTORS:
-            raise ValueError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
+            raise OptionError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise OptionError(f"workers must be >= 1, got {self.workers}")
+        if self.ray_address is not None and self.kind != "ray":
+            raise OptionError(f"--ray-address {self.ray_address}: add --executor ray")
+        check_ray_address(self.ray_address)
 
 
 def fingerprint_digest(fingerprint: dict) -> str:
@@ -292,6 +302,8 @@ def run_sharded(
             return []
         raise OutputExistsError(f"{out} already exists; choose another output")
     digest = fingerprint_digest(fingerprint)
+    if executor.kind == "ray":  # a dead address fails now, before OUT.partial exists
+        check_ray_reachable(executor.ray_address)
     _prepare_partial(partial, fingerprint, resume)
     shards_dir = partial / "shards"
     summaries: dict[int, dict] = {}
@@ -306,17 +318,26 @@ def run_sharded(
         if on_shard:
             on_shard(shard, done, True)
     errors: list[str] = []
+    bugs: list[BaseException] = []
     jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
     for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
         shard = todo[position]
         if isinstance(result, BaseException):
-            errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
+            message = user_error_message(result) if not isinstance(result, OSError) else None
+            message = message or os_error_message(result, shards_dir / shard.id)
+            if message is None:
+                bugs.append(result)
+                message = f"{type(result).__name__}: {result}"
+            errors.append(f"{shard.describe(noun)}: {message}")
             continue
         summaries[shard.index] = result
         if on_shard:
             on_shard(shard, result, False)
     if errors:
-        raise ShardError(_failure_message(errors, len(summaries), partial))
+        message = _failure_message(errors, len(summaries), partial)
+        if bugs:  # not the input's fault: the traceback of the first goes with it
+            raise ShardBugError(message) from bugs[0]
+        raise ShardError(message)
     done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
     _check_shard_files(done_shards)
     _merge_into_place(out, merge, done_shards, fingerprint)
@@ -420,8 +441,8 @@ class RayExecutor:
         started = not ray.is_initialized()
         if started:
             env = {k: os.environ[k] for k in _RAY_ENV if k in os.environ}
-            ray.init(
-                address=self.address,
+            init_ray(
+                self.address,
                 num_cpus=None if self.address else self.workers,
                 include_dashboard=False,
                 log_to_driver=False,
