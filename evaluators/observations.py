@@ -8,7 +8,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evaluators.sim_env import STATE_NAMES, camera_frames, mujoco_of, proprio_state
+from evaluators.sim_env import (
+    STATE_NAMES,
+    camera_frames,
+    env_target_door,
+    mujoco_of,
+    proprio_state,
+)
 from extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
 from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
 
@@ -106,7 +112,8 @@ def _environment_state_names(spec: dict | None) -> tuple[tuple[str, ...], str | 
 
 
 class ObservationBuilder:
-    """Builds ``spec``'s observation from a live env; the target door is fixed at reset."""
+    """Builds ``spec``'s observation from a live env; the target door is fixed at reset: the
+    env's own target (the cabinet draws one per episode), else the handle nearest the eef."""
 
     def __init__(self, spec: ObservationSpec):
         self.spec = spec
@@ -118,8 +125,10 @@ class ObservationBuilder:
         model, data = mujoco_of(env)
         doors = discover_doors(model)
         self.eef = find_eef(model)
-        handles = np.stack([frame_pos(data, d.handle).copy() for d in doors])
-        target, _ = select_target_door(doors, handles, frame_pos(data, self.eef))
+        target = env_target_door(env, doors)
+        if target is None:
+            handles = np.stack([frame_pos(data, d.handle).copy() for d in doors])
+            target, _ = select_target_door(doors, handles, frame_pos(data, self.eef))
         self.door = doors[target]
 
     def door_index(self, doors: list[Door]) -> int:

@@ -20,6 +20,7 @@ from evaluators.progress import first_close_near_handle, handle_distance, handle
 from evaluators.sim_env import (
     DoorEnvConfig,
     door_placement,
+    episode_meta,
     flat_state,
     mujoco_of,
     reset_door_env,
@@ -181,4 +182,6 @@ def run_episode(
         if settled >= settle_steps:
             break
     rec.states.append(flat_state(env))
-    return rec.rollout(seed, target, model_xml, placement, threshold, start)
+    rollout = rec.rollout(seed, target, model_xml, placement, threshold, start)
+    rollout.meta = episode_meta(env)
+    return rollout

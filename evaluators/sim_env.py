@@ -35,7 +35,6 @@ STATE_UNITS = "m (eef_pos), xyzw quaternion (eef_quat), m (gripper_qpos), rad (j
 ACTION_UNITS = (
     "OSC_POSE delta in [-1, 1]: x 0.05 m, rotation x 0.5 rad per step; gripper -1 open, +1 close"
 )
-SUPPORTED_ENVS = ("door",)
 # door placement ranges (x m, y m, yaw rad), relative to the table centre. "default": a little
 # wider than robosuite's own; "wide": wide enough that a policy blind to the door cannot
 # memorise where the handle is. Measured with benchmarks/placement_success.py (200 steps max):
@@ -79,6 +78,55 @@ class DoorEnvConfig:
         d["cameras"] = list(self.cameras)
         d["placement_ranges"] = {k: list(v) for k, v in self.placement_ranges.items()}
         return d
+
+
+# cabinet placement ranges (x m of the cabinet front, y m, yaw rad) about the robot's front.
+# Measured with the cabinet expert (see evaluators/cabinet_env.py and benchmarks/expert_success.py).
+CABINET_PLACEMENTS: dict[
+    str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+] = {
+    "default": ((-0.08, -0.02), (-0.33, -0.27), (-np.pi / 2.0 + 0.45, -np.pi / 2.0 + 0.75)),
+    "wide": ((-0.12, 0.02), (-0.38, -0.24), (-np.pi / 2.0 + 0.35, -np.pi / 2.0 + 0.85)),
+}
+
+
+@dataclass(frozen=True)
+class CabinetEnvConfig(DoorEnvConfig):
+    """Settings of the two-door cabinet task (evaluators.cabinet_env); ``placement`` names a
+    ``CABINET_PLACEMENTS`` entry; ``use_latch`` does not apply."""
+
+    env_name: str = field(default="TwoDoorCabinet", init=False)
+
+    def __post_init__(self) -> None:
+        if self.placement not in CABINET_PLACEMENTS:
+            raise ValueError(
+                f"unknown placement {self.placement!r}; choose one of: "
+                + ", ".join(CABINET_PLACEMENTS)
+            )
+        if self.use_latch:
+            raise ValueError("the cabinet's doors have no latch (--use-latch is for door)")
+
+    @property
+    def placement_ranges(self) -> dict[str, tuple[float, float]]:
+        """``{"x": (lo, hi) m, "y": (lo, hi) m, "yaw": (lo, hi) rad}`` of the cabinet."""
+        x, y, yaw = CABINET_PLACEMENTS[self.placement]
+        return {"x": x, "y": y, "yaw": yaw}
+
+
+ENV_CONFIGS: dict[str, type[DoorEnvConfig]] = {"door": DoorEnvConfig, "cabinet": CabinetEnvConfig}
+SUPPORTED_ENVS = tuple(ENV_CONFIGS)
+
+
+def env_config(env: str, **kwargs) -> DoorEnvConfig:
+    """The config of a ``SUPPORTED_ENVS`` task (``door``, ``cabinet``) with ``kwargs`` set."""
+    if env not in ENV_CONFIGS:
+        raise ValueError(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
+    return ENV_CONFIGS[env](**kwargs)
+
+
+def env_key(cfg: DoorEnvConfig) -> str:
+    """The ``SUPPORTED_ENVS`` name of a config (``door`` or ``cabinet``)."""
+    return next(k for k, c in ENV_CONFIGS.items() if type(cfg) is c)
 
 
 def _quiet_robosuite() -> None:
@@ -142,7 +190,12 @@ def _render_in_own_context() -> None:
 
 
 def make_door_env(cfg: DoorEnvConfig):
-    """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller."""
+    """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller; a
+    ``CabinetEnvConfig`` gives the two-door cabinet env (``evaluators.cabinet_env``)."""
+    if isinstance(cfg, CabinetEnvConfig):
+        from evaluators.cabinet_env import make_cabinet_env
+
+        return make_cabinet_env(cfg)
     _quiet_robosuite()
     import robosuite
 
@@ -244,13 +297,29 @@ def flat_state(env) -> np.ndarray:
 
 
 def door_placement(env) -> dict:
-    """Where the door body ended up this episode: world position (m) and yaw (rad)."""
+    """Where the door (or cabinet) body ended up this episode: world position (m), yaw (rad)."""
     import mujoco
 
     model, data = mujoco_of(env)
-    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "Door_main")
+    name = getattr(env, "placement_body", "Door_main")
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
     xmat = data.xmat[body].reshape(3, 3)
     return {"pos": data.xpos[body].tolist(), "yaw": float(np.arctan2(xmat[1, 0], xmat[0, 0]))}
+
+
+def env_target_door(env, doors: list) -> int | None:
+    """Index into ``doors`` (``extractors.doors.Door``) of the env's own target door, for envs
+    that draw one per episode (the cabinet's ``target_door_joint``); None for the Door env."""
+    joint = getattr(env, "target_door_joint", None)
+    if joint is None:
+        return None
+    return next(i for i, d in enumerate(doors) if d.joint_name == joint)
+
+
+def episode_meta(env) -> dict:
+    """The env's own per-episode metadata (the cabinet: RoboCasa's ep_meta keys), or {}."""
+    meta = getattr(env, "episode_meta", None)
+    return meta() if callable(meta) else {}
 
 
 def mujoco_of(env) -> tuple:

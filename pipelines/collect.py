@@ -1,5 +1,6 @@
-"""``demoforge collect``: scripted-expert demonstrations of robosuite's Door task, recorded as
-a LeRobot v3.0 dataset with RoboCasa-style ``extras/`` (saved states, model, episode meta)."""
+"""``demoforge collect``: scripted-expert demonstrations of robosuite's Door task or the
+two-door cabinet (``--env cabinet``), recorded as a LeRobot v3.0 dataset with RoboCasa-style
+``extras/`` (saved states, model, episode meta)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,14 @@ import numpy as np
 
 from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, cli_command, tool_versions
 from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
-from evaluators.sim_env import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, STATE_UNITS, DoorEnvConfig
+from evaluators.sim_env import (
+    ACTION_NAMES,
+    ACTION_UNITS,
+    STATE_NAMES,
+    STATE_UNITS,
+    DoorEnvConfig,
+    env_key,
+)
 from pipelines.cards import write_card
 from pipelines.machinery.dataset_io import (
     DatasetError,
@@ -37,6 +45,24 @@ from pipelines.machinery.shards import (
 LOG = logging.getLogger(__name__)
 TASK = "open the door"
 ROBOT_TYPE = "panda"
+# per task: card title, description, the reward / success docs, the model limitation
+_TASK_TEXTS: dict[str, dict[str, str]] = {
+    "door": {
+        "title": "demoforge Door demonstrations",
+        "task": "robosuite's Door task",
+        "reward": "robosuite Door reward after the step (sparse: 1 when the hinge > 0.3 rad)",
+        "success": "robosuite's own success (hinge > 0.3 rad) after the step",
+        "model": "one door model (robosuite Door)",
+    },
+    "cabinet": {
+        "title": "demoforge two-door cabinet demonstrations",
+        "task": "a two-door hinge cabinet named as RoboCasa's HingeCabinet (target door drawn "
+        "per episode: ep_meta `lang`, `fixture_refs.fxtr`, `target_door_joint`)",
+        "reward": "sparse: 1 when the target door is open to >= 0.9 of its hinge range",
+        "success": "the env's success (target door open >= 0.9 of its range) after the step",
+        "model": "one cabinet model (demoforge's HingeCabinet-like MJCF, not RoboCasa's own)",
+    },
+}
 
 
 @dataclass
@@ -191,7 +217,7 @@ def _write_shard(
         fps=cfg.env.control_freq,
         features=dataset_features(cfg.env),
         robot_type=ROBOT_TYPE,
-        episodes=((rollout_frames(r, cfg.env), TASK) for r in rollouts),
+        episodes=((rollout_frames(r, cfg.env), episode_task(r)) for r in rollouts),
         encoder_threads=encoder_threads,
     )
 
@@ -223,8 +249,16 @@ def video_problem(root: Path, rollouts: list[Rollout]) -> str | None:
     return None
 
 
+def episode_task(rollout: Rollout) -> str:
+    """The episode's language task: the env's own (the cabinet: "open the left door"), else
+    ``TASK``."""
+    return rollout.meta.get("lang") or TASK
+
+
 def episode_meta(rollout: Rollout, index: int) -> dict:
-    return {
+    """``ep_meta.json`` of one episode: the env's own keys (the cabinet: RoboCasa's), then
+    demoforge's (seed, placement, success, openness)."""
+    return rollout.meta | {
         "episode_index": index,
         "seed": rollout.seed,
         "door_placement": rollout.placement,
@@ -233,7 +267,7 @@ def episode_meta(rollout: Rollout, index: int) -> dict:
         "final_door_openness": float(rollout.openness[-1]),
         "max_door_openness": float(rollout.openness.max()),
         "steps": rollout.steps,
-        "task": TASK,
+        "task": episode_task(rollout),
     }
 
 
@@ -243,6 +277,7 @@ def collect_command(cfg: CollectConfig) -> str:
     return cli_command(
         "collect",
         out=cfg.out,
+        env=None if env_key(env) == "door" else env_key(env),
         episodes=cfg.episodes,
         seed=cfg.seed,
         image_size=env.image_size,
@@ -258,6 +293,7 @@ def collect_command(cfg: CollectConfig) -> str:
 
 
 def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None = None) -> CardMeta:
+    texts = _TASK_TEXTS[env_key(cfg.env)]
     docs = {
         "observation.state": FeatureDoc(
             STATE_UNITS, "Panda proprioception: eef pos, eef quat, gripper qpos, joint pos"
@@ -265,21 +301,19 @@ def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None =
         "action": FeatureDoc(
             ACTION_UNITS, "scripted expert's command to robosuite's OSC_POSE delta controller"
         ),
-        "next.reward": FeatureDoc(
-            "", "robosuite Door reward after the step (sparse: 1 when the hinge > 0.3 rad)"
-        ),
+        "next.reward": FeatureDoc("", texts["reward"]),
         "next.done": FeatureDoc("", "true on the last frame of the episode"),
-        "next.success": FeatureDoc("", "robosuite's own success (hinge > 0.3 rad) after the step"),
+        "next.success": FeatureDoc("", texts["success"]),
     }
     for cam in cfg.env.cameras:
         docs[f"observation.images.{cam}"] = FeatureDoc(
             "RGB uint8", f"robosuite camera '{cam}', upright"
         )
     return CardMeta(
-        title="demoforge Door demonstrations",
+        title=texts["title"],
         description=(
-            "Scripted-expert demonstrations of robosuite's Door task (Panda arm, OSC_POSE delta "
-            "control at 20 Hz), with the door placement randomised per episode seed. The simulator "
+            f"Scripted-expert demonstrations of {texts['task']} (Panda arm, OSC_POSE delta "
+            "control at 20 Hz), with the placement randomised per episode seed. The simulator "
             "states of every frame are saved in RoboCasa's `extras/` layout, so features can be "
             "added later by replaying them (`demoforge augment`)."
         ),
@@ -292,7 +326,7 @@ def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None =
             "of the hinge range at its last frame; episodes end 10 frames after success or at max steps.",
         ],
         limitations=[
-            "Simulation only; one door model (robosuite Door), one robot (Panda).",
+            f"Simulation only; {texts['model']}, one robot (Panda).",
             "The expert reads the handle and hinge from the simulator (privileged information).",
         ],
         summary_extra={

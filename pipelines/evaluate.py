@@ -41,7 +41,7 @@ from evaluators.policies.base import (
     needs_sim,
 )
 from evaluators.rollout import Rollout, run_episode
-from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig
+from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig, env_config
 from evaluators.stats import (
     mcnemar_exact,
     paired_counts,
@@ -75,7 +75,7 @@ class EvalError(ValueError):
 class SimEvalConfig:
     policy: str = input_path(parse=policy_paths)
     out: Path = output_path()
-    env: str = "door"
+    env: str = "door"  # a SUPPORTED_ENVS name: door (robosuite Door) or cabinet (two doors)
     episodes: int = 50
     seed: int = 1000
     max_steps: int = 500
@@ -91,7 +91,13 @@ class SimEvalConfig:
     ray_address: str | None = None
     resume: bool = False
     shard_size: int | None = None
-    placement: str = "default"  # door placement ranges (evaluators.sim_env.PLACEMENTS)
+    placement: str = "default"  # placement ranges (sim_env.PLACEMENTS / CABINET_PLACEMENTS)
+
+
+SIM_TASKS = {
+    "door": "robosuite Door, Panda, OSC_POSE delta, 20 Hz",
+    "cabinet": "two-door hinge cabinet (RoboCasa HingeCabinet names), Panda, OSC_POSE delta, 20 Hz",
+}
 
 
 @dataclass
@@ -143,7 +149,7 @@ _WORKER: dict = {}
 def _worker_state(cfg: SimEvalConfig, policy=None):
     """(env, env config, policy, spec), built once per process (``policy``: one already
     built in this process, so that it is not loaded twice)."""
-    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0, cfg.placement)
+    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0, cfg.placement, cfg.env)
     if key not in _WORKER:
         import torch
 
@@ -154,7 +160,8 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
         policy = policy or make_policy(cfg.policy)
         spec = observation_spec(policy, cfg.dataset)
         cameras = spec.cameras or (("agentview",) if cfg.videos > 0 else ())
-        env_cfg = DoorEnvConfig(
+        env_cfg = env_config(
+            cfg.env,
             cameras=cameras,
             image_size=spec.image_size,
             horizon=cfg.max_steps,
@@ -271,7 +278,7 @@ def _validate_sim(cfg: SimEvalConfig):
         raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
     get_criterion(cfg.success)
     check_threshold(cfg.threshold)
-    DoorEnvConfig(placement=cfg.placement)  # unknown placements fail here
+    env_config(cfg.env, placement=cfg.placement)  # unknown placements fail here
     policy = make_policy(cfg.policy)  # fail here, before any output, on a bad policy
     spec = observation_spec(policy, cfg.dataset)
     config = lerobot_config(policy)
@@ -386,10 +393,10 @@ def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: Observat
         "policy": cfg.policy,
         "env": {
             "name": cfg.env,
-            "task": "robosuite Door, Panda, OSC_POSE delta, 20 Hz",
+            "task": SIM_TASKS[cfg.env],
             "max_steps": cfg.max_steps,
             "placement": cfg.placement,
-            "placement_ranges": DoorEnvConfig(placement=cfg.placement).to_dict()[
+            "placement_ranges": env_config(cfg.env, placement=cfg.placement).to_dict()[
                 "placement_ranges"
             ],
         },

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from evaluators.sim_env import mujoco_of
-from extractors.doors import Door, find_eef
+from evaluators.sim_env import env_target_door, mujoco_of
+from extractors.doors import RULE_ROBOCASA_BAR, Door, find_eef
 from extractors.doors import frame_body as frame_body_id
 from extractors.handle_features import (
     door_openness,
@@ -42,6 +42,9 @@ class ExpertParams:
     turn_step_rad: float = 0.08  # target lead angle about the latch joint
     gain: float = 1.5
     rotation_gain: float = 1.0
+    # on a round vertical bar (RoboCasa cabinets) the bar turns in the closed fingers: the hand
+    # turns by this fraction of the door's angle while pulling, which spares the Panda's wrist
+    bar_turn_fraction: float = 0.5
 
 
 def _rotation_error(current: np.ndarray, desired: np.ndarray) -> np.ndarray:
@@ -66,7 +69,10 @@ class DoorExpert:
     """Scripted door opener. Bind it to a live robosuite env with ``reset(env)``.
 
     The gripper approaches the handle bar horizontally, pointing into the door, and pinches
-    the bar between fingers that close vertically; the hand thus stays clear of the panel.
+    the bar between fingers that close across it (vertically on robosuite's horizontal bar;
+    horizontally on a RoboCasa cabinet's vertical bar geom, grasped at its middle); the hand
+    thus stays clear of the panel. The door is the env's own target door when it draws one
+    (the two-door cabinet), else the first door found.
     """
 
     name = "expert"
@@ -81,7 +87,11 @@ class DoorExpert:
         from extractors.doors import discover_doors
 
         self.model, self.data = mujoco_of(env)
-        self.door = self._door_override or discover_doors(self.model)[0]
+        doors = discover_doors(self.model)
+        target = env_target_door(env, doors)
+        self.door = self._door_override or doors[target or 0]
+        self._bar = self.door.handle_rule == RULE_ROBOCASA_BAR
+        self._pull_start: tuple[np.ndarray, float] | None = None  # approach axis, openness
         self.eef = find_eef(self.model)
         self._finger_joint = mujoco.mj_name2id(
             self.model, mujoco.mjtObj.mjOBJ_JOINT, "gripper0_right_finger_joint1"
@@ -91,7 +101,20 @@ class DoorExpert:
 
     def _approach_axis(self) -> np.ndarray:
         """Horizontal unit vector (3,) from the handle bar into the door, world frame: the
-        handle body's y axis (robosuite's handle bar stands off the panel along -y)."""
+        handle body's y axis (robosuite's handle bar stands off the panel along -y). On a
+        RoboCasa bar once pulling, the axis at the grasp turned about the hinge by
+        ``bar_turn_fraction`` of the door's angle since."""
+        if self._bar and self._pull_start is not None:
+            axis0, open0 = self._pull_start
+            span = self.door.range_hi - self.door.range_lo
+            angle = (float(door_openness(self.data.qpos, self.door)) - open0) * span
+            turned = _rotate(
+                axis0,
+                np.zeros(3),
+                opening_axis(self.data, self.door),
+                self.params.bar_turn_fraction * angle,
+            )
+            return turned / np.linalg.norm(turned)
         body = frame_body_id(self.model, self.door.handle)
         into_door = self.data.xmat[body].reshape(3, 3)[:, 1].copy()
         into_door[2] = 0.0
@@ -99,7 +122,20 @@ class DoorExpert:
 
     def _grasp_point(self) -> np.ndarray:
         handle = frame_pos(self.data, self.door.handle)
+        if self._bar:  # the bar geom's centre is the middle of the bar
+            return handle.copy()
         return handle - self.params.grasp_inset * frame_xaxis(self.data, self.door.handle)
+
+    def _across_bar(self, approach: np.ndarray) -> np.ndarray:
+        """Unit vector (3,), world frame, along which the fingers close: robosuite's handle
+        body z axis (it turns with a latch handle); for a RoboCasa bar geom (a capsule along
+        its z axis), perpendicular to both the bar and ``approach``."""
+        if self._bar:
+            bar_axis = self.data.geom_xmat[self.door.handle.id].reshape(3, 3)[:, 2]
+            across = np.cross(np.sign(bar_axis[2] or 1.0) * bar_axis, approach)
+            return across / np.linalg.norm(across)
+        body = frame_body_id(self.model, self.door.handle)
+        return self.data.xmat[body].reshape(3, 3)[:, 2]
 
     def _rotation_error(self) -> np.ndarray:
         """Axis-angle (3,), world frame, from the gripper's frame to the nearer of the two
@@ -108,9 +144,10 @@ class DoorExpert:
             self.data.xaxis[self._finger_joint], frame_rotation(self.data, self.eef)[:, 2]
         )
         approach = self._approach_axis()
-        body = frame_body_id(self.model, self.door.handle)
-        across_bar = self.data.xmat[body].reshape(3, 3)[:, 2]  # turns with a latch handle
-        errors = [_rotation_error(current, _frame(s * across_bar, approach)) for s in (1.0, -1.0)]
+        across_bar = self._across_bar(approach)
+        # on a vertical bar one way round only: the other needs the Panda's wrist past its limit
+        signs = (1.0,) if self._bar else (1.0, -1.0)
+        errors = [_rotation_error(current, _frame(s * across_bar, approach)) for s in signs]
         return min(errors, key=np.linalg.norm)
 
     def _command(self, target: np.ndarray, gripper: float) -> tuple[np.ndarray, float, float]:
@@ -143,6 +180,8 @@ class DoorExpert:
             self._grasp_count += 1
             if self._grasp_count >= p.grasp_steps:
                 self.phase = "turn" if self._latch is not None else "pull"
+                openness = float(door_openness(self.data.qpos, self.door))
+                self._pull_start = (self._approach_axis(), openness)
             return self._command(grasp, GRIPPER_CLOSED)[0]
         eef = frame_pos(self.data, self.eef)
         if self.phase == "turn":

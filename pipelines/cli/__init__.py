@@ -118,7 +118,8 @@ ResumeOpt = Annotated[
 def collect(
     out: Annotated[Path, typer.Option(help="Output dataset folder (must not exist).")],
     env: Annotated[
-        str, typer.Option(help="Simulation task; only 'door' (robosuite Door, Panda).")
+        str,
+        typer.Option(help="Simulation task: door (robosuite Door) or cabinet (two-door cabinet)."),
     ] = "door",
     episodes: Annotated[int, typer.Option(min=1, help="Number of episodes (one seed each).")] = 20,
     seed: Annotated[
@@ -167,7 +168,7 @@ def collect(
     A LeRobot v3.0 dataset with RoboCasa-style extras/ (saved MuJoCo states, model XML, episode
     metadata) and a data card. Runs as shards of seeds; --resume continues an interrupted run
     of the same options."""
-    from evaluators.sim_env import SUPPORTED_ENVS, DoorEnvConfig
+    from evaluators.sim_env import SUPPORTED_ENVS, env_config
     from evaluators.visual_shift import VISUAL_SHIFTS
     from pipelines.collect import CollectConfig
     from pipelines.collect import collect as run_collect
@@ -188,7 +189,8 @@ def collect(
             seed=seed,
             max_steps=max_steps,
             settle_steps=settle_steps,
-            env=DoorEnvConfig(
+            env=env_config(
+                env,
                 cameras=parse_cameras(cameras),
                 image_size=image_size,
                 use_latch=use_latch,
@@ -586,7 +588,9 @@ app.add_typer(eval_app, name="eval")
 def eval_sim_cmd(
     policy: Annotated[str, typer.Option(help=f"Policy spec: {spec_usage()}.")],
     out: Annotated[Path, typer.Option(help="Run folder to write (must not exist).")],
-    env: Annotated[str, typer.Option(help="Simulation task; only 'door'.")] = "door",
+    env: Annotated[
+        str, typer.Option(help="Simulation task: door (robosuite Door) or cabinet (two doors).")
+    ] = "door",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes, one seed each.")] = 50,
     seed: Annotated[
         int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")
