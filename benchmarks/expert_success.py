@@ -1,6 +1,8 @@
-"""Success rate of the scripted Door expert over N seeded episodes (no rendering).
+"""Success rate of the scripted expert over N seeded episodes (no rendering), on the Door or
+the two-door cabinet (target door drawn per seed).
 
-python benchmarks/expert_success.py [--episodes 50] [--seed 0]
+python benchmarks/expert_success.py [--env door|cabinet] [--placement default|wide]
+    [--episodes 50] [--seed 0]
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from evaluators.policies.expert import DoorExpert  # noqa: E402
 from evaluators.rollout import run_episode  # noqa: E402
-from evaluators.sim_env import DoorEnvConfig, make_door_env  # noqa: E402
+from evaluators.sim_env import SUPPORTED_ENVS, env_config, make_door_env  # noqa: E402
 
 
 def main() -> None:
@@ -23,8 +25,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--use-latch", action="store_true")
+    parser.add_argument("--env", choices=SUPPORTED_ENVS, default="door")
+    parser.add_argument("--placement", default="default")
     args = parser.parse_args()
-    cfg = DoorEnvConfig(cameras=(), use_latch=args.use_latch)
+    latch = {"use_latch": True} if args.use_latch else {}
+    cfg = env_config(args.env, cameras=(), placement=args.placement, **latch)
     env = make_door_env(cfg)
     rollouts = [
         run_episode(env, cfg, DoorExpert(), args.seed + i, 300) for i in range(args.episodes)
@@ -35,7 +40,9 @@ def main() -> None:
         f"expert success {successes}/{args.episodes} = {successes / args.episodes:.1%}; "
         f"steps median {steps[len(steps) // 2]}, max {steps[-1]}"
     )
-    failed = [r.seed for r in rollouts if not r.success]
+    failed = [
+        (r.seed, r.meta.get("target_door")) if r.meta else r.seed for r in rollouts if not r.success
+    ]
     if failed:
         print(f"failed seeds: {failed}")
 

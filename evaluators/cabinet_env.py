@@ -27,6 +27,12 @@ import numpy as np
 
 from evaluators.sim_env import CabinetEnvConfig, _quiet_robosuite
 
+_quiet_robosuite()  # before robosuite's first import: its import-time warnings stay quiet
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv  # noqa: E402
+from robosuite.models.arenas import EmptyArena  # noqa: E402
+from robosuite.models.objects import MujocoXMLObject  # noqa: E402
+from robosuite.models.tasks import ManipulationTask  # noqa: E402
+
 FIXTURE = "cab_1"  # RoboCasa's ep_meta["fixture_refs"]["fxtr"] of the cabinet
 GROUP = f"{FIXTURE}_main_group"
 SIDES = ("left", "right")
@@ -131,9 +137,6 @@ def cabinet_xml() -> str:
 
 def cabinet_object(name: str = FIXTURE):
     """The cabinet as a fixed robosuite ``MujocoXMLObject`` (no free joint)."""
-    _quiet_robosuite()
-    from robosuite.models.objects import MujocoXMLObject
-
     fd, path = tempfile.mkstemp(suffix=".xml", prefix="demoforge_cabinet_")
     try:
         with os.fdopen(fd, "w") as f:
@@ -143,115 +146,96 @@ def cabinet_object(name: str = FIXTURE):
         os.unlink(path)
 
 
-def _env_class():
-    """The robosuite environment class (defined on first use: robosuite imports lazily)."""
-    global _ENV_CLASS
-    if _ENV_CLASS is None:
-        _ENV_CLASS = _define_env_class()
-    return _ENV_CLASS
+class TwoDoorCabinet(ManipulationEnv):
+    """Panda in front of a two-door hinge cabinet; the target door is drawn per episode.
 
+    ``placement_initializer`` (set by ``make_cabinet_env``) places the cabinet. Success
+    (``_check_success``): the target door open to ``success_openness`` of its range.
+    """
 
-_ENV_CLASS = None
+    success_openness = 0.9
 
+    def __init__(self, robots, **kwargs):
+        self.placement_initializer = kwargs.pop("placement_initializer", None)
+        self.target_side = "left"
+        super().__init__(robots=robots, base_types="default", **kwargs)
 
-def _define_env_class():
-    _quiet_robosuite()
-    from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
-    from robosuite.models.arenas import EmptyArena
-    from robosuite.models.tasks import ManipulationTask
+    def _load_model(self):
+        super()._load_model()
+        robot = self.robots[0].robot_model
+        robot.set_base_xpos(robot.base_xpos_offset["empty"])
+        arena = EmptyArena()
+        arena.set_origin([0, 0, 0])
+        arena.set_camera(
+            camera_name="agentview",
+            pos=[-0.55, 0.75, 1.65],  # front-left of the cabinet, at (-0.12, -0.18, 0.95)
+            quat=[-0.19, -0.1003, 0.4559, 0.8637],
+        )
+        self.cabinet = cabinet_object()
+        if self.placement_initializer is not None:
+            self.placement_initializer.reset()
+            self.placement_initializer.add_objects(self.cabinet)
+        self.model = ManipulationTask(
+            mujoco_arena=arena,
+            mujoco_robots=[robot],
+            mujoco_objects=self.cabinet,
+        )
 
-    class TwoDoorCabinet(ManipulationEnv):
-        """Panda in front of a two-door hinge cabinet; the target door is drawn per episode.
+    def _setup_references(self):
+        super()._setup_references()
+        self.hinge_qpos_addr = {
+            side: self.sim.model.get_joint_qpos_addr(hinge_joint(side)) for side in SIDES
+        }
 
-        ``placement_initializer`` (set by ``make_cabinet_env``) places the cabinet. Success
-        (``_check_success``): the target door open to ``success_openness`` of its range.
-        """
+    def _reset_internal(self):
+        super()._reset_internal()
+        if self.deterministic_reset:
+            return  # a saved model and state (reset_from_xml_string): keep the target
+        self.target_side = SIDES[int(np.random.randint(len(SIDES)))]
+        if self.placement_initializer is not None:
+            pos, quat, _ = self.placement_initializer.sample()[self.cabinet.name]
+            body = self.sim.model.body_name2id(self.cabinet.root_body)
+            self.sim.model.body_pos[body] = pos
+            self.sim.model.body_quat[body] = quat
 
-        success_openness = 0.9
+    def door_openness(self, side: str) -> float:
+        """Openness in [0, 1] of one door: |q| over its range (both ranges touch 0)."""
+        lo, hi = HINGE_RANGES[side]
+        q = float(self.sim.data.qpos[self.hinge_qpos_addr[side]])
+        return abs(q) / (hi - lo)
 
-        def __init__(self, robots, **kwargs):
-            self.placement_initializer = kwargs.pop("placement_initializer", None)
-            self.target_side = "left"
-            super().__init__(robots=robots, base_types="default", **kwargs)
+    @property
+    def target_door_joint(self) -> str:
+        """The hinge joint name of this episode's target door."""
+        return hinge_joint(self.target_side)
 
-        def _load_model(self):
-            super()._load_model()
-            robot = self.robots[0].robot_model
-            robot.set_base_xpos(robot.base_xpos_offset["empty"])
-            arena = EmptyArena()
-            arena.set_origin([0, 0, 0])
-            arena.set_camera(
-                camera_name="agentview",
-                pos=[-0.55, 0.75, 1.65],  # front-left of the cabinet, at (-0.12, -0.18, 0.95)
-                quat=[-0.19, -0.1003, 0.4559, 0.8637],
-            )
-            self.cabinet = cabinet_object()
-            if self.placement_initializer is not None:
-                self.placement_initializer.reset()
-                self.placement_initializer.add_objects(self.cabinet)
-            self.model = ManipulationTask(
-                mujoco_arena=arena,
-                mujoco_robots=[robot],
-                mujoco_objects=self.cabinet,
-            )
+    @property
+    def placement_body(self) -> str:
+        return self.cabinet.root_body
 
-        def _setup_references(self):
-            super()._setup_references()
-            self.hinge_qpos_addr = {
-                side: self.sim.model.get_joint_qpos_addr(hinge_joint(side)) for side in SIDES
-            }
+    def reward(self, action=None):
+        return float(self._check_success())
 
-        def _reset_internal(self):
-            super()._reset_internal()
-            if self.deterministic_reset:
-                return  # a saved model and state (reset_from_xml_string): keep the target
-            self.target_side = SIDES[int(np.random.randint(len(SIDES)))]
-            if self.placement_initializer is not None:
-                pos, quat, _ = self.placement_initializer.sample()[self.cabinet.name]
-                body = self.sim.model.body_name2id(self.cabinet.root_body)
-                self.sim.model.body_pos[body] = pos
-                self.sim.model.body_quat[body] = quat
+    def _check_success(self):
+        return self.door_openness(self.target_side) >= self.success_openness
 
-        def door_openness(self, side: str) -> float:
-            """Openness in [0, 1] of one door: |q| over its range (both ranges touch 0)."""
-            lo, hi = HINGE_RANGES[side]
-            q = float(self.sim.data.qpos[self.hinge_qpos_addr[side]])
-            return abs(q) / (hi - lo)
-
-        @property
-        def target_door_joint(self) -> str:
-            """The hinge joint name of this episode's target door."""
-            return hinge_joint(self.target_side)
-
-        @property
-        def placement_body(self) -> str:
-            return self.cabinet.root_body
-
-        def reward(self, action=None):
-            return float(self._check_success())
-
-        def _check_success(self):
-            return self.door_openness(self.target_side) >= self.success_openness
-
-        def episode_meta(self) -> dict:
-            """RoboCasa's ep_meta keys for this episode (``fixture_refs``, ``lang``, ...)."""
-            robot_base = self.robots[0].robot_model.base_xpos_offset["empty"]
-            return {
-                "layout_id": None,
-                "style_id": None,
-                "object_cfgs": [],
-                "fixtures": {FIXTURE: {"cls": "HingeCabinet", "name": GROUP}},
-                "gen_textures": {},
-                "lang": f"open the {self.target_side} door",
-                "fixture_refs": {"fxtr": FIXTURE},
-                "cam_configs": {},
-                "init_robot_base_pos": [float(v) for v in robot_base],
-                "init_robot_base_ori": [0.0, 0.0, 0.0],
-                "target_door": self.target_side,
-                "target_door_joint": self.target_door_joint,
-            }
-
-    return TwoDoorCabinet
+    def episode_meta(self) -> dict:
+        """RoboCasa's ep_meta keys for this episode (``fixture_refs``, ``lang``, ...)."""
+        robot_base = self.robots[0].robot_model.base_xpos_offset["empty"]
+        return {
+            "layout_id": None,
+            "style_id": None,
+            "object_cfgs": [],
+            "fixtures": {FIXTURE: {"cls": "HingeCabinet", "name": GROUP}},
+            "gen_textures": {},
+            "lang": f"open the {self.target_side} door",
+            "fixture_refs": {"fxtr": FIXTURE},
+            "cam_configs": {},
+            "init_robot_base_pos": [float(v) for v in robot_base],
+            "init_robot_base_ori": [0.0, 0.0, 0.0],
+            "target_door": self.target_side,
+            "target_door_joint": self.target_door_joint,
+        }
 
 
 def make_cabinet_env(cfg: CabinetEnvConfig):
@@ -277,7 +261,7 @@ def make_cabinet_env(cfg: CabinetEnvConfig):
         ensure_valid_placement=False,
         reference_pos=(0.0, 0.0, 0.0),
     )
-    env = _env_class()(
+    env = TwoDoorCabinet(
         robots=cfg.robot,
         controller_configs=controller,
         placement_initializer=sampler,

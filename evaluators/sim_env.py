@@ -86,7 +86,7 @@ CABINET_PLACEMENTS: dict[
     str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 ] = {
     "default": ((-0.08, -0.02), (-0.33, -0.27), (-np.pi / 2.0 + 0.45, -np.pi / 2.0 + 0.75)),
-    "wide": ((-0.12, 0.02), (-0.38, -0.24), (-np.pi / 2.0 + 0.35, -np.pi / 2.0 + 0.85)),
+    "wide": ((-0.13, -0.03), (-0.37, -0.25), (-np.pi / 2.0 + 0.45, -np.pi / 2.0 + 0.85)),
 }
 
 
@@ -105,6 +105,8 @@ class CabinetEnvConfig(DoorEnvConfig):
             )
         if self.use_latch:
             raise ValueError("the cabinet's doors have no latch (--use-latch is for door)")
+        if self.visual_shift == "texture":  # it swaps the Door's and the table's materials
+            raise ValueError("--visual-shift texture needs the Door's materials: not on cabinet")
 
     @property
     def placement_ranges(self) -> dict[str, tuple[float, float]]:

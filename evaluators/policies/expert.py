@@ -43,8 +43,10 @@ class ExpertParams:
     gain: float = 1.5
     rotation_gain: float = 1.0
     # on a round vertical bar (RoboCasa cabinets) the bar turns in the closed fingers: the hand
-    # turns by this fraction of the door's angle while pulling, which spares the Panda's wrist
+    # turns by this fraction of the door's angle while pulling, which spares the Panda's wrist;
+    # more for a door hinged nearer the robot's base than its handle (it swings toward the arm)
     bar_turn_fraction: float = 0.5
+    bar_turn_fraction_toward: float = 0.7
 
 
 def _rotation_error(current: np.ndarray, desired: np.ndarray) -> np.ndarray:
@@ -109,10 +111,7 @@ class DoorExpert:
             span = self.door.range_hi - self.door.range_lo
             angle = (float(door_openness(self.data.qpos, self.door)) - open0) * span
             turned = _rotate(
-                axis0,
-                np.zeros(3),
-                opening_axis(self.data, self.door),
-                self.params.bar_turn_fraction * angle,
+                axis0, np.zeros(3), opening_axis(self.data, self.door), self._turn_fraction * angle
             )
             return turned / np.linalg.norm(turned)
         body = frame_body_id(self.model, self.door.handle)
@@ -125,6 +124,18 @@ class DoorExpert:
         if self._bar:  # the bar geom's centre is the middle of the bar
             return handle.copy()
         return handle - self.params.grasp_inset * frame_xaxis(self.data, self.door.handle)
+
+    def _bar_turn_fraction(self) -> float:
+        """``bar_turn_fraction_toward`` when the hinge is nearer the robot's base than the
+        handle is (horizontal distances), else ``bar_turn_fraction``."""
+        base = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "robot0_base")
+        if base < 0:
+            return self.params.bar_turn_fraction
+        origin = self.data.xpos[base, :2]
+        hinge = np.linalg.norm(self.data.xanchor[self.door.joint_id, :2] - origin)
+        handle = np.linalg.norm(frame_pos(self.data, self.door.handle)[:2] - origin)
+        toward = hinge < handle
+        return self.params.bar_turn_fraction_toward if toward else self.params.bar_turn_fraction
 
     def _across_bar(self, approach: np.ndarray) -> np.ndarray:
         """Unit vector (3,), world frame, along which the fingers close: robosuite's handle
@@ -182,6 +193,7 @@ class DoorExpert:
                 self.phase = "turn" if self._latch is not None else "pull"
                 openness = float(door_openness(self.data.qpos, self.door))
                 self._pull_start = (self._approach_axis(), openness)
+                self._turn_fraction = self._bar_turn_fraction()
             return self._command(grasp, GRIPPER_CLOSED)[0]
         eef = frame_pos(self.data, self.eef)
         if self.phase == "turn":
