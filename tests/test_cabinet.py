@@ -77,12 +77,14 @@ def test_cabinet_has_robocasa_names_ranges_and_bar_handles(env):
         assert door.handle.kind == "geom" and door.handle.name == handle_geom(side)
         assert door.handle.name == f"{FIXTURE}_main_group_{side}_door_handle_handle"
         assert door.handle_rule == RULE_ROBOCASA_BAR
-        # the bar stands off the door surface (the handle body's site) by the connector length
+        # the bar stands off the door surface (the handle body's site) by the connector length,
+        # 0.050 m as RoboCasa's BarHandle
         site = mujoco.mj_name2id(
             model, mujoco.mjtObj.mjOBJ_SITE, f"{FIXTURE}_main_group_{side}_door_handle_default_site"
         )
         offset = data.geom_xpos[door.handle.id] - data.site_xpos[site]
         assert np.linalg.norm(offset) == pytest.approx(BAR_STANDOFF_M, abs=1e-9)
+        assert BAR_STANDOFF_M == 0.05
     assert HINGE_RANGES == {"left": (-1.57, 0.0), "right": (0.0, 1.57)}
 
 
