@@ -9,6 +9,7 @@ import json
 
 import mujoco
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -171,6 +172,12 @@ def test_eval_sim_runs_on_the_cabinet(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["env"]["name"] == "cabinet"
     assert (summary["episodes"], summary["successes"]) == (2, 2)
+    rows = pq.read_table(out / "episodes.parquet").to_pylist()
+    # the expert opens its target door only: any-door holds, all-doors does not
+    assert [
+        (r["success_target_door"], r["success_any_door"], r["success_all_doors"]) for r in rows
+    ] == [(True, True, False)] * 2
+    assert all(r["success_env"] for r in rows)
     zero = runner.invoke(
         app,
         ["eval", "sim", "--policy", "zero", "--out", str(tmp_path / "zero"), "--env", "cabinet"]
