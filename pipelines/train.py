@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from demoforge.errors import OptionError
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import VIDEO_BACKEND
 from pipelines.machinery.guard import guarded, input_path, output_path
@@ -83,9 +84,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose {', '.join(PRESETS)}")
+            raise OptionError(f"unknown preset {self.preset!r}; choose {', '.join(PRESETS)}")
         if self.threads < 1:
-            raise ValueError(f"threads must be >= 1, got {self.threads}")
+            raise OptionError(f"threads must be >= 1, got {self.threads}")
 
     def resolved(self) -> tuple[str, int, int, dict]:
         """(policy type, steps, batch size, policy config fields) after the preset."""
@@ -109,7 +110,7 @@ def policy_fields(policy: str) -> set[str]:
 
     known = PreTrainedConfig.get_known_choices()
     if policy not in known:
-        raise ValueError(f"unknown lerobot policy {policy!r}; choose {', '.join(sorted(known))}")
+        raise OptionError(f"unknown lerobot policy {policy!r}; choose {', '.join(sorted(known))}")
     return {f.name for f in dataclasses.fields(PreTrainedConfig.get_choice_class(policy))}
 
 
@@ -119,7 +120,7 @@ def checked_policy_kwargs(policy: str, kwargs: dict) -> dict:
     fields = policy_fields(policy)
     unknown = sorted(set(kwargs) - fields - set(NO_NETWORK))
     if unknown:
-        raise ValueError(
+        raise OptionError(
             f"{policy} has no option {', '.join(unknown)} (lerobot's {policy} config fields: "
             f"{', '.join(sorted(fields))})"
         )

@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from demoforge.errors import OptionError
 from evaluators.sim_env import DoorEnvConfig
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, CollectReport, collect
@@ -88,7 +89,7 @@ def _record(cfg: DownstreamConfig, root: Path) -> CollectReport:
         )
     )
     if report.episodes <= cfg.annotated:
-        raise ValueError(
+        raise OptionError(
             f"{report.out}: {report.episodes} kept episodes, not more than the "
             f"{cfg.annotated} annotated ones: nothing left to label"
         )
