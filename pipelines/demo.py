@@ -46,11 +46,16 @@ PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
 POLICY_SEEDS = 60  # expert seeds recorded for the policies (failures dropped)
 POLICY_IMAGE_SIZE = 48  # their video: the IDM's own input size (no resize)
+# The IDM's camera: the wrist camera shows the fingers and the approach. Trained on 10
+# annotated episodes, its held-out label R2 was 0.69 mean, 0.94 on the gripper; the demo's
+# agentview IDM had 0.54 and 0.60 (docs/labeling.md, benchmarks/idm_quality.py).
+POLICY_CAMERA = "robot0_eye_in_hand"
 ANNOTATED = 10  # of them, the episodes that keep their actions for the IDM and arm (a)
 IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 at 1125 steps
 FOLLOW_EPISODES = 5  # labeled episodes also replayed open-loop and followed in simulation
 POLICY_EVAL_SEEDS = 30  # sim seeds shared by every policy
 TRACK_EPISODES = [0, 1, 2]
+CABINET_EPISODES = 6
 DEMO_MARK = "demoforge demo"  # the owner marker's fingerprint in a demo folder
 
 
@@ -91,6 +96,7 @@ def run_demo(
         held_out = list(range(max(episodes - 4, 1), episodes))
         evaluate_stages(stages, out, augmented, held_out, workers)
         track_stage(stages, out, dataset, executor)
+        cabinet_row(stages, out, executor)
         policy_stages(stages, out, executor)
     print_summary(stages.results)
     return stages.results
@@ -234,6 +240,7 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
         out=out / "policy",
         seeds=POLICY_SEEDS,
         annotated=ANNOTATED,
+        camera=POLICY_CAMERA,
         image_size=POLICY_IMAGE_SIZE,
         idm_steps=IDM_STEPS,
         follow_episodes=FOLLOW_EPISODES,
@@ -287,6 +294,15 @@ def track_stage(stages: Stages, out: Path, dataset: Path, executor: ExecutorConf
         for b, m in report.metrics.items()
     )
     stages.done("track", cfg.out, f"{report.clips} clips x 400 points: {figures}")
+
+
+def cabinet_row(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
+    """The two-door cabinet (RoboCasa's HingeCabinet, our MJCF): expert episodes, augmented,
+    and whether augment found each episode's own target door."""
+    from pipelines.cabinet import cabinet_stage
+
+    result = cabinet_stage(out, episodes=CABINET_EPISODES, executor=executor)
+    stages.done("cabinet (two doors)", result.augmented, result.figure())
 
 
 def _label_figure(score: dict) -> str:
