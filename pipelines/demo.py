@@ -46,9 +46,9 @@ PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
 POLICY_SEEDS = 60  # expert seeds recorded for the policies (failures dropped)
 POLICY_IMAGE_SIZE = 48  # their video: the IDM's own input size (no resize)
-# The IDM's camera: the wrist camera shows the fingers and the approach. Trained on 10
-# annotated episodes, its held-out label R2 was 0.69 mean, 0.94 on the gripper; the demo's
-# agentview IDM had 0.54 and 0.60 (docs/labeling.md, benchmarks/idm_quality.py).
+# The IDM's camera: the wrist camera shows the fingers. IDMs trained on the same 10 annotated
+# episodes labeled 17 held-out ones with R2 0.69 mean, 0.94 on the gripper (wrist) against
+# 0.54 and 0.61 (agentview) (docs/labeling.md).
 POLICY_CAMERA = "robot0_eye_in_hand"
 ANNOTATED = 10  # of them, the episodes that keep their actions for the IDM and arm (a)
 IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 at 1125 steps
