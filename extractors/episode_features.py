@@ -4,6 +4,7 @@ arrays, returns arrays."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,6 +148,7 @@ def episode_features(
     recorded_eef: np.ndarray | None = None,
     num_frames: int | None = None,
     state_alignment: str | None = None,
+    load: Callable[[Path], mujoco.MjModel] = load_model,
 ) -> EpisodeFeatures:
     """Replay the saved ``states`` (R, 1+nq+nv) of one episode of T frames and compute its
     handle features (T rows).
@@ -157,9 +159,10 @@ def episode_features(
         and the fidelity check; None to skip both.
     num_frames: T; defaults to ``len(recorded_eef)``, else to R (every row a frame).
     fixture: RoboCasa's ``ep_meta["fixture_refs"]["fxtr"]``.
+    load: how the model at ``model_path`` is loaded (default: the cached kinematic copy).
     """
     where = f"{model_path.parent}: episode {episode_index}"
-    model = load_model(model_path)
+    model = load(model_path)
     check_states(states, model, where)
     if num_frames is None:
         num_frames = len(recorded_eef) if recorded_eef is not None else len(states)

@@ -3,14 +3,21 @@
 RoboCasa (and robosuite) bake the collecting machine's absolute asset paths into the saved
 XML. We rewrite every ``file="..."`` whose path contains ``robosuite/models/assets/`` or
 ``robocasa/models/assets/`` to the locally installed package's asset folder.
+
+Replay loads a kinematic copy of the model (``kinematic_spec``: MuJoCo's ``MjSpec`` editing
+API drops what only changes how the model looks and collides), and keeps compiled models in
+a bounded cache keyed by the digest of their XML (``ModelCache``): episodes that share a
+model (robosuite, robomimic, LIBERO: one per task) compile it once.
 """
 
 from __future__ import annotations
 
 import gzip
+import hashlib
 import importlib.util
 import re
 import xml.etree.ElementTree as ET
+from collections import OrderedDict
 from pathlib import Path
 
 import mujoco
@@ -94,27 +101,158 @@ def read_model_xml(path: Path) -> str:
     return path.read_text(encoding="utf-8")
 
 
+_TEXTURE_TAG = re.compile(r"<texture\b[^>]*/>")
+_GEOM_TAG = re.compile(r"<geom\b[^>]*?/>")
+_OPEN_GEOM_TAG = re.compile(r"<geom\b[^>]*>")
+_MESH_TAG = re.compile(r"<mesh\b[^>]*/>")
+_ATTRIBUTE = re.compile(r'([\w:-]+)\s*=\s*"([^"]*)"')
+
+
+def _attributes(tag: str) -> dict[str, str]:
+    return dict(_ATTRIBUTE.findall(tag))
+
+
+def kinematic_text(xml: str, keep: str = "handle") -> str:
+    """``xml`` with what ``kinematic_xml`` drops cut out of the text itself, no XML tree
+    built: every ``<texture/>``, every self-closing mesh geom (``type="mesh"`` or a ``mesh``
+    attribute) whose name lacks ``keep``, and every ``<mesh/>`` asset that no remaining geom
+    names (a mesh without a name is known by its file's stem, as MuJoCo knows it). A geom or
+    mesh written with children is kept, which only costs compile time."""
+    xml = _TEXTURE_TAG.sub("", xml)
+
+    def geom(match: re.Match) -> str:
+        attributes = _attributes(match.group(0))
+        is_mesh = attributes.get("type") == "mesh" or "mesh" in attributes
+        return "" if is_mesh and keep not in attributes.get("name", "").lower() else match.group(0)
+
+    xml = _GEOM_TAG.sub(geom, xml)
+    used = {_attributes(m.group(0)).get("mesh") for m in _OPEN_GEOM_TAG.finditer(xml)}
+
+    def mesh(match: re.Match) -> str:
+        attributes = _attributes(match.group(0))
+        name = attributes.get("name") or Path(attributes.get("file", "")).stem
+        return match.group(0) if not name or name in used else ""
+
+    return _MESH_TAG.sub(mesh, xml)
+
+
+def kinematic_spec(xml: str, keep: str = "handle") -> mujoco.MjSpec:
+    """The kinematic copy of ``xml`` as an ``MjSpec``: ``kinematic_text`` of it parsed by
+    MuJoCo, materials left without textures, masses and inertias bounded (bodies left without
+    geoms still compile). Same joints, qpos addresses, body, site and kept-geom frames as the
+    full model; no Python XML tree (``kinematic_xml``, the former route, took twice as long)."""
+    spec = mujoco.MjSpec.from_string(kinematic_text(xml, keep))
+    for material in spec.materials:
+        material.textures = [""] * len(material.textures)
+    spec.compiler.boundmass = 1e-6
+    spec.compiler.boundinertia = 1e-9
+    return spec
+
+
+def _missing_spec_files(spec: mujoco.MjSpec) -> list[str]:
+    """Absolute asset paths the spec still reads that do not exist on this machine."""
+    files = [a.file for group in (spec.meshes, spec.hfields, spec.skins) for a in group]
+    return [f for f in files if f and Path(f).is_absolute() and not Path(f).exists()]
+
+
+def _missing_error(path: Path, missing: list[str]) -> SceneError:
+    shown = "\n  ".join(sorted(set(missing))[:20])
+    return SceneError(
+        f"{path}: {len(set(missing))} asset file(s) not found on this machine "
+        f"(install robosuite/robocasa assets):\n  {shown}"
+    )
+
+
+def compile_model(
+    xml: str, path: Path, roots: dict[str, Path] | None = None, kinematic: bool = True
+) -> mujoco.MjModel:
+    """Compile the model text ``xml`` (read from ``path``, named in errors) with asset paths
+    rewritten to ``roots``; ``kinematic=True`` compiles ``kinematic_spec`` of it."""
+    xml, missing = rewrite_asset_paths(xml, roots)
+    try:
+        if not kinematic:
+            if missing:
+                raise _missing_error(path, missing)
+            return mujoco.MjModel.from_xml_string(xml)
+        spec = kinematic_spec(xml)
+        missing = _missing_spec_files(spec)
+        if missing:
+            raise _missing_error(path, missing)
+        return spec.compile()
+    except ValueError as exc:
+        if isinstance(exc, SceneError):
+            raise
+        raise SceneError(f"{path}: MuJoCo cannot compile the model: {exc}") from exc
+
+
+class ModelCache:
+    """Compiled models by the blake2b digest of their XML text (plus the asset roots and the
+    kinematic flag), least recently used dropped beyond ``size`` entries. A cached ``MjModel``
+    is shared: callers must not write to it (replay only reads it)."""
+
+    def __init__(self, size: int = 8) -> None:
+        self.size = size
+        self.models: OrderedDict[str, mujoco.MjModel] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def get(
+        self, xml: str, path: Path, roots: dict[str, Path] | None, kinematic: bool
+    ) -> mujoco.MjModel:
+        key = hashlib.blake2b(xml.encode(), digest_size=16)
+        key.update(repr((sorted((roots or {}).items()), kinematic)).encode())
+        digest = key.hexdigest()
+        if digest in self.models:
+            self.hits += 1
+            self.models.move_to_end(digest)
+            return self.models[digest]
+        self.misses += 1
+        model = compile_model(xml, path, roots, kinematic)
+        self.models[digest] = model
+        while len(self.models) > self.size:
+            self.models.popitem(last=False)
+        return model
+
+    def clear(self) -> None:
+        self.models.clear()
+        self.hits = self.misses = 0
+
+
+MODEL_CACHE = ModelCache()  # per process: each worker keeps its own
+
+
 def load_model(
-    path: Path, roots: dict[str, Path] | None = None, kinematic: bool = True
+    path: Path,
+    roots: dict[str, Path] | None = None,
+    kinematic: bool = True,
+    cache: ModelCache | None = MODEL_CACHE,
 ) -> mujoco.MjModel:
     """Load an episode's model with asset paths rewritten; errors name the file and assets.
 
-    ``kinematic=True`` (the default, for replay) loads ``kinematic_xml`` of it: same joints,
-    body and site frames, a fraction of the compile time.
+    ``kinematic=True`` (the default, for replay) loads ``kinematic_spec`` of it: same joints,
+    body and site frames, a fraction of the compile time. ``cache`` (None: compile afresh)
+    returns the model already compiled from the same XML, shared and read-only.
     """
     try:
         xml = read_model_xml(path)
-        if kinematic:
-            xml = kinematic_xml(xml)
+    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read model XML: {exc}") from exc
+    if cache is None:
+        return compile_model(xml, path, roots, kinematic)
+    return cache.get(xml, path, roots, kinematic)
+
+
+def load_model_reference(path: Path, roots: dict[str, Path] | None = None) -> mujoco.MjModel:
+    """The kinematic model as it was built before ``kinematic_spec``: ``kinematic_xml``
+    (ElementTree) and ``MjModel.from_xml_string``, uncached. The reference that tests and
+    benchmarks compare the spec route against."""
+    try:
+        xml = kinematic_xml(read_model_xml(path))
     except (OSError, EOFError, UnicodeDecodeError, ET.ParseError) as exc:
         raise SceneError(f"{path}: cannot read model XML: {exc}") from exc
     xml, missing = rewrite_asset_paths(xml, roots)
     if missing:
-        shown = "\n  ".join(sorted(set(missing))[:20])
-        raise SceneError(
-            f"{path}: {len(set(missing))} asset file(s) not found on this machine "
-            f"(install robosuite/robocasa assets):\n  {shown}"
-        )
+        raise _missing_error(path, missing)
     try:
         return mujoco.MjModel.from_xml_string(xml)
     except ValueError as exc:

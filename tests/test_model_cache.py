@@ -1,0 +1,131 @@
+"""Cheaper replay models: the cached and spec-built kinematic models give the features the
+former ElementTree route gave (to 1e-9), on the Door data and on the RoboCasa-layout fixture."""
+
+from __future__ import annotations
+
+import gzip
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from extractors.episode_features import EpisodeFeatures, episode_features
+from extractors.scene import (
+    ModelCache,
+    kinematic_text,
+    kinematic_xml,
+    load_model,
+    load_model_reference,
+    read_model_xml,
+)
+from pipelines.machinery.dataset_io import open_dataset
+from pipelines.sources.handles import recorded_eef
+from tests.robocasa_layout import write_robocasa_dataset
+
+ARRAYS = ("handle", "openness_all", "eef_pos", "hinge_anchor", "hinge_axis")
+
+
+@pytest.fixture(scope="module")
+def robocasa(tmp_path_factory) -> Path:
+    return write_robocasa_dataset(tmp_path_factory.mktemp("robocasa_cache") / "OpenCabinet")
+
+
+def features_of(root: Path, load) -> list[EpisodeFeatures]:
+    """Every episode's handle features, computed as the handle source computes them."""
+    view = open_dataset(root)
+    out = []
+    for episode, frames in sorted(view.episodes_frames([e.index for e in view.episodes]).items()):
+        extras = view.extras(episode)
+        out.append(
+            episode_features(
+                episode,
+                extras.model_path,
+                extras.saved_states,
+                fixture=(extras.ep_meta.get("fixture_refs") or {}).get("fxtr"),
+                recorded_eef=recorded_eef(view, frames),
+                num_frames=extras.num_frames,
+                load=load,
+            )
+        )
+    return out
+
+
+def assert_same_features(a: list[EpisodeFeatures], b: list[EpisodeFeatures]) -> None:
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b, strict=True):
+        for name in ARRAYS:
+            np.testing.assert_allclose(
+                getattr(x, name), getattr(y, name), rtol=0, atol=1e-9, err_msg=name
+            )
+        assert (x.target_door, x.handle_name, x.door_names) == (
+            y.target_door,
+            y.handle_name,
+            y.door_names,
+        )
+        assert (x.state_alignment, x.grasp_frame, x.handle_kind) == (
+            y.state_alignment,
+            y.grasp_frame,
+            y.handle_kind,
+        )
+        if x.eef_error is not None:
+            assert abs(x.eef_error - y.eef_error) <= 1e-9
+
+
+@pytest.mark.parametrize("dataset", ["door_dataset", "robocasa"])
+def test_spec_and_cached_models_replay_as_the_reference(dataset, request):
+    root = request.getfixturevalue(dataset)
+    reference = features_of(root, load_model_reference)
+    assert_same_features(reference, features_of(root, partial(load_model, cache=None)))
+    cache = ModelCache(size=4)
+    cached = partial(load_model, cache=cache)
+    assert_same_features(reference, features_of(root, cached))
+    assert_same_features(reference, features_of(root, cached))  # every model from the cache
+    assert cache.hits >= len(reference) and cache.misses <= len(reference)
+
+
+def test_cache_compiles_a_shared_model_once_and_stays_bounded(door_dataset, tmp_path):
+    path = open_dataset(door_dataset).extras(0).model_path
+    cache = ModelCache(size=2)
+    first = load_model(path, cache=cache)
+    assert load_model(path, cache=cache) is first and (cache.hits, cache.misses) == (1, 1)
+    xml = read_model_xml(path)
+    paths = []
+    for i in range(3):  # one geom size perturbed per copy: three distinct models
+        paths.append(tmp_path / f"model-{i}.xml.gz")
+        with gzip.open(paths[-1], "wt") as f:
+            f.write(_perturb_first_size(xml, 1e-3 * (i + 1)))
+    models = [load_model(p, cache=cache) for p in paths]
+    assert cache.misses == 4 and len(cache.models) == 2
+    assert all(m is not first for m in models)
+    assert load_model(paths[0], cache=cache) is not models[0]  # evicted, compiled again
+    assert load_model(paths[2], cache=cache) is models[2]
+
+
+def _perturb_first_size(xml: str, delta: float) -> str:
+    """``xml`` with the first number of its first ``size="..."`` attribute grown by ``delta``."""
+    at = xml.index('size="') + len('size="')
+    end = xml.index('"', at)
+    values = xml[at:end].split()
+    values[0] = repr(float(values[0]) + delta)
+    return xml[:at] + " ".join(values) + xml[end:]
+
+
+def test_kinematic_text_drops_what_the_tree_route_drops(door_dataset):
+    xml = read_model_xml(open_dataset(door_dataset).extras(0).model_path)
+    text, tree = kinematic_text(xml), kinematic_xml(xml)
+    for tag in ("<texture", "<mesh ", "<geom "):
+        assert text.count(tag) == tree.count(tag), tag
+    assert xml.count("<texture") > 0 and xml.count("<mesh ") > text.count("<mesh ")
+
+
+def test_kinematic_text_keeps_an_unnamed_mesh_a_handle_geom_uses():
+    xml = (
+        '<mujoco><asset><mesh file="/x/handle_bar.stl"/><mesh file="/x/panel.stl"/>'
+        '<texture name="t" file="/x/wood.png"/></asset><worldbody><body>'
+        '<geom name="door_handle" type="mesh" mesh="handle_bar"/>'
+        '<geom name="panel" mesh="panel"/></body></worldbody></mujoco>'
+    )
+    text = kinematic_text(xml)
+    assert "handle_bar.stl" in text and "panel.stl" not in text and "<texture" not in text
+    assert 'name="door_handle"' in text and 'name="panel"' not in text
