@@ -12,6 +12,7 @@ model (robosuite, robomimic, LIBERO: one per task) compile it once.
 
 from __future__ import annotations
 
+import functools
 import gzip
 import hashlib
 import importlib.util
@@ -30,30 +31,38 @@ class SceneError(ValueError):
     """An episode's model could not be loaded."""
 
 
-def local_asset_roots() -> dict[str, Path]:
-    """``{"robosuite/models/assets/": <local dir>, ...}`` for the packages installed here."""
-    roots = {}
+@functools.cache
+def _asset_roots() -> tuple[tuple[str, Path], ...]:
+    roots = []
     for package in _PACKAGES_WITH_ASSETS:
         spec = importlib.util.find_spec(package)
         if spec and spec.submodule_search_locations:
             base = Path(next(iter(spec.submodule_search_locations)))
-            roots[f"{package}/models/assets/"] = base / "models" / "assets"
-    return roots
+            roots.append((f"{package}/models/assets/", base / "models" / "assets"))
+    return tuple(roots)
 
 
-def rewrite_asset_paths(xml: str, roots: dict[str, Path] | None = None) -> tuple[str, list[str]]:
-    """Return the XML with asset paths rewritten to ``roots`` and the list of missing files."""
-    roots = local_asset_roots() if roots is None else roots
+def local_asset_roots() -> dict[str, Path]:
+    """``{"robosuite/models/assets/": <local dir>, ...}`` for the packages installed here."""
+    return dict(_asset_roots())
+
+
+def rewrite_asset_paths(
+    xml: str, roots: dict[str, Path] | None = None, check: bool = True
+) -> tuple[str, list[str]]:
+    """Return the XML with asset paths rewritten to ``roots`` and the list of missing files
+    (absolute paths that do not exist; not looked for when ``check`` is False)."""
+    markers = [(m, str(r)) for m, r in (_asset_roots() if roots is None else roots.items())]
     missing: list[str] = []
 
     def _rewrite(match: re.Match) -> str:
         path = match.group(1)
-        for marker, root in roots.items():
+        for marker, root in markers:
             at = path.replace("\\", "/").rfind(marker)
             if at >= 0:
-                path = str(root / path.replace("\\", "/")[at + len(marker) :])
+                path = str(Path(root) / path.replace("\\", "/")[at + len(marker) :])
                 break
-        if Path(path).is_absolute() and not Path(path).exists():
+        if check and Path(path).is_absolute() and not Path(path).exists():
             missing.append(path)
         return f'file="{path}"'
 
@@ -136,12 +145,15 @@ def kinematic_text(xml: str, keep: str = "handle") -> str:
     return _MESH_TAG.sub(mesh, xml)
 
 
-def kinematic_spec(xml: str, keep: str = "handle") -> mujoco.MjSpec:
-    """The kinematic copy of ``xml`` as an ``MjSpec``: ``kinematic_text`` of it parsed by
-    MuJoCo, materials left without textures, masses and inertias bounded (bodies left without
+def kinematic_spec(
+    xml: str, keep: str = "handle", roots: dict[str, Path] | None = None
+) -> mujoco.MjSpec:
+    """The kinematic copy of ``xml`` as an ``MjSpec``: ``kinematic_text`` of it with asset
+    paths rewritten to ``roots``, parsed by MuJoCo, materials left without textures, masses and inertias bounded (bodies left without
     geoms still compile). Same joints, qpos addresses, body, site and kept-geom frames as the
     full model; no Python XML tree (``kinematic_xml``, the former route, took twice as long)."""
-    spec = mujoco.MjSpec.from_string(kinematic_text(xml, keep))
+    text, _ = rewrite_asset_paths(kinematic_text(xml, keep), roots, check=False)
+    spec = mujoco.MjSpec.from_string(text)
     for material in spec.materials:
         material.textures = [""] * len(material.textures)
     spec.compiler.boundmass = 1e-6
@@ -168,13 +180,13 @@ def compile_model(
 ) -> mujoco.MjModel:
     """Compile the model text ``xml`` (read from ``path``, named in errors) with asset paths
     rewritten to ``roots``; ``kinematic=True`` compiles ``kinematic_spec`` of it."""
-    xml, missing = rewrite_asset_paths(xml, roots)
     try:
         if not kinematic:
+            xml, missing = rewrite_asset_paths(xml, roots)
             if missing:
                 raise _missing_error(path, missing)
             return mujoco.MjModel.from_xml_string(xml)
-        spec = kinematic_spec(xml)
+        spec = kinematic_spec(xml, roots=roots)
         missing = _missing_spec_files(spec)
         if missing:
             raise _missing_error(path, missing)
@@ -190,7 +202,7 @@ class ModelCache:
     kinematic flag), least recently used dropped beyond ``size`` entries. A cached ``MjModel``
     is shared: callers must not write to it (replay only reads it)."""
 
-    def __init__(self, size: int = 8) -> None:
+    def __init__(self, size: int = 32) -> None:
         self.size = size
         self.models: OrderedDict[str, mujoco.MjModel] = OrderedDict()
         self.hits = 0
