@@ -39,6 +39,7 @@ from pipelines.machinery.dataset_io import (
 )
 from pipelines.machinery.extras import episode_dir
 from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.lerobot_stats import compute_episode_stats
 from pipelines.machinery.merge import (
     add_source_videos,
     copy_extras,
@@ -118,6 +119,7 @@ class AugmentJob:
     options: dict
     concat_state: bool
     as_environment_state: bool
+    info: dict = field(default_factory=dict)  # the source's info.json in v3.0 form (v3_info)
 
 
 _VIEWS: dict[Path, DatasetView] = {}  # per process: each worker reads the metadata once
@@ -207,7 +209,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the shard's episodes with their new columns, as a small v3.0 dataset."""
     view = _view(job.source)
     source = make_feature_source(job.feature_source, **job.options)
-    info = v3_info(view)
+    info = job.info or v3_info(view)
     features, named = named_features(view, info["features"])
     features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
     state_names = view.feature_names("observation.state")
@@ -263,8 +265,6 @@ def _episode_table(
 def _episode_stats(table: pa.Table, features: dict, source: dict, changed: set[str]) -> dict:
     """lerobot's per-episode stats: recomputed (``compute_episode_stats``) for ``changed``
     columns and for any the source has no stats of, copied from the source otherwise."""
-    from lerobot.datasets.compute_stats import compute_episode_stats
-
     numeric = [k for k in table.column_names if features[k]["dtype"] not in ("string", "language")]
     todo = [k for k in numeric if k in changed or k not in source]
     stats = compute_episode_stats({k: _numpy(table[k]) for k in todo}, features)
@@ -332,6 +332,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         cfg.source_options(),
         cfg.concat_state,
         cfg.as_environment_state,
+        v3_info(view),
     )
     fingerprint = fingerprint_of(cfg, source, view, episodes, shard_size)
     resumed = [0]

@@ -482,6 +482,9 @@ def write_dataset(
 
 def v3_info(view: DatasetView) -> dict:
     """The dataset's info.json in v3.0 form (v2.1 converted as lerobot's converter does)."""
+    info = json.loads(json.dumps(view.info))
+    if view.version.startswith("v3"):
+        return info
     from lerobot.datasets.utils import (
         DEFAULT_DATA_FILE_SIZE_IN_MB,
         DEFAULT_DATA_PATH,
@@ -489,9 +492,6 @@ def v3_info(view: DatasetView) -> dict:
         DEFAULT_VIDEO_PATH,
     )
 
-    info = json.loads(json.dumps(view.info))
-    if view.version.startswith("v3"):
-        return info
     info["codebase_version"] = "v3.0"
     info.pop("total_chunks", None)
     info.pop("total_videos", None)
@@ -506,6 +506,27 @@ def v3_info(view: DatasetView) -> dict:
     return info
 
 
+def write_table_by_episode(table: pa.Table, path: Path) -> None:
+    """Write ``table`` (a contiguous ``episode_index`` column) with one parquet row group per
+    episode, snappy and dictionary-encoded: what lerobot's
+    ``io_utils.write_table_one_row_group_per_episode`` writes, without importing lerobot."""
+    episode_index = table.column("episode_index").to_numpy(zero_copy_only=False)
+    starts = np.concatenate(([0], np.nonzero(np.diff(episode_index))[0] + 1))
+    stops = np.append(starts[1:], len(episode_index))
+    with pq.ParquetWriter(str(path), table.schema, compression="snappy", use_dictionary=True) as w:
+        for start, stop in zip(starts, stops, strict=True):
+            w.write_table(table.slice(start, stop - start))
+
+
+def _flat_stats(stats: dict) -> dict[str, list]:
+    """``{"stats/KEY/STAT": list}`` of ``{KEY: {STAT: array}}`` (lerobot's ``flatten_dict``)."""
+    return {
+        f"stats/{key}/{stat}": np.asarray(value).reshape(-1).tolist()
+        for key, values in stats.items()
+        for stat, value in values.items()
+    }
+
+
 def write_frames_dataset(
     root: Path,
     info: dict,
@@ -514,7 +535,9 @@ def write_frames_dataset(
     episodes: list[dict],
     episode_stats: list[dict],
 ) -> None:
-    """A small v3.0 dataset without videos (a shard), written with lerobot's own writers.
+    """A small v3.0 dataset without videos (a shard), laid out as lerobot's writers lay it
+    out, without importing lerobot (a shard worker's start-up; see
+    ``pipelines.machinery.lerobot_stats``).
 
     info: v3.0 info.json whose features match ``frames``' columns (no video features).
     frames: every frame row, ``episode_index`` 0..len(episodes)-1 and ``index`` 0..N-1.
@@ -522,45 +545,41 @@ def write_frames_dataset(
     episode_stats: per episode ``{key: {stat: array}}`` from lerobot's ``compute_episode_stats``.
     """
     import pandas as pd
-    from lerobot.datasets.compute_stats import aggregate_stats
-    from lerobot.datasets.io_utils import (
-        write_stats,
-        write_table_one_row_group_per_episode,
-        write_tasks,
-    )
-    from lerobot.utils.utils import flatten_dict
+
+    from pipelines.machinery.lerobot_stats import aggregate_stats
 
     root = Path(root)
     data_path = root / "data" / "chunk-000" / "file-000.parquet"
     data_path.parent.mkdir(parents=True, exist_ok=True)
-    write_table_one_row_group_per_episode(frames, data_path)
+    write_table_by_episode(frames, data_path)
     info = {**info, "total_episodes": len(episodes), "total_frames": frames.num_rows}
     info.update(total_tasks=len(tasks), splits={"train": f"0:{len(episodes)}"})
     write_info(root, info)
-    write_tasks(
-        pd.DataFrame(
-            {"task_index": list(tasks)}, index=pd.Index(list(tasks.values()), name="task")
-        ),
-        root,
+    tasks_frame = pd.DataFrame(
+        {"task_index": list(tasks)}, index=pd.Index(list(tasks.values()), name="task")
     )
+    tasks_frame.to_parquet(root / TASKS_PATH)
     rows, start = [], 0
     for index, (episode, stats) in enumerate(zip(episodes, episode_stats, strict=True)):
         row = {"episode_index": index, "tasks": episode["tasks"], "length": episode["length"]}
         row.update({"data/chunk_index": 0, "data/file_index": 0})
         row.update(dataset_from_index=start, dataset_to_index=start + episode["length"])
-        row.update(
-            {
-                k: np.asarray(v).reshape(-1).tolist()
-                for k, v in flatten_dict({"stats": stats}).items()
-            }
-        )
+        row.update(_flat_stats(stats))
         row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
         rows.append(row)
         start += episode["length"]
     meta_path = root / EPISODES_DIR / "chunk-000" / "file-000.parquet"
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(rows), meta_path)
-    write_stats(aggregate_stats(episode_stats), root)
+    write_stats(root, aggregate_stats(episode_stats))
+
+
+def write_stats(root: Path, stats: dict) -> None:
+    """``meta/stats.json`` of ``{KEY: {STAT: array}}``, as lerobot's ``write_stats`` writes it."""
+    serial = {k: {s: np.asarray(v).tolist() for s, v in vs.items()} for k, vs in stats.items()}
+    path = Path(root) / STATS_PATH
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(serial, indent=4, ensure_ascii=False))
 
 
 def read_video_frames(path: Path, from_s: float, to_s: float) -> np.ndarray:
