@@ -15,7 +15,6 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +40,10 @@ from pipelines.machinery.extras import episode_dir
 from pipelines.machinery.guard import guarded, input_path, output_path
 from pipelines.machinery.lerobot_stats import compute_episode_stats
 from pipelines.machinery.merge import (
+    FrameShardMerger,
     add_source_videos,
     copy_extras,
     copy_source_meta,
-    merge_frame_shards,
 )
 from pipelines.machinery.shards import (
     ExecutorConfig,
@@ -348,7 +347,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         shards,
         augment_shard,
         job,
-        partial(_merge, cfg, source, view, episodes, fingerprint, time.perf_counter()),
+        AugmentMerge(cfg, source, view, episodes, fingerprint, time.perf_counter()),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=on_shard,
@@ -362,40 +361,57 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
     return AugmentReport(Path(cfg.out), records, resumed_shards=resumed[0])
 
 
-def _merge(
-    cfg: AugmentConfig,
-    source: FeatureSource,
-    view: DatasetView,
-    episodes: list[int],
-    fingerprint: dict,
-    started: float,
-    done: list,
-    tmp: Path,
-) -> None:
-    records = [r for _, _, summary in done for r in summary["records"]]
-    source.check(records)
-    merge_frame_shards([d for _, d, _ in done], tmp)
-    if cfg.videos:
-        add_source_videos(view, tmp, episodes)
-    copy_extras(view, tmp, episodes)
-    kept = copy_source_meta(view, tmp)
-    tmp_records = tmp / AUGMENT_EPISODES_PATH
-    table = pa.Table.from_pylist([{"output_episode_index": i, **r} for i, r in enumerate(records)])
-    pq.write_table(table, tmp_records)
-    docs = {k: FeatureDoc(**v) for k, v in done[-1][2]["docs"].items()}
-    meta = card_for(
-        read_card_meta(view.root),
-        cfg,
-        source.card(records),
-        docs,
-        fingerprint,
-        time.perf_counter() - started,
-    )
-    if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
-        meta.summary_extra["expert success rate"] = _success_rate(view, episodes)
-    lines = layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
-    meta.conventions += [line for line in lines if line not in meta.conventions]
-    write_card(tmp, meta)
+@dataclass
+class AugmentMerge:
+    """augment's ``StreamingMerge``: each shard's frames and its episodes' ``extras/`` go into
+    the output as soon as the shards before it are merged; ``finish`` checks the records of
+    every episode, then adds the source's videos and meta files, the per-episode records and
+    the card."""
+
+    cfg: AugmentConfig
+    source: FeatureSource
+    view: DatasetView
+    episodes: list[int]
+    fingerprint: dict
+    started: float
+    frames: FrameShardMerger | None = None
+    merged_episodes: int = 0
+
+    def add(self, shard: Shard, shard_dir: Path, _summary: dict, tmp: Path) -> None:
+        self.frames = self.frames or FrameShardMerger(tmp)
+        self.frames.add(shard_dir)
+        copy_extras(self.view, tmp, list(shard.items), first=self.merged_episodes)
+        self.merged_episodes += len(shard.items)
+
+    def finish(self, done: list, tmp: Path) -> None:
+        cfg, view = self.cfg, self.view
+        records = [r for _, _, summary in done for r in summary["records"]]
+        self.source.check(records)
+        if self.frames is None:
+            raise DatasetError(f"{cfg.source}: no episodes to augment")
+        self.frames.finish()
+        if cfg.videos:
+            add_source_videos(view, tmp, self.episodes)
+        kept = copy_source_meta(view, tmp)
+        table = pa.Table.from_pylist(
+            [{"output_episode_index": i, **r} for i, r in enumerate(records)]
+        )
+        pq.write_table(table, tmp / AUGMENT_EPISODES_PATH)
+        docs = {k: FeatureDoc(**v) for k, v in done[-1][2]["docs"].items()}
+        seconds = time.perf_counter() - self.started
+        meta = card_for(
+            read_card_meta(view.root),
+            cfg,
+            self.source.card(records),
+            docs,
+            self.fingerprint,
+            seconds,
+        )
+        if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
+            meta.summary_extra["expert success rate"] = _success_rate(view, self.episodes)
+        lines = layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
+        meta.conventions += [line for line in lines if line not in meta.conventions]
+        write_card(tmp, meta)
 
 
 def layout_conventions(

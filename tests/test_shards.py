@@ -124,3 +124,65 @@ def test_a_changed_or_missing_shard_file_redoes_that_shard(tmp_path, caplog):
     assert "shard-00000: squares.json changed since the shard finished" in caplog.text
     assert "shard-00001: squares.json is missing" in caplog.text
     assert json.loads((out / "squares.json").read_text()) == [i * i for i in range(10)]
+
+
+class StreamingSquares:
+    """A ``StreamingMerge`` that appends each shard's squares as it is added and logs the
+    add into the job's log, beside the shards' own runs."""
+
+    def __init__(self, log: Path) -> None:
+        self.log, self.values = log, []
+
+    def add(self, shard: Shard, shard_dir: Path, _summary: dict, tmp: Path) -> None:
+        tmp.mkdir(parents=True, exist_ok=True)
+        self.values += json.loads((shard_dir / "squares.json").read_text())
+        with open(self.log, "a") as f:
+            f.write(f"merged-{shard.id}\n")
+
+    def finish(self, done: list, tmp: Path) -> None:
+        assert len(done) == 4
+        (tmp / "squares.json").write_text(json.dumps(self.values))
+
+
+def run_streaming(out: Path, job: dict, log: Path, executor=ExecutorConfig(), resume=False):
+    return run_sharded(
+        out,
+        {"job": {k: v for k, v in job.items() if k != "log"}, "input": "x"},
+        plan_shards(list(range(10)), 3),
+        square_shard,
+        job,
+        StreamingSquares(log),
+        executor=executor,
+        resume=resume,
+    )
+
+
+def test_a_streaming_merge_takes_each_shard_as_it_finishes_in_plan_order(tmp_path):
+    out, log = tmp_path / "out", tmp_path / "log.txt"
+    run_streaming(out, {"log": str(log)}, log)
+    events = log.read_text().split()
+    ids = [f"shard-0000{i}" for i in range(4)]
+    assert events == [e for i in ids for e in (i, f"merged-{i}")]  # not all runs, then merges
+    assert json.loads((out / "squares.json").read_text()) == [i * i for i in range(10)]
+    two = tmp_path / "two"
+    run_streaming(two, {}, tmp_path / "log2.txt", ExecutorConfig(workers=2))
+    assert (two / "squares.json").read_text() == (out / "squares.json").read_text()
+    merged = (tmp_path / "log2.txt").read_text().split()
+    assert merged == [f"merged-{i}" for i in ids]
+
+
+def test_a_streaming_merge_stops_at_a_failed_shard_and_resume_completes(tmp_path):
+    out, log, bad = tmp_path / "out", tmp_path / "log.txt", tmp_path / "bad.txt"
+    bad.write_text("4")
+    job = {"bad": str(bad), "log": str(log)}
+    with pytest.raises(ShardError, match=r"shard-00001 \(items 3-5\)"):
+        run_streaming(out, job, log)
+    assert "merged-shard-00000" in log.read_text().split()
+    assert "merged-shard-00002" not in log.read_text().split()
+    assert not out.exists() and not list(tmp_path.glob(".out.tmp-*"))
+    bad.unlink()
+    log.write_text("")
+    run_streaming(out, job, log, resume=True)
+    events = log.read_text().split()
+    assert [e for e in events if not e.startswith("merged")] == ["shard-00001"]
+    assert json.loads((out / "squares.json").read_text()) == [i * i for i in range(10)]

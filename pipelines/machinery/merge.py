@@ -16,6 +16,7 @@ from pipelines.machinery.dataset_io import (
     KNOWN_META_ENTRIES,
     SOURCE_STATS_PATH,
     STATS_PATH,
+    TASKS_PATH,
     VIDEOS_DIR,
     DatasetView,
     data_files,
@@ -27,64 +28,82 @@ from pipelines.machinery.dataset_io import (
     stats_from_episode_rows,
     v3_info,
     write_info,
+    write_stats,
+    write_table_by_episode,
 )
 from pipelines.machinery.extras import episode_dir
 
 
 def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
-    """Merge the v3.0 shard datasets at ``shard_roots`` (in order) into ``out``, as
-    lerobot's ``aggregate_datasets(..., concatenate_data=False, concatenate_videos=False)``
-    does: episodes, frame indices and tasks renumbered in shard order, each shard's data and
-    video files moved into place (none rewritten beyond the index columns), per-episode
-    metadata offset, stats combined with lerobot's ``aggregate_stats``: per shard from its
-    per-episode stats, then over the shards (exact: counts, weighted means, parallel variance
-    and count-weighted quantiles all compose), so memory follows the shard size.
+    """Merge the v3.0 shard datasets at ``shard_roots`` (in order) into ``out``: a
+    ``FrameShardMerger`` fed every shard, then finished."""
+    merger = FrameShardMerger(Path(out))
+    for root in shard_roots:
+        merger.add(Path(root))
+    merger.finish()
+
+
+class FrameShardMerger:
+    """Merges v3.0 shard datasets into ``out`` one at a time, in plan order, as each is ready
+    (the driver streams shards in while later ones still run), the way lerobot's
+    ``aggregate_datasets(..., concatenate_data=False, concatenate_videos=False)`` merges:
+    episodes, frame indices and tasks renumbered in shard order (tasks in order of first
+    appearance), each shard's data files rewritten beyond the index columns only and video
+    files moved into place, per-episode metadata offset, stats combined with lerobot's
+    ``aggregate_stats``: per shard from its per-episode stats when it is added, then over the
+    shards in ``finish`` (exact: counts, weighted means, parallel variance and count-weighted
+    quantiles all compose), so memory follows the shard size.
 
     Done here with pyarrow rather than by ``aggregate_datasets`` itself, which loads every
     shard's metadata through HF ``datasets`` (about 1.5 s per shard, measured): with 64
     shards that is most of a 100k-frame run."""
-    from lerobot.datasets.compute_stats import aggregate_stats
-    from lerobot.datasets.io_utils import write_stats, write_table_one_row_group_per_episode
 
-    infos = [read_info(r) for r in shard_roots]
-    shard_tasks = [[t for _, t in sorted(read_tasks(r).items())] for r in shard_roots]
-    tasks = _merged_tasks(shard_tasks)
-    episodes_tables, shard_stats = [], []
-    state = {"episodes": 0, "frames": 0, "data_file": 0, "video_file": {}}
-    for root, info, own_tasks in zip(shard_roots, infos, shard_tasks, strict=True):
-        task_map = _task_map(own_tasks, tasks)
+    def __init__(self, out: Path) -> None:
+        self.out = Path(out)
+        self.info: dict | None = None
+        self.tasks: list[str] = []
+        self.episodes_tables: list[pa.Table] = []
+        self.shard_stats: list[dict] = []
+        self.state = {"episodes": 0, "frames": 0, "data_file": 0, "video_file": {}}
+
+    def add(self, root: Path) -> None:
+        """Merge the shard dataset at ``root`` after those added before it."""
+        from pipelines.machinery.lerobot_stats import aggregate_stats
+
+        info, state = read_info(root), self.state
+        self.info = self.info or info
+        own_tasks = [t for _, t in sorted(read_tasks(root).items())]
+        self.tasks += [t for t in dict.fromkeys(own_tasks) if t not in self.tasks]
+        task_map = _task_map(own_tasks, self.tasks)
         meta = pa.concat_tables([pq.read_table(p) for p in episode_meta_files(root)])
         data_map = {}
         for path in data_files(root):
-            table = pq.read_table(path)
-            table = _offset_columns(table, state, task_map)
+            table = _offset_columns(pq.read_table(path), state, task_map)
             chunk, file = divmod(state["data_file"], info.get("chunks_size", 1000))
-            target = Path(out) / info["data_path"].format(chunk_index=chunk, file_index=file)
+            target = self.out / info["data_path"].format(chunk_index=chunk, file_index=file)
             target.parent.mkdir(parents=True, exist_ok=True)
-            write_table_one_row_group_per_episode(table, target)
+            write_table_by_episode(table, target)
             data_map[_chunk_file(path)] = (chunk, file)
             state["data_file"] += 1
-        video_map = _move_videos(root, info, Path(out), state)
-        episodes = _offset_episodes(meta, state, task_map, tasks, data_map, video_map)
-        episodes_tables.append(episodes)
-        shard_stats.append(aggregate_stats(stats_from_episode_rows(episodes)))
+        video_map = _move_videos(root, info, self.out, state)
+        episodes = _offset_episodes(meta, state, task_map, self.tasks, data_map, video_map)
+        self.episodes_tables.append(episodes)
+        self.shard_stats.append(aggregate_stats(stats_from_episode_rows(episodes)))
         state["episodes"] += info["total_episodes"]
         state["frames"] += info["total_frames"]
-    _write_merged_meta(Path(out), infos[0], tasks, episodes_tables, state)
-    write_stats(aggregate_stats(shard_stats), Path(out))
+
+    def finish(self) -> None:
+        """Write the merged metadata and stats of every shard added."""
+        from pipelines.machinery.lerobot_stats import aggregate_stats
+
+        if self.info is None:
+            raise ValueError(f"{self.out}: no shard to merge")
+        _write_merged_meta(self.out, self.info, self.tasks, self.episodes_tables, self.state)
+        write_stats(self.out, aggregate_stats(self.shard_stats))
 
 
 def _chunk_file(path: Path) -> tuple[int, int]:
     return int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1])
-
-
-def _merged_tasks(shard_tasks: list[list[str]]) -> list[str]:
-    """Every task string of the shards, in order of first appearance."""
-    seen: dict[str, None] = {}
-    for tasks in shard_tasks:
-        for task in tasks:
-            seen.setdefault(task, None)
-    return list(seen)
 
 
 def _task_map(shard_tasks: list[str], tasks: list[str]) -> np.ndarray:
@@ -176,15 +195,13 @@ def _write_merged_meta(
     out: Path, info: dict, tasks: list[str], episodes: list[pa.Table], state: dict
 ) -> None:
     import pandas as pd
-    from lerobot.datasets.io_utils import write_tasks
 
     table = pa.concat_tables(episodes, promote_options="permissive")
     path = out / EPISODES_DIR / "chunk-000" / "file-000.parquet"
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
-    write_tasks(
-        pd.DataFrame({"task_index": range(len(tasks))}, index=pd.Index(tasks, name="task")), out
-    )
+    frame = pd.DataFrame({"task_index": range(len(tasks))}, index=pd.Index(tasks, name="task"))
+    frame.to_parquet(out / TASKS_PATH)
     merged = {**info, "total_episodes": state["episodes"], "total_frames": state["frames"]}
     merged.update(total_tasks=len(tasks), splits={"train": f"0:{state['episodes']}"})
     write_info(out, merged)
@@ -255,7 +272,7 @@ def add_source_videos(view: DatasetView, out: Path, episodes: list[int]) -> None
     source's video features: files, info.json entries, per-episode metadata and stats."""
     if not view.video_keys:
         return
-    from lerobot.datasets.compute_stats import aggregate_stats
+    from pipelines.machinery.lerobot_stats import aggregate_stats
 
     video_rows = _source_video_rows(view, out, episodes)
     position = 0
@@ -296,16 +313,17 @@ def _stat_names(row: dict, key: str) -> list[str]:
     return [c[len(prefix) :] for c in row if c.startswith(prefix) and row[c] is not None]
 
 
-def copy_extras(view: DatasetView, out: Path, episodes: list[int]) -> None:
-    """Copy ``extras/`` of ``episodes`` into ``out``, renumbered 0..n-1 as the data is."""
+def copy_extras(view: DatasetView, out: Path, episodes: list[int], first: int = 0) -> None:
+    """Copy ``extras/`` of ``episodes`` into ``out``, renumbered ``first``.. as the data is
+    (and ``extras/dataset_meta.json`` with the first of them)."""
     if not view.extras_dir.is_dir():
         return
     extras = out / "extras"
     extras.mkdir(parents=True, exist_ok=True)
     meta = view.extras_dir / "dataset_meta.json"
-    if meta.exists():
+    if meta.exists() and first == 0:
         shutil.copyfile(meta, extras / meta.name)
-    for new, old in enumerate(episodes):
+    for new, old in enumerate(episodes, start=first):
         source = episode_dir(view.extras_dir, old)
         if source.is_dir():
             shutil.copytree(source, episode_dir(extras, new))

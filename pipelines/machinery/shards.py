@@ -37,7 +37,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from pipelines.machinery.atomic import (
     OWNER_FILE,
@@ -260,13 +260,45 @@ def execute_shard(
     return summary
 
 
+class StreamingMerge(Protocol):
+    """A merge that takes shards one at a time, in plan order, as soon as every shard before
+    each is done (``add``), and completes the output once all are (``finish``): the merge is
+    no serial tail after the last shard. Both write into ``tmp``, the output's temporary path."""
+
+    def add(self, shard: Shard, shard_dir: Path, summary: dict, tmp: Path) -> None: ...
+
+    def finish(self, done: list[tuple[Shard, Path, dict]], tmp: Path) -> None: ...
+
+
+Merge = Callable[[list[tuple[Shard, Path, dict]], Path], None] | StreamingMerge
+
+
+class _InOrder:
+    """Feeds finished shards to a ``StreamingMerge`` in plan order, each checked against the
+    files its done marker lists just before it is merged."""
+
+    def __init__(self, shards: list[Shard], shards_dir: Path, merge: StreamingMerge, tmp: Path):
+        self.shards, self.shards_dir, self.merge, self.tmp = shards, shards_dir, merge, tmp
+        self.position = 0
+
+    def feed(self, summaries: dict[int, dict]) -> None:
+        while self.position < len(self.shards):
+            shard = self.shards[self.position]
+            if shard.index not in summaries:
+                return
+            done = (shard, self.shards_dir / shard.id, summaries[shard.index])
+            _check_shard_files([done])
+            self.merge.add(*done, self.tmp)
+            self.position += 1
+
+
 def run_sharded(
     out: Path,
     fingerprint: dict,
     shards: list[Shard],
     run_shard: Callable[[Any, Shard, Path], dict],
     job: Any,
-    merge: Callable[[list[tuple[Shard, Path, dict]], Path], None],
+    merge: Merge,
     *,
     executor: ExecutorConfig,
     resume: bool,
@@ -279,7 +311,9 @@ def run_sharded(
     shard summaries in plan order (empty when a resume finds ``out`` complete already).
     ``run_shard`` must be a module-level function; ``out`` may not overlap ``inputs``.
     ``shard_input(job, shard)`` (module-level) digests the input files a shard reads (names,
-    sizes, times): a resumed shard whose input changed since (a fixed episode) is redone."""
+    sizes, times): a resumed shard whose input changed since (a fixed episode) is redone.
+    ``merge`` is a ``StreamingMerge`` (shards merged as they finish) or a function of every
+    done shard called once they all are."""
     out = Path(out)
     check_outputs([out], list(inputs), may_exist=True)
     fingerprint = _json_roundtrip(fingerprint)
@@ -305,21 +339,31 @@ def run_sharded(
         summaries[shard.index] = done
         if on_shard:
             on_shard(shard, done, True)
-    errors: list[str] = []
-    jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
-    for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
-        shard = todo[position]
-        if isinstance(result, BaseException):
-            errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
-            continue
-        summaries[shard.index] = result
-        if on_shard:
-            on_shard(shard, result, False)
-    if errors:
-        raise ShardError(_failure_message(errors, len(summaries), partial))
-    done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
-    _check_shard_files(done_shards)
-    _merge_into_place(out, merge, done_shards, fingerprint)
+    with atomic_output_dir(out) as tmp:
+        stream = _InOrder(shards, shards_dir, merge, tmp) if hasattr(merge, "add") else None
+        jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
+        errors: list[str] = []
+        if stream:
+            stream.feed(summaries)
+        for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
+            shard = todo[position]
+            if isinstance(result, BaseException):
+                errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
+                continue
+            summaries[shard.index] = result
+            if on_shard:
+                on_shard(shard, result, False)
+            if stream and not errors:
+                stream.feed(summaries)
+        if errors:
+            raise ShardError(_failure_message(errors, len(summaries), partial))
+        done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
+        if stream:
+            merge.finish(done_shards, tmp)
+        else:
+            _check_shard_files(done_shards)
+            merge(done_shards, tmp)
+        _write_json(tmp / FINISHED_FILE, fingerprint)
     remove_owned(partial)
     return [summaries[s.index] for s in shards]
 
@@ -344,12 +388,6 @@ def _check_shard_files(done_shards: list[tuple[Shard, Path, dict]]) -> None:
                 f"{shard.id}: {problem} ({shard_dir}); nothing was merged: rerun with --resume "
                 "to redo the shard"
             )
-
-
-def _merge_into_place(out: Path, merge, done_shards, fingerprint: dict) -> None:
-    with atomic_output_dir(out) as tmp:
-        merge(done_shards, tmp)
-        _write_json(tmp / FINISHED_FILE, fingerprint)
 
 
 def _execute_job(args: tuple) -> dict:
