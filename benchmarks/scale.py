@@ -96,20 +96,22 @@ def collect_source(tmp: Path, episodes: int) -> Path:
 
 def aggregate_copies(src: Path, out: Path, copies: int, work: Path) -> None:
     """``copies`` copies of ``src`` (data and meta, no extras) as one dataset at ``out`` by
-    lerobot's ``aggregate_datasets``, ten at a time (a tree: each level aggregates up to ten
-    datasets of the level below)."""
+    lerobot's ``aggregate_datasets``: ten copies of ``src``, ten of those, and so on, then the
+    powers of ten that ``copies`` is made of (101 = 100 + 1), largest first. lerobot loads
+    each input's metadata (seconds each), so this takes a few dozen loads, not ``copies``."""
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    level, roots = 0, [src] * copies
-    while len(roots) > 1 or roots[0] == src:
-        groups = [roots[i : i + 10] for i in range(0, len(roots), 10)]
-        next_roots = []
-        for g, group in enumerate(groups):
-            target = out if len(groups) == 1 else work / f"level{level}-{g:04d}"
-            ids = [f"local/{r.name}" for r in group]
-            aggregate_datasets(ids, f"local/{target.name}", roots=group, aggr_root=target)
-            next_roots.append(target)
-        roots, level = next_roots, level + 1
+    def aggregate(roots: list[Path], target: Path) -> Path:
+        ids = [f"local/{r.name}" for r in roots]
+        aggregate_datasets(ids, f"local/{target.name}", roots=roots, aggr_root=target)
+        return target
+
+    digits = [int(d) for d in reversed(str(copies))]  # ones, tens, hundreds, ...
+    powers = [src]
+    for k in range(1, len(digits)):
+        powers.append(aggregate([powers[-1]] * 10, work / f"copies-{10**k}"))
+    parts = [powers[k] for k in reversed(range(len(digits))) for _ in range(digits[k])]
+    aggregate(parts, out)
 
 
 def perturbed_model(xml: str, delta: float) -> str:
@@ -127,7 +129,7 @@ def build_inputs(src: Path, tmp: Path, frames: int, variants: list[str]) -> dict
     copies = max(1, -(-frames // view.info["total_frames"]))
     base = tmp / "aggregated"
     aggregate_copies(src, base, copies, tmp)
-    for leftover in tmp.glob("level*"):
+    for leftover in tmp.glob("copies-*"):
         shutil.rmtree(leftover)
     episodes = [e.index for e in view.episodes] * copies
     inputs = {}
