@@ -22,8 +22,8 @@ is printed against importing lerobot's stats module, which workers imported befo
     python benchmarks/scale.py [--frames 100000] [--variants shared,distinct]
         [--runs local-1,local-2,ray-2] [--source DIR] [--compare-with CHECKOUT]
 
-``--compare-with /path/to/other/checkout`` adds a local-1 row per variant run by that
-checkout's code on the same input, in the same run.
+``--compare-with /path/to/other/checkout`` adds rows (``--compare-runs``, default local-1)
+run by that checkout's code on the same input, in the same run.
 """
 
 from __future__ import annotations
@@ -65,7 +65,10 @@ seconds = time.perf_counter() - start
 # of the benchmark process that started it
 hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")]
 peak = int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(json.dumps({"seconds": seconds, "episodes": report.episodes, "peak_rss_mb": peak}))
+cpu = sum(getattr(resource.getrusage(who), f) for who in (resource.RUSAGE_SELF,
+          resource.RUSAGE_CHILDREN) for f in ("ru_utime", "ru_stime"))
+print(json.dumps({"seconds": seconds, "episodes": report.episodes, "peak_rss_mb": peak,
+                  "cpu_s": cpu}))
 """
 
 WORKER_START = """
@@ -235,11 +238,14 @@ def print_row(label: str, frames: int, r: dict, base_fps: float, limit_s: float)
     fps = frames / r["seconds"]
     print(
         f"  {label:16s} {r['seconds']:7.1f} s {fps:8.0f} frames/s  scaling {fps / base_fps:4.2f}x  "
-        f"peak driver RSS {r['peak_rss_mb']:6.0f} MB  limit/time {limit_s / r['seconds']:4.2f}x"
+        f"peak driver RSS {r['peak_rss_mb']:6.0f} MB  limit/time {limit_s / r['seconds']:4.2f}x  "
+        f"CPU {r['cpu_s']:6.1f} s (driver + local workers; Ray's are not its children)"
     )
 
 
-def bench_variant(name: str, root: Path, tmp: Path, runs: list[str], compare: Path | None):
+def bench_variant(
+    name: str, root: Path, tmp: Path, runs: list[str], compare: Path | None, compare_runs: list[str]
+) -> None:
     limit_s = print_limit(name, root, tmp)
     frames = open_dataset(root).info["total_frames"]
     base_fps = None
@@ -248,9 +254,10 @@ def bench_variant(name: str, root: Path, tmp: Path, runs: list[str], compare: Pa
         r = run_driver(kind, int(workers), root, tmp / f"out-{name}-{run}")
         base_fps = base_fps or frames / r["seconds"]
         print_row(run, frames, r, base_fps, limit_s)
-    if compare is not None:
-        r = run_driver("local", 1, root, tmp / f"out-{name}-compare", compare)
-        print_row(f"local-1 {compare.name}", frames, r, base_fps, limit_s)
+    for run in compare_runs if compare is not None else []:
+        kind, workers = run.rsplit("-", 1)
+        r = run_driver(kind, int(workers), root, tmp / f"out-{name}-compare", compare)
+        print_row(f"{run} {compare.name}", frames, r, base_fps, limit_s)
 
 
 def main() -> None:
@@ -260,7 +267,8 @@ def main() -> None:
     parser.add_argument("--source", type=Path, help="a collected dataset to copy (else collect)")
     parser.add_argument("--variants", default="shared,distinct")
     parser.add_argument("--runs", default="local-1,local-2,ray-2")
-    parser.add_argument("--compare-with", type=Path, help="another checkout: a local-1 row")
+    parser.add_argument("--compare-with", type=Path, help="another checkout: rows by its code")
+    parser.add_argument("--compare-runs", default="local-1", help="the runs of --compare-with")
     args = parser.parse_args()
     print(f"cores: {os.cpu_count()}; load average at start: {os.getloadavg()}")
     print_worker_start()
@@ -272,7 +280,8 @@ def main() -> None:
         inputs = build_inputs(src, tmp, args.frames, args.variants.split(","))
         print(f"inputs built in {time.perf_counter() - start:.0f} s")
         for name, root in inputs.items():
-            bench_variant(name, root, tmp, args.runs.split(","), args.compare_with)
+            compare_runs = args.compare_runs.split(",")
+            bench_variant(name, root, tmp, args.runs.split(","), args.compare_with, compare_runs)
     print(f"load average at end: {os.getloadavg()}")
 
 
