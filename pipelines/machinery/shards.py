@@ -342,19 +342,7 @@ def run_sharded(
     with atomic_output_dir(out) as tmp:
         stream = _InOrder(shards, shards_dir, merge, tmp) if hasattr(merge, "add") else None
         jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
-        errors: list[str] = []
-        if stream:
-            stream.feed(summaries)
-        for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
-            shard = todo[position]
-            if isinstance(result, BaseException):
-                errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
-                continue
-            summaries[shard.index] = result
-            if on_shard:
-                on_shard(shard, result, False)
-            if stream and not errors:
-                stream.feed(summaries)
+        errors = _run_jobs(executor, jobs, todo, summaries, stream, on_shard, noun)
         if errors:
             raise ShardError(_failure_message(errors, len(summaries), partial))
         done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
@@ -366,6 +354,33 @@ def run_sharded(
         _write_json(tmp / FINISHED_FILE, fingerprint)
     remove_owned(partial)
     return [summaries[s.index] for s in shards]
+
+
+def _run_jobs(
+    executor: ExecutorConfig,
+    jobs: list[tuple],
+    todo: list[Shard],
+    summaries: dict[int, dict],
+    stream: _InOrder | None,
+    on_shard: Callable[[Shard, dict, bool], None] | None,
+    noun: str,
+) -> list[str]:
+    """Run ``jobs`` (one per shard of ``todo``) on the executor, filling ``summaries`` and
+    feeding ``stream`` as shards finish (not after a failure); returns the failures."""
+    errors: list[str] = []
+    if stream:
+        stream.feed(summaries)
+    for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
+        shard = todo[position]
+        if isinstance(result, BaseException):
+            errors.append(f"{shard.describe(noun)}: {type(result).__name__}: {result}")
+            continue
+        summaries[shard.index] = result
+        if on_shard:
+            on_shard(shard, result, False)
+        if stream and not errors:
+            stream.feed(summaries)
+    return errors
 
 
 def _failure_message(errors: list[str], kept: int, partial: Path) -> str:
