@@ -15,7 +15,6 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +38,12 @@ from pipelines.machinery.dataset_io import (
 )
 from pipelines.machinery.extras import episode_dir
 from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.lerobot_stats import compute_episode_stats
 from pipelines.machinery.merge import (
+    FrameShardMerger,
     add_source_videos,
     copy_extras,
     copy_source_meta,
-    merge_frame_shards,
 )
 from pipelines.machinery.shards import (
     ExecutorConfig,
@@ -118,6 +118,7 @@ class AugmentJob:
     options: dict
     concat_state: bool
     as_environment_state: bool
+    info: dict = field(default_factory=dict)  # the source's info.json in v3.0 form (v3_info)
 
 
 _VIEWS: dict[Path, DatasetView] = {}  # per process: each worker reads the metadata once
@@ -207,7 +208,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the shard's episodes with their new columns, as a small v3.0 dataset."""
     view = _view(job.source)
     source = make_feature_source(job.feature_source, **job.options)
-    info = v3_info(view)
+    info = job.info or v3_info(view)
     features, named = named_features(view, info["features"])
     features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
     state_names = view.feature_names("observation.state")
@@ -263,8 +264,6 @@ def _episode_table(
 def _episode_stats(table: pa.Table, features: dict, source: dict, changed: set[str]) -> dict:
     """lerobot's per-episode stats: recomputed (``compute_episode_stats``) for ``changed``
     columns and for any the source has no stats of, copied from the source otherwise."""
-    from lerobot.datasets.compute_stats import compute_episode_stats
-
     numeric = [k for k in table.column_names if features[k]["dtype"] not in ("string", "language")]
     todo = [k for k in numeric if k in changed or k not in source]
     stats = compute_episode_stats({k: _numpy(table[k]) for k in todo}, features)
@@ -332,6 +331,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         cfg.source_options(),
         cfg.concat_state,
         cfg.as_environment_state,
+        v3_info(view),
     )
     fingerprint = fingerprint_of(cfg, source, view, episodes, shard_size)
     resumed = [0]
@@ -347,7 +347,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
         shards,
         augment_shard,
         job,
-        partial(_merge, cfg, source, view, episodes, fingerprint, time.perf_counter()),
+        AugmentMerge(cfg, source, view, episodes, fingerprint, time.perf_counter()),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=on_shard,
@@ -361,40 +361,57 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
     return AugmentReport(Path(cfg.out), records, resumed_shards=resumed[0])
 
 
-def _merge(
-    cfg: AugmentConfig,
-    source: FeatureSource,
-    view: DatasetView,
-    episodes: list[int],
-    fingerprint: dict,
-    started: float,
-    done: list,
-    tmp: Path,
-) -> None:
-    records = [r for _, _, summary in done for r in summary["records"]]
-    source.check(records)
-    merge_frame_shards([d for _, d, _ in done], tmp)
-    if cfg.videos:
-        add_source_videos(view, tmp, episodes)
-    copy_extras(view, tmp, episodes)
-    kept = copy_source_meta(view, tmp)
-    tmp_records = tmp / AUGMENT_EPISODES_PATH
-    table = pa.Table.from_pylist([{"output_episode_index": i, **r} for i, r in enumerate(records)])
-    pq.write_table(table, tmp_records)
-    docs = {k: FeatureDoc(**v) for k, v in done[-1][2]["docs"].items()}
-    meta = card_for(
-        read_card_meta(view.root),
-        cfg,
-        source.card(records),
-        docs,
-        fingerprint,
-        time.perf_counter() - started,
-    )
-    if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
-        meta.summary_extra["expert success rate"] = _success_rate(view, episodes)
-    lines = layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
-    meta.conventions += [line for line in lines if line not in meta.conventions]
-    write_card(tmp, meta)
+@dataclass
+class AugmentMerge:
+    """augment's ``StreamingMerge``: each shard's frames and its episodes' ``extras/`` go into
+    the output as soon as the shards before it are merged; ``finish`` checks the records of
+    every episode, then adds the source's videos and meta files, the per-episode records and
+    the card."""
+
+    cfg: AugmentConfig
+    source: FeatureSource
+    view: DatasetView
+    episodes: list[int]
+    fingerprint: dict
+    started: float
+    frames: FrameShardMerger | None = None
+    merged_episodes: int = 0
+
+    def add(self, shard: Shard, shard_dir: Path, _summary: dict, tmp: Path) -> None:
+        self.frames = self.frames or FrameShardMerger(tmp)
+        self.frames.add(shard_dir)
+        copy_extras(self.view, tmp, list(shard.items), first=self.merged_episodes)
+        self.merged_episodes += len(shard.items)
+
+    def finish(self, done: list, tmp: Path) -> None:
+        cfg, view = self.cfg, self.view
+        records = [r for _, _, summary in done for r in summary["records"]]
+        self.source.check(records)
+        if self.frames is None:
+            raise DatasetError(f"{cfg.source}: no episodes to augment")
+        self.frames.finish()
+        if cfg.videos:
+            add_source_videos(view, tmp, self.episodes)
+        kept = copy_source_meta(view, tmp)
+        table = pa.Table.from_pylist(
+            [{"output_episode_index": i, **r} for i, r in enumerate(records)]
+        )
+        pq.write_table(table, tmp / AUGMENT_EPISODES_PATH)
+        docs = {k: FeatureDoc(**v) for k, v in done[-1][2]["docs"].items()}
+        seconds = time.perf_counter() - self.started
+        meta = card_for(
+            read_card_meta(view.root),
+            cfg,
+            self.source.card(records),
+            docs,
+            self.fingerprint,
+            seconds,
+        )
+        if "expert success rate" in meta.summary_extra:  # restated for the episodes kept
+            meta.summary_extra["expert success rate"] = _success_rate(view, self.episodes)
+        lines = layout_conventions(view, cfg, done[-1][2].get("named", {}), kept)
+        meta.conventions += [line for line in lines if line not in meta.conventions]
+        write_card(tmp, meta)
 
 
 def layout_conventions(
