@@ -180,13 +180,13 @@ def test_nan_state_is_an_error_naming_episode_and_frame(scratch, tmp_path):
     states = np.load(path)["states"]
     states[7, 3] = np.nan
     np.savez(path, states=states)
-    with pytest.raises(ShardError, match="StateError.*episode 2: frame 7: states contain NaN"):
+    with pytest.raises(ShardError, match="episode_000002: episode 2: frame 7: states contain NaN"):
         augment(AugmentConfig(source=scratch, out=tmp_path / "out"))
     _assert_nothing_written(tmp_path)
 
 
 def test_override_naming_nothing_is_an_error(scratch, tmp_path):
-    with pytest.raises(ShardError, match="DiscoveryError.*no joint named 'nope'.*Door_hinge"):
+    with pytest.raises(ShardError, match="shard-00000 \(episodes 0\): no joint named 'nope'.*Door_hinge"):
         augment(
             AugmentConfig(
                 source=scratch, out=tmp_path / "out", overrides=Overrides(door_joint="nope")
