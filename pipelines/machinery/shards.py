@@ -37,7 +37,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
 from pipelines.machinery.atomic import (
@@ -270,13 +270,45 @@ def execute_shard(
     return summary
 
 
+class StreamingMerge(Protocol):
+    """A merge that takes shards one at a time, in plan order, as soon as every shard before
+    each is done (``add``), and completes the output once all are (``finish``): the merge is
+    no serial tail after the last shard. Both write into ``tmp``, the output's temporary path."""
+
+    def add(self, shard: Shard, shard_dir: Path, summary: dict, tmp: Path) -> None: ...
+
+    def finish(self, done: list[tuple[Shard, Path, dict]], tmp: Path) -> None: ...
+
+
+Merge = Callable[[list[tuple[Shard, Path, dict]], Path], None] | StreamingMerge
+
+
+class _InOrder:
+    """Feeds finished shards to a ``StreamingMerge`` in plan order, each checked against the
+    files its done marker lists just before it is merged."""
+
+    def __init__(self, shards: list[Shard], shards_dir: Path, merge: StreamingMerge, tmp: Path):
+        self.shards, self.shards_dir, self.merge, self.tmp = shards, shards_dir, merge, tmp
+        self.position = 0
+
+    def feed(self, summaries: dict[int, dict]) -> None:
+        while self.position < len(self.shards):
+            shard = self.shards[self.position]
+            if shard.index not in summaries:
+                return
+            done = (shard, self.shards_dir / shard.id, summaries[shard.index])
+            _check_shard_files([done])
+            self.merge.add(*done, self.tmp)
+            self.position += 1
+
+
 def run_sharded(
     out: Path,
     fingerprint: dict,
     shards: list[Shard],
     run_shard: Callable[[Any, Shard, Path], dict],
     job: Any,
-    merge: Callable[[list[tuple[Shard, Path, dict]], Path], None],
+    merge: Merge,
     *,
     executor: ExecutorConfig,
     resume: bool,
@@ -289,7 +321,9 @@ def run_sharded(
     shard summaries in plan order (empty when a resume finds ``out`` complete already).
     ``run_shard`` must be a module-level function; ``out`` may not overlap ``inputs``.
     ``shard_input(job, shard)`` (module-level) digests the input files a shard reads (names,
-    sizes, times): a resumed shard whose input changed since (a fixed episode) is redone."""
+    sizes, times): a resumed shard whose input changed since (a fixed episode) is redone.
+    ``merge`` is a ``StreamingMerge`` (shards merged as they finish) or a function of every
+    done shard called once they all are."""
     out = Path(out)
     check_outputs([out], list(inputs), may_exist=True)
     fingerprint = _json_roundtrip(fingerprint)
@@ -317,14 +351,48 @@ def run_sharded(
         summaries[shard.index] = done
         if on_shard:
             on_shard(shard, done, True)
+    with atomic_output_dir(out) as tmp:
+        stream = _InOrder(shards, shards_dir, merge, tmp) if hasattr(merge, "add") else None
+        jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
+        errors, bugs = _run_jobs(executor, jobs, todo, summaries, stream, on_shard, noun)
+        if errors:
+            message = _failure_message(errors, len(summaries), partial)
+            if bugs:  # not the input's fault: the traceback of the first goes with it
+                raise ShardBugError(message) from bugs[0]
+            raise ShardError(message)
+        done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
+        if stream:
+            merge.finish(done_shards, tmp)
+        else:
+            _check_shard_files(done_shards)
+            merge(done_shards, tmp)
+        _write_json(tmp / FINISHED_FILE, fingerprint)
+    remove_owned(partial)
+    return [summaries[s.index] for s in shards]
+
+
+def _run_jobs(
+    executor: ExecutorConfig,
+    jobs: list[tuple],
+    todo: list[Shard],
+    summaries: dict[int, dict],
+    stream: _InOrder | None,
+    on_shard: Callable[[Shard, dict, bool], None] | None,
+    noun: str,
+) -> tuple[list[str], list[BaseException]]:
+    """Run ``jobs`` (one per shard of ``todo``) on the executor, filling ``summaries`` and
+    feeding ``stream`` as shards finish (not after a failure); returns the failures' messages
+    and the exceptions among them that are bugs (no user error)."""
     errors: list[str] = []
     bugs: list[BaseException] = []
-    jobs = [(run_shard, job, shard, shards_dir, digest, shard_input) for shard in todo]
+    if stream:
+        stream.feed(summaries)
     for position, result in make_executor(executor).imap_unordered(_execute_job, jobs):
         shard = todo[position]
         if isinstance(result, BaseException):
             message = user_error_message(result) if not isinstance(result, OSError) else None
-            message = message or os_error_message(result, shards_dir / shard.id)
+            shard_dir = jobs[position][3] / shard.id  # (run_shard, job, shard, shards_dir, ...)
+            message = message or os_error_message(result, shard_dir)
             if message is None:
                 bugs.append(result)
                 message = f"{type(result).__name__}: {result}"
@@ -333,16 +401,9 @@ def run_sharded(
         summaries[shard.index] = result
         if on_shard:
             on_shard(shard, result, False)
-    if errors:
-        message = _failure_message(errors, len(summaries), partial)
-        if bugs:  # not the input's fault: the traceback of the first goes with it
-            raise ShardBugError(message) from bugs[0]
-        raise ShardError(message)
-    done_shards = [(s, shards_dir / s.id, summaries[s.index]) for s in shards]
-    _check_shard_files(done_shards)
-    _merge_into_place(out, merge, done_shards, fingerprint)
-    remove_owned(partial)
-    return [summaries[s.index] for s in shards]
+        if stream and not errors:
+            stream.feed(summaries)
+    return errors, bugs
 
 
 def _failure_message(errors: list[str], kept: int, partial: Path) -> str:
@@ -365,12 +426,6 @@ def _check_shard_files(done_shards: list[tuple[Shard, Path, dict]]) -> None:
                 f"{shard.id}: {problem} ({shard_dir}); nothing was merged: rerun with --resume "
                 "to redo the shard"
             )
-
-
-def _merge_into_place(out: Path, merge, done_shards, fingerprint: dict) -> None:
-    with atomic_output_dir(out) as tmp:
-        merge(done_shards, tmp)
-        _write_json(tmp / FINISHED_FILE, fingerprint)
 
 
 def _execute_job(args: tuple) -> dict:
