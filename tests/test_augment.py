@@ -186,7 +186,9 @@ def test_nan_state_is_an_error_naming_episode_and_frame(scratch, tmp_path):
 
 
 def test_override_naming_nothing_is_an_error(scratch, tmp_path):
-    with pytest.raises(ShardError, match="shard-00000 \(episodes 0\): no joint named 'nope'.*Door_hinge"):
+    with pytest.raises(
+        ShardError, match=r"shard-00000 \(episodes 0\): no joint named 'nope'.*Door_hinge"
+    ):
         augment(
             AugmentConfig(
                 source=scratch, out=tmp_path / "out", overrides=Overrides(door_joint="nope")
