@@ -245,7 +245,7 @@ def make_cabinet_env(cfg: CabinetEnvConfig):
     from robosuite.controllers import load_composite_controller_config
     from robosuite.utils.placement_samplers import UniformRandomSampler
 
-    from evaluators.sim_env import _render_in_own_context
+    from evaluators.sim_env import _render_in_own_context, robosuite_kwargs
 
     _render_in_own_context()
     controller = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
@@ -262,19 +262,7 @@ def make_cabinet_env(cfg: CabinetEnvConfig):
         reference_pos=(0.0, 0.0, 0.0),
     )
     env = TwoDoorCabinet(
-        robots=cfg.robot,
-        controller_configs=controller,
-        placement_initializer=sampler,
-        has_renderer=False,
-        has_offscreen_renderer=bool(cfg.cameras),
-        use_camera_obs=bool(cfg.cameras),
-        camera_names=list(cfg.cameras) or "agentview",
-        camera_heights=cfg.image_size,
-        camera_widths=cfg.image_size,
-        control_freq=cfg.control_freq,
-        horizon=cfg.horizon,
-        ignore_done=True,
-        hard_reset=True,
+        controller_configs=controller, placement_initializer=sampler, **robosuite_kwargs(cfg)
     )
     env.demoforge_visual_shift = cfg.visual_shift
     return env

@@ -193,6 +193,24 @@ def _render_in_own_context() -> None:
     context_class._demoforge_own_context = True
 
 
+def robosuite_kwargs(cfg: DoorEnvConfig) -> dict:
+    """The robosuite environment arguments every task here shares: the robot, offscreen
+    rendering only for the configured cameras, the control rate and horizon."""
+    return {
+        "robots": cfg.robot,
+        "has_renderer": False,
+        "has_offscreen_renderer": bool(cfg.cameras),
+        "use_camera_obs": bool(cfg.cameras),
+        "camera_names": list(cfg.cameras) or "agentview",
+        "camera_heights": cfg.image_size,
+        "camera_widths": cfg.image_size,
+        "control_freq": cfg.control_freq,
+        "horizon": cfg.horizon,
+        "ignore_done": True,
+        "hard_reset": True,
+    }
+
+
 def make_door_env(cfg: DoorEnvConfig):
     """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller; a
     ``CabinetEnvConfig`` gives the two-door cabinet env (``evaluators.cabinet_env``)."""
@@ -211,20 +229,7 @@ def make_door_env(cfg: DoorEnvConfig):
     controller = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
     controller["body_parts"] = {"right": controller["body_parts"]["right"]}
     env = robosuite.make(
-        "Door",
-        robots=cfg.robot,
-        controller_configs=controller,
-        use_latch=cfg.use_latch,
-        has_renderer=False,
-        has_offscreen_renderer=bool(cfg.cameras),
-        use_camera_obs=bool(cfg.cameras),
-        camera_names=list(cfg.cameras) or "agentview",
-        camera_heights=cfg.image_size,
-        camera_widths=cfg.image_size,
-        control_freq=cfg.control_freq,
-        horizon=cfg.horizon,
-        ignore_done=True,
-        hard_reset=True,
+        "Door", controller_configs=controller, use_latch=cfg.use_latch, **robosuite_kwargs(cfg)
     )
     ranges = cfg.placement_ranges
     env.placement_initializer = UniformRandomSampler(
