@@ -49,6 +49,7 @@ VARIANTS = {
     "eye+shift4": Variant(camera="robot0_eye_in_hand", shift=4),
     "20 annotated": Variant(annotated=20),
 }
+VARIANT_ANNOTATED_MAX = max(v.annotated for v in VARIANTS.values())  # held out: the episodes after
 
 
 def score_variant(root: Path, videos: Path, action_free: Path, v: Variant, steps: int, n: int):
@@ -69,9 +70,6 @@ def score_variant(root: Path, videos: Path, action_free: Path, v: Variant, steps
     return score_labels(
         ScoreConfig(labeled, action_free, root / f"score_{tag}", episodes=held)
     ), seconds
-
-
-VARIANT_ANNOTATED_MAX = max(v.annotated for v in VARIANTS.values())
 
 
 def row(name: str, score: dict, seconds: float) -> str:

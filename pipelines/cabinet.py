@@ -8,14 +8,13 @@ and check the target door augment picked against each episode's own (``ep_meta``
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from evaluators.sim_env import CabinetEnvConfig
 from pipelines.augment import AugmentConfig, augment
 from pipelines.collect import CollectConfig, collect
-from pipelines.machinery.extras import episode_dir
+from pipelines.machinery.extras import read_episode_meta
 from pipelines.machinery.shards import ExecutorConfig
 
 
@@ -76,8 +75,7 @@ def cabinet_stage(
     )
     matches, rules = 0, {}
     for record in report.records:
-        meta_path = episode_dir(collected.out / "extras", record["episode_index"]) / "ep_meta.json"
-        meta = json.loads(meta_path.read_text())
+        meta = read_episode_meta(collected.out / "extras", record["episode_index"])
         matches += record["target_door"] == meta["target_door_joint"]
         rules[record["target_rule"]] = rules.get(record["target_rule"], 0) + 1
     return CabinetResult(

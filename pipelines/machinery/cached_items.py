@@ -77,12 +77,15 @@ def cache_items(dataset, max_bytes: int = MAX_CACHE_BYTES):
     meta = getattr(dataset, "meta", None)
     if meta is None or meta.camera_keys or len(dataset) == 0:
         return dataset
-    needed = item_bytes(dataset[0]) * len(dataset)
+    first = dataset[0]
+    needed = item_bytes(first) * len(dataset)
     if needed > max_bytes:
         logging.info(f"items need {needed / 2**20:.0f} MiB, over the cache limit: not cached")
         return dataset
     logging.info(f"items cached in memory: {needed / 2**20:.1f} MiB")
-    return ItemCache(dataset)
+    cache = ItemCache(dataset)
+    cache._store(0, first)  # already computed for the estimate
+    return cache
 
 
 def main() -> None:

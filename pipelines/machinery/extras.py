@@ -80,6 +80,12 @@ def read_dataset_meta(extras: Path) -> dict:
     return json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
 
 
+def read_episode_meta(extras: Path, episode_index: int) -> dict:
+    """One episode's ``ep_meta.json`` ({} when it has none)."""
+    meta_path = episode_dir(extras, episode_index) / "ep_meta.json"
+    return json.loads(meta_path.read_text(encoding="utf-8")) if meta_path.exists() else {}
+
+
 def read_episode_extras(extras: Path, episode_index: int, num_frames: int) -> EpisodeExtras:
     """Read one episode's extras and check that it has ``num_frames`` or ``num_frames + 1``
     state rows; all of them are returned (``EpisodeExtras.saved_states``).
@@ -109,6 +115,6 @@ def read_episode_extras(extras: Path, episode_index: int, num_frames: int) -> Ep
     )
     if model_path is None:
         raise ExtrasError(f"{folder}: episode {episode_index}: model.xml(.gz) is missing")
-    meta_path = folder / "ep_meta.json"
-    ep_meta = json.loads(meta_path.read_text(encoding="utf-8")) if meta_path.exists() else {}
-    return EpisodeExtras(episode_index, states, model_path, ep_meta, num_frames)
+    return EpisodeExtras(
+        episode_index, states, model_path, read_episode_meta(extras, episode_index), num_frames
+    )
