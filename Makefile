@@ -10,7 +10,7 @@ export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: setup browser lock demo test lint bench clean
+.PHONY: setup browser lock demo test lint docs bench clean
 
 setup: $(STAMP)
 
@@ -54,6 +54,10 @@ test: setup browser
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/pytest
+
+# docs/cli.md's reference, regenerated from the configs' option declarations
+docs: setup
+	$(PY) -m pipelines.cli.reference docs/cli.md
 
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env  # noqa: E402
 from pipelines.evaluate import SimEvalConfig, eval_sim  # noqa: E402
+from pipelines.machinery.shards import ExecutorConfig  # noqa: E402
 
 
 def bare_loop_seconds_per_step(episodes: int, steps: int) -> float:
@@ -44,7 +45,7 @@ def eval_seconds(episodes: int, steps: int, workers: int) -> float:
                 out=Path(tmp) / "run",
                 episodes=episodes,
                 max_steps=steps,
-                workers=workers,
+                executor=ExecutorConfig(workers=workers),
             )
         )
         return time.perf_counter() - start

@@ -162,7 +162,7 @@ def main() -> None:
                 out=run,
                 episodes=args.eval_seeds,
                 max_steps=200,
-                workers=2,
+                executor=ExecutorConfig(workers=2),
                 placement="wide",
                 dataset=data[ARMS[name].features],
             )

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from demoforge.errors import OptionError
+from demoforge.options import NAMES, option
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -49,18 +50,32 @@ PLACEMENTS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[floa
 }
 
 
+def _visual_shifts() -> tuple[str, ...]:
+    from evaluators.visual_shift import VISUAL_SHIFTS
+
+    return VISUAL_SHIFTS
+
+
 @dataclass(frozen=True)
 class DoorEnvConfig:
     """Settings of the Door task. ``cameras`` empty means no rendering at all."""
 
-    cameras: tuple[str, ...] = ("agentview",)
-    image_size: int = 128
-    use_latch: bool = False
-    control_freq: int = 20
-    horizon: int = 500
-    robot: str = "Panda"
-    placement: str = "default"  # a PLACEMENTS name: the door's x, y and yaw ranges
-    visual_shift: str = "none"  # evaluators.visual_shift.VISUAL_SHIFTS, applied at each reset
+    cameras: tuple[str, ...] = option(
+        ("agentview",),
+        "Comma-separated robosuite cameras, e.g. agentview,robot0_eye_in_hand.",
+        codec=NAMES,
+    )
+    image_size: int = option(128, "Square camera resolution in pixels.", minimum=16)
+    use_latch: bool = option(False, "Use the Door's latch (the handle must be turned).")
+    control_freq: int = option(20, cli=False)
+    horizon: int = option(500, cli=False)
+    robot: str = option("Panda", cli=False)
+    placement: str = option(  # the door's x, y and yaw ranges
+        "default", "Placement ranges: default or wide.", choices=lambda: tuple(PLACEMENTS)
+    )
+    visual_shift: str = option(  # applied at each reset
+        "none", "Rendering shift: none, light, camera or texture.", choices=_visual_shifts
+    )
     env_name: str = field(default="Door", init=False)
 
     def __post_init__(self) -> None:

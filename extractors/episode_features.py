@@ -11,6 +11,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from demoforge.options import option
 from extractors.alignment import (
     REPRODUCE_LIMIT_M,
     RULE_GIVEN,
@@ -18,7 +19,7 @@ from extractors.alignment import (
     choose_alignment,
     frame_rows,
 )
-from extractors.doors import Door, discover_doors, find_eef, frame_body
+from extractors.doors import HANDLE_POINTS, Door, discover_doors, find_eef, frame_body
 from extractors.handle_features import door_openness
 from extractors.replay import StateError, check_states, trace_kinematics
 from extractors.scene import load_model
@@ -33,11 +34,22 @@ class Overrides:
     ``"nearest"`` (see ``extractors.target_door``) or None for the default rule.
     handle_point: ``"auto"``, ``"site"``, ``"body"`` or ``"geom"`` (see ``extractors.doors``)."""
 
-    door_joint: str | None = None
-    handle: str | None = None
-    eef: str | None = None
-    target_door: str | None = None
-    handle_point: str = "auto"
+    door_joint: str | None = option(None, "Door hinge joint name (overrides discovery).")
+    handle: str | None = option(None, "Handle site/body/geom name (overrides discovery).")
+    eef: str | None = option(None, "End-effector site/body name.")
+    target_door: str | None = option(
+        None,
+        "Target door: a door joint name, 'opened' (the door the episode opens most) or "
+        "'nearest' (the handle nearest the gripper when it first closes, else at frame 0). "
+        "Default: ep_meta's fixture_refs.fxtr, then 'opened', then 'nearest'.",
+    )
+    handle_point: str = option(
+        "auto",
+        "Which element of the door's handle is handle_pos: auto (the fixture's own naming "
+        "first: RoboCasa's bar geom ..._door_handle_handle; else a handle site, then body, then "
+        "geom: robosuite's Door site Door_handle), site, body or geom.",
+        choices=lambda: HANDLE_POINTS,
+    )
 
 
 @dataclass

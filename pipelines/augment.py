@@ -21,7 +21,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, cli_command, read_card_meta
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
+from demoforge.options import (
+    EPISODES,
+    command_line,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+)
 from extractors.episode_features import Overrides
 from extractors.state_layout import RULE_NAMES
 from pipelines.cards import write_card
@@ -37,7 +45,7 @@ from pipelines.machinery.dataset_io import (
     write_frames_dataset,
 )
 from pipelines.machinery.extras import episode_dir
-from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.guard import guarded
 from pipelines.machinery.lerobot_stats import compute_episode_stats
 from pipelines.machinery.merge import (
     FrameShardMerger,
@@ -50,9 +58,11 @@ from pipelines.machinery.shards import (
     Shard,
     default_shard_size,
     plan_shards,
+    resume_option,
     run_sharded,
+    shard_size_option,
 )
-from pipelines.sources import make_feature_source
+from pipelines.sources import FEATURE_SOURCES, make_feature_source
 from pipelines.sources.base import EpisodeColumns, FeatureColumn, FeatureSource
 
 ENVIRONMENT_STATE = "observation.environment_state"
@@ -60,19 +70,36 @@ ENVIRONMENT_STATE = "observation.environment_state"
 
 @dataclass
 class AugmentConfig:
-    source: Path = input_path()
-    out: Path = output_path()
-    feature_source: str = "handles"
-    concat_state: bool = False
-    as_environment_state: bool = False
-    episodes: list[int] | None = None
+    source: Path = input_path(
+        help="Input LeRobot dataset (v3.0 or v2.1) with extras/.", positional=True
+    )
+    out: Path = output_path(help="Output dataset folder (v3.0; must not exist).", positional=True)
+    feature_source: str = option(
+        "handles",
+        "Feature source (eef: the end-effector position, for a blind baseline).",
+        flag="features",
+        choices=lambda: tuple(FEATURE_SOURCES),
+    )
+    concat_state: bool = option(False, "Also append the 11 handle values to observation.state.")
+    as_environment_state: bool = option(
+        False,
+        "Write the 11 handle values as observation.environment_state (LeRobot's slot for "
+        "privileged object state, read by ACT and diffusion) instead of separate keys.",
+    )
+    episodes: list[int] | None = option(None, "Episodes to augment, e.g. 0,3,5-9.", codec=EPISODES)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
-    resume: bool = False
-    shard_size: int | None = None
+    resume: bool = resume_option()
+    shard_size: int | None = shard_size_option()
     overrides: Overrides = field(default_factory=Overrides)
-    allow_fidelity_error: bool = False
-    videos: bool = True  # False: a video-less copy (state-only training sets)
-    feature_options: dict = field(default_factory=dict)  # options of other feature sources
+    allow_fidelity_error: bool = option(
+        False,
+        "Write episodes whose replayed eef is more than 1 cm from the recorded one (by default "
+        "that is an error naming the episode and frame).",
+    )
+    videos: bool = option(True, "Copy the source's videos (--no-videos: a state-only copy).")
+    # options of the feature sources other than handles (labels, tracks): set by code; the
+    # source's parameters() stand for them in the fingerprint
+    feature_options: dict = option(default_factory=dict, cli=False, fingerprinted=False)
 
     def source_options(self) -> dict:
         if self.feature_source != "handles":
@@ -288,12 +315,9 @@ def fingerprint_of(
 ) -> dict:
     return {
         "step": "augment",
+        **options_fingerprint(cfg),
         "input": fingerprint_dataset(view),
-        "feature_source": cfg.feature_source,
         **source.parameters(),
-        "concat_state": cfg.concat_state,
-        "as_environment_state": cfg.as_environment_state,
-        "videos": cfg.videos,
         "episodes": episodes,
         "shard_size": shard_size,
     }
@@ -471,29 +495,6 @@ def _success_rate(view: DatasetView, episodes: list[int]) -> str:
     return f"{sum(flags) / max(len(flags), 1):.1%} ({sum(flags)}/{len(flags)})"
 
 
-def augment_command(cfg: AugmentConfig) -> str:
-    """The command that redoes this augmentation alone."""
-    o = cfg.overrides
-    episodes = ",".join(map(str, cfg.episodes)) if cfg.episodes else None
-    return cli_command(
-        "augment",
-        cfg.source,
-        cfg.out,
-        features=cfg.feature_source if cfg.feature_source != "handles" else None,
-        no_videos=not cfg.videos,
-        concat_state=cfg.concat_state,
-        as_environment_state=cfg.as_environment_state,
-        episodes=episodes,
-        door_joint=o.door_joint,
-        handle=o.handle,
-        eef=o.eef,
-        target_door=o.target_door,
-        handle_point=o.handle_point if o.handle_point != "auto" else None,
-        allow_fidelity_error=cfg.allow_fidelity_error,
-        shard_size=cfg.shard_size,
-    )
-
-
 def card_for(
     source_meta: CardMeta | None,
     cfg: AugmentConfig,
@@ -519,7 +520,7 @@ def card_for(
     meta.provenance.append(
         ProvenanceStep(
             step="augment",
-            command=augment_command(cfg),
+            command=command_line("augment", cfg),
             seconds=seconds,
             parameters={k: v for k, v in fingerprint.items() if k not in ("step", "input")},
             input_fingerprint=fingerprint["input"],

@@ -9,16 +9,18 @@ import logging
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, cli_command, tool_versions
+from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
+from demoforge.options import command_line, option, options_fingerprint, output_path
 from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from evaluators.sim_env import (
     ACTION_NAMES,
     ACTION_UNITS,
+    ENV_CONFIGS,
     STATE_NAMES,
     STATE_UNITS,
     DoorEnvConfig,
@@ -32,14 +34,16 @@ from pipelines.machinery.dataset_io import (
     write_dataset,
 )
 from pipelines.machinery.extras import episode_dir, write_dataset_meta, write_episode_extras
-from pipelines.machinery.guard import guarded, output_path
+from pipelines.machinery.guard import check_outputs, guarded
 from pipelines.machinery.merge import merge_frame_shards
 from pipelines.machinery.shards import (
     ExecutorConfig,
     Shard,
     default_shard_size,
     plan_shards,
+    resume_option,
     run_sharded,
+    shard_size_option,
 )
 
 LOG = logging.getLogger(__name__)
@@ -67,16 +71,30 @@ _TASK_TEXTS: dict[str, dict[str, str]] = {
 
 @dataclass
 class CollectConfig:
-    out: Path = output_path()
-    episodes: int = 20
-    seed: int = 0
-    max_steps: int = 300
-    settle_steps: int = 10
-    env: DoorEnvConfig = field(default_factory=DoorEnvConfig)
+    out: Path = output_path(help="Output dataset folder (must not exist).")
+    env: DoorEnvConfig = option(
+        default_factory=DoorEnvConfig,
+        help="Simulation task: door (robosuite Door) or cabinet (two-door cabinet).",
+        variants=ENV_CONFIGS,
+    )
+    episodes: int = option(20, "Number of episodes (one seed each).", minimum=1)
+    seed: int = option(0, "Seed of the first episode; episode i uses seed + i.")
+    max_steps: int = option(300, "Frames per episode at most.", minimum=1)
+    settle_steps: int = option(
+        10, "Frames recorded after success before the episode ends.", minimum=1
+    )
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
-    resume: bool = False
-    shard_size: int | None = None
-    drop_failed: bool = False  # leave failed expert episodes out of the dataset
+    resume: bool = resume_option()
+    shard_size: int | None = shard_size_option()
+    action_free: bool = option(
+        False, "Drop the action column; true actions go to ground_truth/ for scoring."
+    )
+    drop_failed: bool = option(
+        False,
+        "Leave failed expert episodes out of the dataset (kept by default; the card counts "
+        "them either way). Seeds stay those of the episodes' ep_meta.",
+        off_flag="keep_failed",
+    )
 
     def episode_seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.episodes)]
@@ -271,28 +289,12 @@ def episode_meta(rollout: Rollout, index: int) -> dict:
     }
 
 
-def collect_command(cfg: CollectConfig) -> str:
-    """The command that redoes this collection alone."""
-    env = cfg.env
-    return cli_command(
-        "collect",
-        out=cfg.out,
-        env=None if env_key(env) == "door" else env_key(env),
-        episodes=cfg.episodes,
-        seed=cfg.seed,
-        image_size=env.image_size,
-        cameras=",".join(env.cameras),
-        max_steps=cfg.max_steps,
-        settle_steps=cfg.settle_steps,
-        placement=env.placement,
-        use_latch=env.use_latch,
-        visual_shift=None if env.visual_shift == "none" else env.visual_shift,
-        drop_failed=cfg.drop_failed,
-        shard_size=cfg.shard_size,
-    )
-
-
-def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None = None) -> CardMeta:
+def card_meta(
+    cfg: CollectConfig,
+    report: CollectReport,
+    seconds: float | None = None,
+    command: str | None = None,
+) -> CardMeta:
     texts = _TASK_TEXTS[env_key(cfg.env)]
     docs = {
         "observation.state": FeatureDoc(
@@ -338,7 +340,7 @@ def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None =
         provenance=[
             ProvenanceStep(
                 step="collect",
-                command=collect_command(cfg),
+                command=command or command_line("collect", cfg),
                 seconds=seconds,
                 parameters={
                     "episodes": cfg.episodes,
@@ -352,19 +354,39 @@ def card_meta(cfg: CollectConfig, report: CollectReport, seconds: float | None =
     )
 
 
-@guarded
 def collect(
     cfg: CollectConfig, on_episodes: Callable[[int, int], None] | None = None
 ) -> CollectReport:
     """Collect ``cfg.episodes`` expert episodes into ``cfg.out`` as shards of seeds, merged
     with lerobot's aggregation (see ``pipelines.machinery.shards``). ``on_episodes(n,
-    successes)`` is called as each shard finishes."""
+    successes)`` is called as each shard finishes. ``action_free``: collected beside the
+    output, then copied without the action column."""
+    if not cfg.action_free:
+        return _collect(cfg, on_episodes)
+    from pipelines.label import make_action_free
+
+    check_outputs([cfg.out], [])
+    hidden = replace(cfg, out=cfg.out.with_name(f".{cfg.out.name}.with-actions"), action_free=False)
+    command = command_line("collect", cfg)
+    report = _collect(hidden, on_episodes, command)
+    make_action_free(hidden.out, cfg.out, command=command)
+    shutil.rmtree(hidden.out)
+    report.out = Path(cfg.out)
+    return report
+
+
+@guarded
+def _collect(
+    cfg: CollectConfig,
+    on_episodes: Callable[[int, int], None] | None = None,
+    command: str | None = None,
+) -> CollectReport:
     started = time.perf_counter()
     seeds = cfg.episode_seeds()
     shard_size = cfg.shard_size or default_shard_size(len(seeds), max_size=20)
     fingerprint = {
         "step": "collect",
-        **{k: v for k, v in asdict(cfg).items() if k not in ("out", "executor", "resume")},
+        **options_fingerprint(cfg),
         "env": cfg.env.to_dict(),
         "shard_size": shard_size,
     }
@@ -374,7 +396,7 @@ def collect(
         plan_shards(seeds, shard_size),
         collect_shard,
         cfg,
-        lambda done, tmp: _merge(cfg, done, tmp, time.perf_counter() - started),
+        lambda done, tmp: _merge(cfg, done, tmp, time.perf_counter() - started, command),
         executor=cfg.executor,
         resume=cfg.resume,
         on_shard=(
@@ -397,7 +419,11 @@ def collect(
 
 
 def _merge(
-    cfg: CollectConfig, done: list[tuple[Shard, Path, dict]], tmp: Path, seconds: float
+    cfg: CollectConfig,
+    done: list[tuple[Shard, Path, dict]],
+    tmp: Path,
+    seconds: float,
+    command: str | None = None,
 ) -> None:
     """Shard datasets -> one dataset (videos concatenated by stream copy), extras renumbered.
     Shards whose every episode was dropped (--drop-failed) hold no dataset."""
@@ -433,4 +459,4 @@ def _merge(
         successes=sum(s["successes"] for _, _, s in done),
         dropped=sum(s.get("dropped", 0) for _, _, s in done),
     )
-    write_card(tmp, card_meta(cfg, report, seconds))
+    write_card(tmp, card_meta(cfg, report, seconds, command))

@@ -214,7 +214,7 @@ def evaluate_stages(
             out=runs / f"sim_{policy}",
             episodes=n,
             max_steps=steps,
-            workers=workers,
+            executor=ExecutorConfig(workers=workers),
             placement=PLACEMENT,
         )
         stages.done(f"eval sim {policy}", cfg.out, _sim_figure(_sim(cfg)))

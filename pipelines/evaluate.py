@@ -10,7 +10,7 @@ import json
 import math
 import shutil
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from demoforge.errors import DemoforgeError
+from demoforge.options import (
+    EPISODES,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+    render_episode_spec,
+)
 from evaluators.criteria import (
     CRITERIA,
     DEFAULT_CRITERION,
@@ -41,8 +49,15 @@ from evaluators.policies.base import (
     lerobot_config,
     needs_sim,
 )
+from evaluators.policies.registry import spec_usage
 from evaluators.rollout import Rollout, run_episode
-from evaluators.sim_env import ACTION_NAMES, SUPPORTED_ENVS, DoorEnvConfig, env_config
+from evaluators.sim_env import (
+    ACTION_NAMES,
+    PLACEMENTS,
+    SUPPORTED_ENVS,
+    DoorEnvConfig,
+    env_config,
+)
 from evaluators.stats import (
     mcnemar_exact,
     paired_counts,
@@ -52,11 +67,10 @@ from evaluators.stats import (
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import (
     DatasetView,
-    format_episode_spec,
     open_dataset,
     read_video_frames,
 )
-from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.guard import guarded
 from pipelines.machinery.policy_io import policy_paths
 from pipelines.machinery.recordings import merge_recordings
 from pipelines.machinery.shards import (
@@ -64,7 +78,9 @@ from pipelines.machinery.shards import (
     Shard,
     default_shard_size,
     plan_shards,
+    resume_option,
     run_sharded,
+    shard_size_option,
 )
 
 
@@ -72,27 +88,45 @@ class EvalError(DemoforgeError, ValueError):
     """Bad evaluation input: unknown env or criterion, missing runs, mismatched runs."""
 
 
+TRUST_REMOTE_CODE_HELP = (
+    "Let a lerobot: checkpoint's processor import the module paths it names (runs code from "
+    "the checkpoint)."
+)
+
+
 @dataclass
 class SimEvalConfig:
-    policy: str = input_path(parse=policy_paths)
-    out: Path = output_path()
-    env: str = "door"  # a SUPPORTED_ENVS name: door (robosuite Door) or cabinet (two doors)
-    episodes: int = 50
-    seed: int = 1000
-    max_steps: int = 500
-    workers: int = 1
-    success: str = DEFAULT_CRITERION
-    threshold: float = DEFAULT_THRESHOLD
-    videos: int = 0
-    rrd: bool = False
-    dataset: Path | None = input_path(
-        None
-    )  # the dataset the policy was trained on (observation layout)
-    executor: str = "local"  # where shards run: local processes or ray
-    ray_address: str | None = None
-    resume: bool = False
-    shard_size: int | None = None
-    placement: str = "default"  # placement ranges (sim_env.PLACEMENTS / CABINET_PLACEMENTS)
+    policy: str = input_path(help=f"Policy spec: {spec_usage()}.", parse=policy_paths)
+    out: Path = output_path(help="Run folder to write (must not exist).")
+    env: str = option(
+        "door",
+        "Simulation task: door (robosuite Door) or cabinet (two doors).",
+        choices=lambda: SUPPORTED_ENVS,
+    )
+    episodes: int = option(50, "Episodes, one seed each.", minimum=1)
+    seed: int = option(1000, "Seed of the first episode; episode i uses seed + i.")
+    max_steps: int = option(500, "Steps per episode at most.", minimum=1)
+    success: str = option(
+        DEFAULT_CRITERION,
+        "Success criterion: target-door (the task's: target door >= threshold of its range), "
+        "any-door, all-doors, or env (robosuite's own, hinge > 0.3 rad).",
+        choices=lambda: tuple(CRITERIA),
+    )
+    threshold: float = option(
+        DEFAULT_THRESHOLD, "Openness threshold in (0, 1] of the door criteria."
+    )
+    videos: int = option(0, "Write videos of the first K episodes.", minimum=0)
+    rrd: bool = option(False, "Also write a Rerun recording of the rollouts.")
+    dataset: Path | None = input_path(  # the dataset the policy was trained on
+        None, "Training dataset: observations follow its info.json."
+    )
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    resume: bool = resume_option()
+    shard_size: int | None = shard_size_option()
+    placement: str = option(  # sim_env.PLACEMENTS / CABINET_PLACEMENTS
+        "default", "Placement ranges: default or wide.", choices=lambda: tuple(PLACEMENTS)
+    )
+    trust_remote_code: bool = option(False, TRUST_REMOTE_CODE_HELP)
 
 
 SIM_TASKS = {
@@ -304,14 +338,14 @@ def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None 
     ``pipelines.machinery.shards``), and write the run folder. ``on_episodes(n, successes)`` is
     called as each shard finishes."""
     policy, spec = _validate_sim(cfg)
-    if cfg.workers <= 1 and cfg.executor == "local":  # shards run here: reuse the policy
+    if cfg.executor.workers <= 1 and cfg.executor.kind == "local":  # shards run here
         _WORKER.clear()
         _worker_state(cfg, policy)
     episodes = list(range(cfg.episodes))
     shard_size = cfg.shard_size or default_shard_size(len(episodes), max_size=25)
     fingerprint = {
         "step": "eval sim",
-        **{k: v for k, v in asdict(cfg).items() if k not in _NOT_IN_FINGERPRINT},
+        **options_fingerprint(cfg),
         "shard_size": shard_size,
     }
     run_sharded(
@@ -321,7 +355,7 @@ def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None 
         eval_shard,
         cfg,
         lambda done, tmp: _merge_sim(cfg, spec, done, tmp),
-        executor=ExecutorConfig(cfg.executor, cfg.workers, cfg.ray_address),
+        executor=cfg.executor,
         resume=cfg.resume,
         on_shard=(lambda _s, summary, _r: on_episodes(summary["episodes"], summary["successes"]))
         if on_episodes
@@ -330,9 +364,6 @@ def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None 
         inputs=[p for p in (cfg.dataset,) if p is not None],
     )
     return json.loads((Path(cfg.out) / "summary.json").read_text())
-
-
-_NOT_IN_FINGERPRINT = ("out", "workers", "executor", "ray_address", "resume")
 
 
 def _merge_sim(cfg: SimEvalConfig, spec: ObservationSpec, done: list, tmp: Path) -> None:
@@ -429,12 +460,16 @@ def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: Observat
 
 @dataclass
 class OfflineEvalConfig:
-    policy: str = input_path(parse=policy_paths)
-    dataset: Path = input_path()
-    out: Path = output_path()
-    episodes: list[int] | None = None
-    # score episodes the checkpoint was trained on (flagged in the summary) instead of refusing
-    allow_training_episodes: bool = False
+    policy: str = input_path(help=f"Policy spec: {spec_usage()}.", parse=policy_paths)
+    dataset: Path = input_path(help="Dataset with the held-out demonstrations.")
+    out: Path = output_path(help="Run folder to write (must not exist).")
+    episodes: list[int] | None = option(None, "Episodes to score, e.g. 15-19.", codec=EPISODES)
+    allow_training_episodes: bool = option(
+        False,
+        "Score episodes the checkpoint was trained on (flagged in the summary) instead of "
+        "refusing.",
+    )
+    trust_remote_code: bool = option(False, TRUST_REMOTE_CODE_HELP)
 
 
 @dataclass
@@ -633,9 +668,9 @@ def held_out_check(cfg: OfflineEvalConfig, view: DatasetView, episodes: list[int
     overlap = sorted(set(trained) & set(episodes))
     if overlap and not cfg.allow_training_episodes:
         raise EvalError(
-            f"{record.path}: the checkpoint was trained on episodes {format_episode_spec(overlap)} of "
+            f"{record.path}: the checkpoint was trained on episodes {render_episode_spec(overlap)} of "
             f"{cfg.dataset}, which are among the scored ones; score held-out episodes "
-            f"(not {format_episode_spec(trained)}) or pass --allow-training-episodes"
+            f"(not {render_episode_spec(trained)}) or pass --allow-training-episodes"
         )
     return {
         "checked": True,

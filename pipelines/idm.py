@@ -7,12 +7,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from labelers.idm import Episode, IDMConfig, TrainSettings, save_idm, train_idm
-from labelers.idm.infer import resize_frames
-from labelers.idm.model import resolve_device
+from demoforge.options import EPISODES, input_path, option, output_path
+from labelers.idm.settings import TrainSettings
+
+if TYPE_CHECKING:
+    from labelers.idm import Episode
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import (
     DatasetError,
@@ -20,25 +23,35 @@ from pipelines.machinery.dataset_io import (
     open_dataset,
     read_video_frames,
 )
-from pipelines.machinery.guard import guarded, input_path, output_path
-from pipelines.machinery.memory import check_memory
+from pipelines.machinery.guard import guarded
+from pipelines.machinery.memory import check_memory, max_memory_option
 
 CAMERA_PREFIX = "observation.images."
 
 
 @dataclass
 class IDMTrainConfig:
-    dataset: Path = input_path()
-    out: Path = output_path()
-    camera: str | None = None
-    frame_gap: int = 1
-    val_episodes: list[int] | None = None
-    image_size: int = 32
-    channels: int = 32
-    with_state: bool = False
+    dataset: Path = input_path(help="LeRobot dataset with actions and video.", positional=True)
+    out: Path = output_path(help="Model folder to write (must not exist).", positional=True)
+    camera: str | None = option(None, "Camera to learn from (default: the only one).")
+    frame_gap: int = option(1, "k: the model sees (o_t, o_t+k).", minimum=1)
+    val_episodes: list[int] | None = option(
+        None,
+        "Held-out validation episodes among them, e.g. 16-19 (default: the last 20%).",
+        codec=EPISODES,
+    )
+    image_size: int = option(32, "Frames are resized to this square.", minimum=8)
+    channels: int = option(32, "Convolution channels.", minimum=1)
+    with_state: bool = option(False, "Also feed observation.state of both frames.")
     settings: TrainSettings = field(default_factory=TrainSettings)
-    episodes: list[int] | None = None  # the episodes to learn from (None: every episode)
-    max_memory: int | None = None  # bytes; default: half of the machine's RAM
+    episodes: list[int] | None = option(  # None: every episode
+        None,
+        "Episodes to learn from, e.g. 0-17 (default: all); leave failed or action-free ones "
+        "out here.",
+        codec=EPISODES,
+    )
+    max_memory: int | None = max_memory_option()  # bytes; default: half of the machine's RAM
+    threads: int = option(0, "torch CPU threads (0: torch's default).", minimum=0, execution=True)
 
 
 def feature_names(view: DatasetView, key: str) -> list[str]:
@@ -76,6 +89,8 @@ def episode_frames(view: DatasetView, episode: int, camera: str, size: int) -> n
         raise DatasetError(
             f"{path}: episode {episode}: {len(frames)} video frames, metadata says {ep.length}"
         )
+    from labelers.idm.infer import resize_frames
+
     return resize_frames(frames, size)
 
 
@@ -83,6 +98,8 @@ def load_episode(
     view: DatasetView, episode: int, camera: str, size: int, with_state: bool
 ) -> Episode:
     """An episode with frames, actions and (when asked) ``observation.state``."""
+    from labelers.idm import Episode
+
     frames = episode_frames(view, episode, camera, size)
     actions = view.column(episode, "action").astype(np.float32)
     states = view.column(episode, "observation.state").astype(np.float32) if with_state else None
@@ -148,6 +165,13 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
     camera = pick_camera(view, cfg.camera)
     train_ids, val_ids = split_episodes(view, cfg.val_episodes, cfg.episodes)
     check_train_memory(cfg, view, camera, train_ids + val_ids)
+    from labelers.idm import IDMConfig, save_idm, train_idm
+    from labelers.idm.model import resolve_device
+
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.settings.device)
     settings = TrainSettings(**{**asdict(cfg.settings), "device": str(device)})
     load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731

@@ -40,9 +40,10 @@ import pyarrow.parquet as pq
 
 from demoforge.errors import DemoforgeError
 from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA
+from pipelines.commands import QUERY_FORMATS
 from pipelines.machinery.dataset_io import DatasetError, DatasetView
 
-FORMATS = ("table", "csv", "json", "parquet")
+FORMATS = QUERY_FORMATS
 EPISODE_FOLDER = re.compile(r"episode_(\d+)")
 
 

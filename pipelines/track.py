@@ -24,15 +24,24 @@ import math
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_cards.card import command_line, tool_versions
+from data_cards.card import tool_versions
 from demoforge.errors import DemoforgeError
+from demoforge.options import (
+    EPISODES,
+    NAMES,
+    command_line,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+)
 from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
@@ -43,14 +52,16 @@ from pipelines.machinery.dataset_io import (
     open_dataset,
     read_video_frames,
 )
-from pipelines.machinery.guard import check_outputs, guarded, input_path, output_path
-from pipelines.machinery.memory import check_memory
+from pipelines.machinery.guard import check_outputs, guarded
+from pipelines.machinery.memory import check_memory, max_memory_option
 from pipelines.machinery.shards import (
     ExecutorConfig,
     Shard,
     default_shard_size,
     plan_shards,
+    resume_option,
     run_sharded,
+    shard_size_option,
 )
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
@@ -64,20 +75,35 @@ class TrackError(DemoforgeError, ValueError):
 
 @dataclass
 class TrackConfig:
-    source: Path = input_path()
-    out: Path = output_path()
-    camera: str | None = None
+    source: Path = input_path(
+        help="LeRobot dataset (v3.0 or v2.1) or a folder of mp4/mkv/webm files.", positional=True
+    )
+    out: Path = output_path(help="Output folder (must not exist).", positional=True)
+    camera: str | None = option(None, "Camera stream, e.g. agentview (default: the first).")
     clips: ClipSpec = field(default_factory=ClipSpec)
-    grid: int = 20
-    margin: float | None = None
-    jitter: float = 0.0
-    backends: tuple[str, ...] = ("lk",)
-    ground_truth: str = "auto"
-    episodes: list[int] | None = None
-    shard_size: int | None = None  # videos per shard; default: about 64 shards
+    grid: int = option(20, "Queries: a grid x grid lattice on frame 0.")
+    margin: float | None = option(None, "Grid margin in pixels (default 5% of the short side).")
+    jitter: float = option(0.0, "Jitter grid points by this fraction of a cell.")
+    backends: tuple[str, ...] = option(
+        ("lk",), "Tracker backend(s), comma-separated.", flag="backend", codec=NAMES
+    )
+    ground_truth: str = option(
+        "auto",
+        "auto (when extras/ holds simulator states), on or off.",
+        choices=lambda: GROUND_TRUTH_MODES,
+    )
+    episodes: list[int] | None = option(
+        None, "Episodes (or video numbers), e.g. 0,3,5-9.", codec=EPISODES
+    )
+    shard_size: int | None = shard_size_option(help="Videos per shard; default: about 64 shards.")
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
-    resume: bool = False
-    max_memory: int | None = None  # bytes; default: half of the machine's RAM
+    resume: bool = resume_option()
+    max_memory: int | None = max_memory_option()  # bytes; default: half of the machine's RAM
+    as_features: Path | None = output_path(
+        None,
+        "Also write a copy of the dataset here with per-frame observation.tracks.<camera> and "
+        "observation.tracks_visible.<camera> of the first backend.",
+    )
 
 
 @dataclass(frozen=True)
@@ -298,13 +324,10 @@ def source_fingerprint(source: Path) -> str:
 
 def job_fingerprint(cfg: TrackConfig, job: TrackJob, shard_size: int) -> dict:
     return {
+        **options_fingerprint(cfg),
         "source": source_fingerprint(Path(cfg.source)),
         "camera": job.camera,
         "episodes": sorted(job.videos),
-        "clips": asdict(cfg.clips),
-        "grid": cfg.grid,
-        "margin": cfg.margin,
-        "jitter": cfg.jitter,
         "backends": {b: make_tracker(b).options() for b in cfg.backends},
         "ground_truth": job.ground_truth,
         "shard_size": shard_size,
@@ -592,7 +615,7 @@ def track_card(cfg: TrackConfig, job: TrackJob, summary: dict, fingerprint_: dic
         "",
         "## Provenance",
         "",
-        f"- command: `{command_line()}`",
+        f"- command: `{command_line('track', cfg)}`",
         f"- input: {fingerprint_['source']}",
         f"- parameters: `{json.dumps({k: v for k, v in fingerprint_.items() if k != 'source'}, default=str)}`",
         f"- versions: {json.dumps(tool_versions())}",

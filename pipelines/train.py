@@ -7,6 +7,7 @@ explicitly override it, and any other field of the policy's lerobot config passe
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -14,13 +15,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from demoforge.errors import OptionError
+from demoforge.options import EPISODES, KEY_VALUES, input_path, option, output_path
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import VIDEO_BACKEND
-from pipelines.machinery.guard import guarded, input_path, output_path
+from pipelines.machinery.guard import guarded
 
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 NO_NETWORK = {"pretrained_backbone_weights": None}  # never fetch ImageNet weights
@@ -70,19 +72,53 @@ class TrainError(RuntimeError):
 
 @dataclass
 class TrainConfig:
-    dataset: Path = input_path()
-    out: Path = output_path()
-    preset: str = "tiny-act"
-    policy: str | None = None  # None: the preset's
-    steps: int | None = None
-    batch_size: int | None = None
-    seed: int = 0
-    episodes: list[int] | None = None  # None: every episode
-    threads: int = 1  # torch threads of the training process
-    cache_items: bool = True  # a state-only dataset's items kept in memory (machinery.cached_items)
-    policy_kwargs: dict = field(default_factory=dict)  # over the preset's
+    dataset: Path = input_path(help="LeRobot v3.0 dataset to train on.", positional=True)
+    out: Path = output_path(
+        help="Folder to write; the checkpoint lands in OUT/pretrained_model.", positional=True
+    )
+    preset: str = option(
+        "tiny-act",
+        "Training recipe: "
+        + "; ".join(
+            f"{name}: {p.policy}, {p.steps} steps, batch {p.batch_size} ({p.doc})"
+            for name, p in PRESETS.items()
+        ),
+        choices=lambda: tuple(PRESETS),
+    )
+    policy: str | None = option(None, "LeRobot policy type (default: the preset's).")
+    steps: int | None = option(None, "Optimiser steps (default: the preset's).", minimum=1)
+    batch_size: int | None = option(None, "Batch size (default: the preset's).", minimum=1)
+    seed: int = option(0, "Training seed.")
+    episodes: list[int] | None = option(  # None: every episode
+        None, "Training episodes, e.g. 0-15.", codec=EPISODES
+    )
+    threads: int = option(
+        1,
+        "torch threads of the training process. One is fastest on a shared machine (0.13 s a "
+        "tiny-ACT step, against 1-2 s with every thread); two one-thread trainings can run side "
+        "by side on two cores.",
+        minimum=1,
+        execution=True,
+    )
+    # a state-only dataset's items kept in memory (machinery.cached_items): the same checkpoint
+    cache_items: bool = option(True, cli=False, execution=True)
+    lr: float | None = option(None, "Learning rate (policy.optimizer_lr).", minimum=0)
+    chunk_size: int | None = option(None, "Actions predicted per call.", minimum=1)
+    n_action_steps: int | None = option(
+        None, "Actions executed per call (<= chunk size).", minimum=1
+    )
+    dim_model: int | None = option(None, "Transformer width (ACT).", minimum=1)
+    vae: bool | None = option(None, "ACT's VAE objective.")
+    policy_kwargs: dict = option(  # over the preset's and the named options above
+        default_factory=dict,
+        help="Any field of the policy's lerobot config, KEY=VALUE (repeatable).",
+        flag="policy_option",
+        codec=KEY_VALUES,
+    )
 
     def __post_init__(self) -> None:
+        if self.lr is not None and not math.isfinite(self.lr):
+            raise OptionError(f"--lr must be a finite number, got {self.lr}")
         if self.preset not in PRESETS:
             raise OptionError(f"unknown preset {self.preset!r}; choose {', '.join(PRESETS)}")
         if self.threads < 1:
@@ -97,8 +133,19 @@ class TrainConfig:
             policy,
             self.steps or preset.steps,
             self.batch_size or preset.batch_size,
-            {**NO_NETWORK, **kwargs, **self.policy_kwargs},
+            {**NO_NETWORK, **kwargs, **self.named_policy_kwargs(), **self.policy_kwargs},
         )
+
+    def named_policy_kwargs(self) -> dict:
+        """The policy fields given by name (``--lr``, ``--chunk-size``, ...)."""
+        named = {
+            "optimizer_lr": self.lr,
+            "chunk_size": self.chunk_size,
+            "n_action_steps": self.n_action_steps,
+            "dim_model": self.dim_model,
+            "use_vae": self.vae,
+        }
+        return {k: v for k, v in named.items() if v is not None}
 
 
 def policy_fields(policy: str) -> set[str]:

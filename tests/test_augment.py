@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from demoforge.errors import OptionError
+from demoforge.options import parse_episode_spec, render_episode_spec
 from evaluators.sim_env import DoorEnvConfig, make_door_env
 from extractors.episode_features import Overrides
 from extractors.handle_features import HANDLE_FEATURE_NAMES
 from extractors.scene import read_model_xml
 from pipelines.augment import AugmentConfig, augment
-from pipelines.cli.types import SpecError, parse_episode_spec
 from pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from pipelines.machinery.shards import ShardError
 from tests.test_dataset_io import make_v21_copy
@@ -149,9 +150,11 @@ def test_v21_input_becomes_v30_output(door_dataset, tmp_path):
 
 def test_parse_episode_spec():
     assert parse_episode_spec("0,3,5-9") == [0, 3, 5, 6, 7, 8, 9]
+    assert render_episode_spec([9, 0, 3, 5, 6, 7, 8]) == "0,3,5-9"
+    assert parse_episode_spec(render_episode_spec([1, 2, 4, 10, 11, 12])) == [1, 2, 4, 10, 11, 12]
     assert parse_episode_spec(None) is None
     for bad in ("3-1", "abc", "-1", "1-", "1-3-5"):
-        with pytest.raises(SpecError, match="bad episode spec"):
+        with pytest.raises(OptionError, match="bad episode spec"):
             parse_episode_spec(bad)
 
 

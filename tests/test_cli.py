@@ -75,7 +75,7 @@ def test_messages_stay_one_line_whatever_the_terminal_width(door_dataset, tmp_pa
 def test_unknown_env_is_a_clear_error(tmp_path):
     result = runner.invoke(app, ["collect", "--env", "kitchen", "--out", str(tmp_path / "x")])
     assert result.exit_code == 2
-    assert "unknown env 'kitchen'" in result.output
+    assert "'kitchen' is not one of 'door', 'cabinet'" in " ".join(result.output.split())
     assert not (tmp_path / "x").exists()
 
 

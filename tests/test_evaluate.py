@@ -20,6 +20,7 @@ from pipelines.evaluate import (
     eval_offline,
     eval_sim,
 )
+from pipelines.machinery.shards import ExecutorConfig
 from pipelines.train import TrainConfig, train_policy
 
 
@@ -62,7 +63,15 @@ def test_worker_count_does_not_change_results(tmp_path):
     tables = []
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
-        eval_sim(SimEvalConfig(policy="random", out=out, episodes=4, max_steps=30, workers=workers))
+        eval_sim(
+            SimEvalConfig(
+                policy="random",
+                out=out,
+                episodes=4,
+                max_steps=30,
+                executor=ExecutorConfig(workers=workers),
+            )
+        )
         tables.append(pq.read_table(out / "episodes.parquet").drop_columns(["wall_time_s"]))
     assert tables[0].equals(tables[1])
 

@@ -88,4 +88,4 @@ def test_collect_action_free_with_a_visual_shift(tmp_path):
     )
     assert not list(tmp_path.glob(".af*"))  # the with-actions copy is gone
     bad = runner.invoke(app, ["collect", "--out", str(tmp_path / "x"), "--visual-shift", "fog"])
-    assert bad.exit_code == 2 and "unknown visual shift" in bad.output
+    assert bad.exit_code == 2 and "'fog' is not one of 'none'" in " ".join(bad.output.split())

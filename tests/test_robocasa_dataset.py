@@ -164,7 +164,7 @@ def test_handle_point_option_picks_the_site_or_the_body(robocasa, concatenated, 
         np.testing.assert_allclose(gap, BAR_OFFSET_M, atol=1e-6)  # behind the bar, every frame
         assert f"--handle-point {point}" in (out / "README.md").read_text()
     bad = runner.invoke(app, ["augment", str(robocasa), str(tmp_path / "x"), "--handle-point", "y"])
-    assert bad.exit_code == 2 and "--handle-point 'y'" in bad.output
+    assert bad.exit_code == 2 and "'y' is not one of 'auto'" in " ".join(bad.output.split())
 
 
 def test_fidelity_is_checked_on_the_robocasa_state_layout(concatenated):

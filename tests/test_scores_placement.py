@@ -34,5 +34,6 @@ def test_unknown_placement_is_a_clear_error(tmp_path):
         app,
         ["eval", "sim", "--policy", "zero", "--out", str(tmp_path / "r"), "--placement", "huge"],
     )
-    assert result.exit_code == 2 and "unknown placement 'huge'" in result.output
+    assert result.exit_code == 2
+    assert "'huge' is not one of 'default', 'wide'" in " ".join(result.output.split())
     assert not (tmp_path / "r").exists()

@@ -63,7 +63,8 @@ def test_unknown_policy_option_is_refused_before_training(door_dataset, tmp_path
     assert "act has no option dim_modle" in result.output
     assert not out.exists()
     result = runner.invoke(app, ["train", str(door_dataset), str(out), "--preset", "fast"])
-    assert result.exit_code == 2 and "unknown preset 'fast'" in result.output
+    assert result.exit_code == 2
+    assert "'fast' is not one of 'tiny-act'" in " ".join(result.output.split())
 
 
 def test_threads_and_log_progress(tmp_path):

@@ -1,25 +1,34 @@
-"""UniPi's inverse-dynamics model: architecture, training on arrays, save/load, labeling."""
+"""UniPi's inverse-dynamics model: architecture, training on arrays, save/load, labeling.
 
-from labelers.idm.infer import VideoTooShortError, combine_windows, label_video
-from labelers.idm.io import IDMLoadError, LoadedIDM, load_idm, save_idm
-from labelers.idm.metrics import action_metrics
-from labelers.idm.model import IDMConfig, InverseDynamicsModel, Normalisation, build_model
-from labelers.idm.train import Episode, TrainSettings, train_idm
+The names load on first use (PEP 562), so that ``labelers.idm.settings`` (the training
+options, read by the command line) imports without torch."""
 
-__all__ = [
-    "Episode",
-    "IDMConfig",
-    "IDMLoadError",
-    "InverseDynamicsModel",
-    "LoadedIDM",
-    "Normalisation",
-    "TrainSettings",
-    "VideoTooShortError",
-    "action_metrics",
-    "build_model",
-    "combine_windows",
-    "label_video",
-    "load_idm",
-    "save_idm",
-    "train_idm",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "VideoTooShortError": "infer",
+    "combine_windows": "infer",
+    "label_video": "infer",
+    "IDMLoadError": "io",
+    "LoadedIDM": "io",
+    "load_idm": "io",
+    "save_idm": "io",
+    "action_metrics": "metrics",
+    "IDMConfig": "model",
+    "InverseDynamicsModel": "model",
+    "Normalisation": "model",
+    "build_model": "model",
+    "Episode": "train",
+    "train_idm": "train",
+    "TrainSettings": "settings",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'labelers.idm' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"labelers.idm.{_EXPORTS[name]}"), name)

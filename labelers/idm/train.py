@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -13,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from demoforge.errors import InputError, OptionError
+from demoforge.errors import InputError
 from labelers.idm.infer import frames_to_tensor, label_video, resize_frames
 from labelers.idm.metrics import action_metrics
 from labelers.idm.model import (
@@ -22,7 +21,9 @@ from labelers.idm.model import (
     Normalisation,
     build_model,
     discrete_action_values,
+    resolve_device,
 )
+from labelers.idm.settings import TrainSettings
 
 
 @dataclass
@@ -37,25 +38,6 @@ class Episode:
     frames: np.ndarray
     actions: np.ndarray
     states: np.ndarray | None = None
-
-
-@dataclass
-class TrainSettings:
-    steps: int = 2000
-    batch: int = 32
-    lr: float = 1e-4
-    warmup_steps: int = 200
-    grad_clip: float = 1.0
-    val_every: int = 250
-    seed: int = 0
-    ensemble: int = 1
-    device: str = "cpu"
-    shift: int = 0  # random-shift augmentation: frames moved by up to this many px (DrQ)
-
-    def __post_init__(self) -> None:
-        for name, value in (("--lr", self.lr), ("grad_clip", self.grad_clip)):
-            if not (math.isfinite(value) and value > 0):
-                raise OptionError(f"{name} must be a finite number > 0, got {value}")
 
 
 @dataclass
@@ -174,7 +156,7 @@ def train_member(
 ) -> tuple[dict[str, torch.Tensor], dict, list[dict]]:
     """Train one model; returns its best state (lowest validation MSE), that state's
     validation metrics and the log rows."""
-    device = torch.device(settings.device)
+    device = resolve_device(settings.device)
     model = build_model(cfg, seed).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
     warmup = max(1, settings.warmup_steps)
@@ -232,7 +214,7 @@ def train_idm(
     _check_episodes(val, cfg, "validation")
     cfg = fit_normalisation(cfg, train)
     cfg = dataclasses.replace(cfg, ensemble=settings.ensemble)
-    device = torch.device(settings.device)
+    device = resolve_device(settings.device)
     windows = _Windows(train, cfg, device)
     states, members, log = [], [], []
     for i in range(settings.ensemble):

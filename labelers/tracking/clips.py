@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from demoforge.errors import DemoforgeError
+from demoforge.options import option
 
 
 class ClipError(DemoforgeError, ValueError):
@@ -25,9 +26,11 @@ class ClipSpec:
     back to back); a video shorter than ``clip_seconds`` but at least ``min_seconds`` long
     gives one clip of its whole length; a shorter one gives none."""
 
-    clip_seconds: float = 4.5
-    stride_seconds: float | None = None
-    min_seconds: float = 4.0
+    clip_seconds: float = option(4.5, "Clip length in seconds.")
+    stride_seconds: float | None = option(
+        None, "Seconds between clip starts (default: clip length)."
+    )
+    min_seconds: float = option(4.0, "Videos shorter than this give no clip (they are counted).")
 
     def __post_init__(self) -> None:
         for name in ("clip_seconds", "stride_seconds", "min_seconds"):

@@ -14,7 +14,7 @@ import hashlib
 import json
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
-from demoforge.errors import DemoforgeError, VideoDecodeError
+from demoforge.errors import DemoforgeError, OptionError, VideoDecodeError
+from demoforge.options import (
+    EPISODE_LIST,
+    EPISODES,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+    render_episode_spec,
+)
 from pipelines.cards import write_card
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import (
@@ -30,14 +39,20 @@ from pipelines.machinery.dataset_io import (
     DatasetView,
     dataset_fingerprint,
     episode_meta_files,
-    format_episode_spec,
     load_lerobot,
     open_dataset,
     read_video_frames,
 )
-from pipelines.machinery.guard import guard_paths, guarded, input_path, output_path
-from pipelines.machinery.memory import check_memory
-from pipelines.machinery.shards import ExecutorConfig, Shard, plan_shards, run_sharded
+from pipelines.machinery.guard import guard_paths, guarded
+from pipelines.machinery.memory import check_memory, max_memory_option
+from pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    plan_shards,
+    resume_option,
+    run_sharded,
+    shard_size_option,
+)
 from pipelines.sources.labels import ACTION_STD
 
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
@@ -144,15 +159,16 @@ def _drop_episode_stats(root: Path, key: str) -> None:
             pq.write_table(table.drop_columns(drop), path)
 
 
-def make_action_free(dataset: Path, out: Path) -> Path:
+def make_action_free(dataset: Path, out: Path, command: str | None = None) -> Path:
     """Write ``out``: a copy of ``dataset`` without its ``action`` column, through lerobot's
     ``dataset_tools.remove_feature`` (videos copied, not re-encoded), with ``extras/`` copied and
-    the true actions in ``out/ground_truth/actions.parquet``."""
+    the true actions in ``out/ground_truth/actions.parquet``. ``command``: the provenance
+    command of the copy (default: this process's command line)."""
     with guard_paths([Path(out)], [Path(dataset)]):
-        return _make_action_free(Path(dataset), Path(out))
+        return _make_action_free(Path(dataset), Path(out), command)
 
 
-def _make_action_free(dataset: Path, out: Path) -> Path:
+def _make_action_free(dataset: Path, out: Path, command: str | None) -> Path:
     from lerobot.datasets.dataset_tools import remove_feature
 
     from pipelines.idm import feature_names
@@ -180,7 +196,7 @@ def _make_action_free(dataset: Path, out: Path) -> Path:
             meta.provenance.append(
                 ProvenanceStep(
                     step="action-free",
-                    command=command_line(),
+                    command=command or command_line(),
                     parameters={"removed": ["action"], "ground_truth": str(GROUND_TRUTH)},
                     input_fingerprint=dataset_fingerprint(dataset),
                 )
@@ -207,21 +223,35 @@ class LabelJob:
     annotated: tuple[int, ...] = ()  # episodes that keep their recorded (ground-truth) actions
 
 
+DEVICES = ("auto", "cpu", "cuda")
+DEVICE_HELP = "auto (CUDA when present), cpu or cuda."
+
+
 @dataclass
 class LabelConfig:
-    source: Path = input_path()
-    out: Path = output_path()
-    idm: Path = input_path()
-    camera: str | None = None
-    device: str = "cpu"
+    source: Path = input_path(
+        help="Action-free LeRobot dataset, or a folder of .mp4 files.", positional=True
+    )
+    out: Path = output_path(
+        help="Labeled dataset to write (v3.0; must not exist).", positional=True
+    )
+    idm: Path = input_path(help="Model folder written by idm train.")
+    camera: str | None = option(None, "Source camera (must be the model's; default: it).")
+    device: str = option("auto", DEVICE_HELP, choices=lambda: DEVICES, execution=True)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
-    resume: bool = False
-    shard_size: int = 4
-    threads: int = 0
-    # Episodes that keep their recorded actions (read from the source's ground_truth/)
-    # instead of labels: the annotated part of a UniPi-style mix of annotated + labeled data.
-    annotated: list[int] = field(default_factory=list)
-    max_memory: int | None = None  # bytes; default: half of the machine's RAM
+    resume: bool = resume_option()
+    shard_size: int = shard_size_option(4, "Episodes per shard.")
+    threads: int = option(
+        0, "torch CPU threads per worker (0: torch's default).", minimum=0, execution=True
+    )
+    # the annotated part of a UniPi-style mix of annotated + labeled data
+    annotated: list[int] = option(
+        default_factory=list,
+        help="Episodes that keep their recorded actions (from SOURCE's ground_truth/) instead "
+        "of labels, e.g. 0-17: annotated + labeled data for training a policy.",
+        codec=EPISODE_LIST,
+    )
+    max_memory: int | None = max_memory_option()  # bytes; default: half of the machine's RAM
 
 
 _MODELS: dict[tuple[str, str], object] = {}
@@ -354,7 +384,7 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
         "`action` is a model's label, not a recorded command; see the IDM's validation "
         "metrics in the provenance."
         + (
-            f" Episodes {format_episode_spec(sorted(cfg.annotated))} are annotated: they keep their recorded actions."
+            f" Episodes {render_episode_spec(sorted(cfg.annotated))} are annotated: they keep their recorded actions."
             if cfg.annotated
             else ""
         )
@@ -574,7 +604,10 @@ def label(
     from labelers.idm.model import resolve_device
 
     device = str(resolve_device(cfg.device))
-    cfg = LabelConfig(**{**cfg.__dict__, "device": device})
+    executor = cfg.executor
+    if device.startswith("cuda") and executor.kind == "ray":  # one GPU per shard
+        executor = replace(executor, gpus_per_shard=1.0)
+    cfg = replace(cfg, device=device, executor=executor)
     loaded = load_idm(Path(cfg.idm))  # validates the folder before any shard runs
     job, items, source_fp = _plan_source(cfg, loaded)
     check_label_memory(cfg, loaded.cfg, job, items)
@@ -586,6 +619,7 @@ def label(
         "idm": _model_digest(cfg.idm),
         "camera": job.camera,
         "kind": "label",
+        **options_fingerprint(cfg),
         "annotated": sorted(cfg.annotated),
     }
 
@@ -649,15 +683,49 @@ def execute_for(env_cfg, policy, steps: int) -> dict:
 
 @dataclass
 class ScoreConfig:
-    labeled: Path = input_path()
-    ground_truth: Path = input_path(parse=ground_truth_paths)
-    out: Path = output_path()
-    sim: bool = False
-    workers: int = 1
-    bootstrap: int = 1000
-    seed: int = 0
-    episodes: list[int] | None = None  # the episodes to score (None: every labeled one)
-    follow_idm: Path | None = input_path(None)  # with sim: also follow each video with it
+    labeled: Path = input_path(help="Dataset written by label.", positional=True)
+    ground_truth: Path = input_path(
+        help="ground_truth/actions.parquet, or the action-free dataset.", parse=ground_truth_paths
+    )
+    out: Path | None = output_path(None, "Score folder (default: LABELED_score next to LABELED).")
+    sim: bool = option(False, "Also execute labeled, true and zero actions in simulation.")
+    workers: int = option(1, "Processes for --sim.", minimum=1, execution=True)
+    bootstrap: int = option(1000, cli=False)
+    seed: int = option(0, cli=False)
+    episodes: list[int] | None = option(  # None: every labeled one
+        None,
+        "Episodes to score, e.g. 18-36 (default: all): leave out annotated or failed ones.",
+        codec=EPISODES,
+    )
+    follow: bool = option(
+        False,
+        "With --sim: also execute each video with the IDM closed-loop (UniPi): at every step it "
+        "sees the live frame and the video's next frame.",
+    )
+    follow_idm: Path | None = input_path(  # given: follow each video with it (implies follow)
+        None, "IDM for --follow (default: the one the card says labeled LABELED).", flag="idm"
+    )
+
+    def __post_init__(self) -> None:
+        if self.out is None:
+            self.out = Path(self.labeled).with_name(f"{Path(self.labeled).name}_score")
+        if (self.follow or self.follow_idm is not None) and not self.sim:
+            raise OptionError("--follow executes videos in simulation: add --sim")
+
+    def following(self) -> Path | None:
+        """The IDM that follows each video, or None."""
+        if self.follow_idm is not None or not self.follow:
+            return self.follow_idm
+        return labeling_idm(Path(self.labeled))
+
+
+def labeling_idm(labeled: Path) -> Path:
+    """The IDM folder that the card of ``labeled`` says labeled it."""
+    meta = read_card_meta(labeled)
+    steps = [p for p in (meta.provenance if meta else []) if p.step == "label"]
+    if not steps or not steps[-1].parameters.get("idm"):
+        raise OptionError(f"{labeled}: the card names no IDM that labeled it; pass --idm MODEL")
+    return Path(steps[-1].parameters["idm"])
 
 
 def bootstrap_intervals(
@@ -921,7 +989,7 @@ def score_labels(cfg: ScoreConfig) -> dict:
         "diagnostics": _diagnostic_summary(rows),
     }
     if cfg.sim:
-        sim = _sim_scores(view, pairs, gt, cfg.workers, cfg.follow_idm)
+        sim = _sim_scores(view, pairs, gt, cfg.workers, cfg.following())
         for row in rows:
             row.update(sim[row["episode"]])
         summary["sim"] = _sim_summary(sim)

@@ -165,7 +165,7 @@ def _train_and_score(cfg: DownstreamConfig, root: Path, data: dict) -> dict[str,
                 episodes=cfg.eval_seeds,
                 seed=cfg.eval_seed,
                 max_steps=cfg.eval_max_steps,
-                workers=cfg.executor.workers,
+                executor=ExecutorConfig(workers=cfg.executor.workers),
                 placement=cfg.placement,
                 dataset=path,
             )

@@ -621,15 +621,3 @@ def _av_reason(exc: BaseException) -> str:
     if isinstance(exc, IndexError):
         return "no video stream"
     return getattr(exc, "strerror", None) or str(exc)
-
-
-def format_episode_spec(episodes: list[int]) -> str:
-    """``0-3,7`` for [0, 1, 2, 3, 7] (ascending): the form ``--episodes`` parses."""
-    parts, start = [], None
-    for i, ep in enumerate(episodes):
-        if start is None:
-            start = ep
-        if i + 1 == len(episodes) or episodes[i + 1] != ep + 1:
-            parts.append(str(start) if start == ep else f"{start}-{ep}")
-            start = None
-    return ",".join(parts)

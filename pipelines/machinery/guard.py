@@ -20,11 +20,14 @@ import functools
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import MISSING, field, fields, is_dataclass
+from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
 from demoforge.errors import DemoforgeError, os_error_message
+from demoforge.options import INPUT, OUTPUT, ROLE
+from demoforge.options import input_path as input_path
+from demoforge.options import output_path as output_path
 from pipelines.machinery.atomic import (
     LEFTOVER_KINDS,
     OWNER_FILE,
@@ -35,9 +38,6 @@ from pipelines.machinery.atomic import (
     leftovers,
     owner,
 )
-
-ROLE = "role"
-INPUT, OUTPUT = "input", "output"
 
 
 class OutputPathError(DemoforgeError, NotADirectoryError):
@@ -50,16 +50,6 @@ class OutputWriteError(DemoforgeError):
 
 class OutputLockedError(DemoforgeError, FileExistsError):
     """Another run holds the lock of the output."""
-
-
-def input_path(default: Any = MISSING, parse: Callable[[Any], list[Path]] | None = None) -> Any:
-    """A config field read by the command; ``parse`` maps a value (a policy spec) to paths."""
-    return field(default=default, metadata={ROLE: INPUT, "parse": parse})
-
-
-def output_path(default: Any = MISSING) -> Any:
-    """A config field the command writes (a folder or a file)."""
-    return field(default=default, metadata={ROLE: OUTPUT})
 
 
 def declared_paths(cfg: Any) -> tuple[list[Path], list[Path]]:

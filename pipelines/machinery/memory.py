@@ -9,6 +9,7 @@ import os
 import re
 
 from demoforge.errors import MemoryBudgetError, OptionError
+from demoforge.options import Codec, option
 
 DEFAULT_FRACTION = 0.5
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([kmgt]?)i?b?\s*$", re.IGNORECASE)
@@ -29,6 +30,18 @@ def parse_memory(text: str | None) -> int | None:
     if value < 1:
         raise OptionError(f"--max-memory {text!r}: expected a size such as 8G, 512M or 1.5GiB")
     return int(value)
+
+
+MAX_MEMORY_HELP = (
+    "Memory budget, e.g. 8G: work whose estimated peak is above it is refused before it starts "
+    "(default: half of this machine's RAM)."
+)
+MEMORY = Codec(parse_memory, str, "SIZE")  # bytes on the command line as a size
+
+
+def max_memory_option() -> int | None:
+    """The ``max_memory`` field (bytes; None: half of the machine's RAM) of a config."""
+    return option(None, MAX_MEMORY_HELP, codec=MEMORY)
 
 
 def format_bytes(n: float) -> str:

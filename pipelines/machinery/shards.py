@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
+from demoforge.options import option
 from pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
@@ -115,10 +116,24 @@ class ExecutorConfig:
     """Where shards run. ``local``: this process (``workers == 1``) or ``workers`` spawned
     processes; ``ray``: a Ray cluster at ``ray_address``, or a local one with ``workers`` CPUs."""
 
-    kind: str = "local"
-    workers: int = 1
-    ray_address: str | None = None
-    gpus_per_shard: float = 0.0
+    kind: str = option(
+        "local",
+        "Where shards run: local (spawned processes) or ray.",
+        flag="executor",
+        choices=lambda: EXECUTORS,
+        execution=True,
+    )
+    workers: int = option(
+        1, "Worker processes (local) or CPUs of a local Ray.", minimum=1, execution=True
+    )
+    ray_address: str | None = option(
+        None,
+        "Ray cluster to connect to: HOST:PORT (its GCS, e.g. head:6379), auto (the one this "
+        "machine runs) or ray://HOST:10001 (Ray Client: needs ray[client], not installed by "
+        "demoforge); without it, --executor ray starts a local Ray with --workers CPUs.",
+        execution=True,
+    )
+    gpus_per_shard: float = option(0.0, cli=False, execution=True)
 
     def __post_init__(self) -> None:
         if self.kind not in EXECUTORS:
@@ -128,6 +143,23 @@ class ExecutorConfig:
         if self.ray_address is not None and self.kind != "ray":
             raise OptionError(f"--ray-address {self.ray_address}: add --executor ray")
         check_ray_address(self.ray_address)
+
+
+RESUME_HELP = (
+    "Continue an interrupted run: finished shards of the same input and options are kept; "
+    "other work is refused, naming what differs."
+)
+SHARD_SIZE_HELP = "Items (episodes, seeds) per shard; default: about 64 shards."
+
+
+def resume_option() -> bool:
+    """The ``resume`` field of a sharded command's config."""
+    return option(False, RESUME_HELP, execution=True)
+
+
+def shard_size_option(default: int | None = None, help: str = SHARD_SIZE_HELP) -> int | None:
+    """The ``shard_size`` field of a sharded command's config."""
+    return option(default, help, minimum=1)
 
 
 def fingerprint_digest(fingerprint: dict) -> str:
