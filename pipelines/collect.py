@@ -72,16 +72,16 @@ _TASK_TEXTS: dict[str, dict[str, str]] = {
 @dataclass
 class CollectConfig:
     out: Path = output_path(help="Output dataset folder (must not exist).")
-    env: DoorEnvConfig = option(
-        default_factory=DoorEnvConfig,
-        help="Simulation task: door (robosuite Door) or cabinet (two-door cabinet).",
-        variants=ENV_CONFIGS,
-    )
     episodes: int = option(20, "Number of episodes (one seed each).", minimum=1)
     seed: int = option(0, "Seed of the first episode; episode i uses seed + i.")
     max_steps: int = option(300, "Frames per episode at most.", minimum=1)
     settle_steps: int = option(
         10, "Frames recorded after success before the episode ends.", minimum=1
+    )
+    env: DoorEnvConfig = option(
+        default_factory=DoorEnvConfig,
+        help="Simulation task: door (robosuite Door) or cabinet (two-door cabinet).",
+        variants=ENV_CONFIGS,
     )
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     resume: bool = resume_option()

@@ -357,7 +357,8 @@ def test_blind_source_as_environment_state_without_videos(door_dataset, tmp_path
     item = ds[5]
     np.testing.assert_allclose(item["observation.environment_state"], item["observation.state"][:3])
     card = (out / "README.md").read_text()
-    assert "demoforge augment" in card and "--features eef --no-videos" in card
+    command = next(line for line in card.splitlines() if "`demoforge augment " in line)
+    assert "--features eef" in command and "--no-videos" in command
     assert "--as-environment-state" in card and "duration:" in card
 
 

@@ -422,5 +422,10 @@ def test_the_command_lines_own_usage_errors_are_no_bugs(door_dataset, tmp_path, 
     ):
         result = runner.invoke(app, args)
         assert result.exit_code == 2, result.output
-        assert "internal error" not in result.output and "Usage: demoforge" in result.output
+        assert "internal error" not in result.output
+        assert (
+            result.output.startswith("error: ")
+            and f"(see demoforge {args[0]} --help)" in result.output
+        )
+        assert len(result.output.strip().splitlines()) == 1, result.output  # one line, no box
     assert not (tmp_path / "logs").exists()

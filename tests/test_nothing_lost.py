@@ -179,7 +179,7 @@ def test_outputs_inside_inputs_are_refused(ds, tmp_path):
     assert_refused(demoforge(*actions, "--out", truth / "score"), "lies inside the input")
     tracks = tmp_path / "tracks"
     result = demoforge("track", ds, tracks, "--as-features", tracks / "feat")
-    assert_refused(result, "lies inside the input")
+    assert_refused(result, "the other output")
     assert not tracks.exists()
     assert tree_hash(ds) == before and tree_hash(truth) == truth_before
 

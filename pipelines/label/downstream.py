@@ -79,9 +79,9 @@ def _record(cfg: DownstreamConfig, root: Path) -> CollectReport:
     env = DoorEnvConfig(placement=cfg.placement, image_size=cfg.image_size, cameras=(cfg.camera,))
     report = collect(
         CollectConfig(
-            root / "videos",
-            cfg.seeds,
-            0,
+            out=root / "videos",
+            episodes=cfg.seeds,
+            seed=0,
             max_steps=cfg.max_steps,
             env=env,
             executor=cfg.executor,

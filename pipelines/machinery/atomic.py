@@ -90,21 +90,22 @@ class OverlapError(DemoforgeError, ValueError):
     """An output would be written inside an input, or an input lies inside the output."""
 
 
-def check_disjoint(out: Path, inputs: list[Path]) -> None:
+def check_disjoint(out: Path, inputs: list[Path], kind: str = "input") -> None:
     """Refuse an ``out`` that is an input, lies inside one, or contains one (before any work:
-    a run writes ``out``'s temporary siblings next to it, so inside means inside)."""
+    a run writes ``out``'s temporary siblings next to it, so inside means inside). ``kind``
+    names what the other paths are in the message (``"input"``, ``"other output"``)."""
     out_resolved = Path(out).resolve()
     for source in inputs:
         source_resolved = Path(source).resolve()
         if out_resolved == source_resolved:
-            raise OverlapError(f"{out}: the output is the input {source}; choose another output")
+            raise OverlapError(f"{out}: the output is the {kind} {source}; choose another output")
         if out_resolved.is_relative_to(source_resolved):
             raise OverlapError(
-                f"{out}: the output lies inside the input {source}; choose a folder outside it"
+                f"{out}: the output lies inside the {kind} {source}; choose a folder outside it"
             )
         if source_resolved.is_relative_to(out_resolved):
             raise OverlapError(
-                f"{out}: the output would contain the input {source}; choose another output"
+                f"{out}: the output would contain the {kind} {source}; choose another output"
             )
 
 

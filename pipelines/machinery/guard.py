@@ -87,10 +87,11 @@ def _working_folder_of(source: Path, out: Path) -> bool:
 
 def check_outputs(outputs: Iterable[Path], inputs: Sequence[Path], may_exist: bool = False) -> None:
     """Refuse (before any work) outputs that overlap an input or, unless ``may_exist``, exist."""
-    inputs = [Path(p) for p in inputs]
-    for out in map(Path, outputs):
+    inputs, outputs = [Path(p) for p in inputs], [Path(p) for p in outputs]
+    for i, out in enumerate(outputs):
         check_parent_folders(out)
         check_disjoint(out, inputs)
+        check_disjoint(out, outputs[:i] + outputs[i + 1 :], "other output")
         for source in inputs:
             if _working_folder_of(source, out):
                 raise OverlapError(
