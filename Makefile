@@ -55,9 +55,9 @@ test: setup browser
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/pytest
 
-# docs/cli.md's reference, regenerated from the configs' option declarations
+# docs/cli.md's reference and docs/extending.md's plug-in lists, from the configs and registries
 docs: setup
-	$(PY) -m pipelines.cli.reference docs/cli.md
+	$(PY) -m pipelines.cli.reference docs/cli.md docs/extending.md
 
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

@@ -22,6 +22,7 @@ import jinja2
 import yaml
 
 from evaluators.criteria import DEFAULT_THRESHOLD
+from extractors.state_layout import declared_names
 
 CARD_META = Path("meta") / "demoforge.json"
 _TEMPLATE = Path(__file__).parent / "templates" / "dataset_card.md"
@@ -238,9 +239,7 @@ def render_card(
     features = []
     for key, spec in info["features"].items():
         doc = meta.feature_docs.get(key, FeatureDoc())
-        names = spec.get("names")
-        if isinstance(names, dict):
-            names = next(iter(names.values()), None)
+        names = declared_names(spec)
         features.append(
             {
                 "key": key,

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from demoforge.errors import OptionError
+from demoforge.registry import Registry
 
 DEFAULT_CRITERION = "target-door"
 DEFAULT_THRESHOLD = 0.9  # fraction of the hinge range
@@ -32,7 +33,16 @@ class DoorStatus:
     env_success: bool
 
 
-Criterion = Callable[[DoorStatus, float], bool]
+@dataclass(frozen=True)
+class Criterion:
+    """A success criterion: ``check(status, threshold) -> success`` of one step, and whether
+    it reads the threshold."""
+
+    check: Callable[[DoorStatus, float], bool]
+    uses_threshold: bool = True
+
+    def __call__(self, status: DoorStatus, threshold: float) -> bool:
+        return self.check(status, threshold)
 
 
 def env_success(status: DoorStatus, threshold: float) -> bool:
@@ -55,21 +65,21 @@ def all_doors(status: DoorStatus, threshold: float) -> bool:
     return bool((status.openness >= threshold).all())
 
 
-CRITERIA: dict[str, Criterion] = {
-    "target-door": target_door,
-    "any-door": any_door,
-    "all-doors": all_doors,
-    "env": env_success,
-}
-USES_THRESHOLD = {"target-door": True, "any-door": True, "all-doors": True, "env": False}
+CRITERIA: Registry[Criterion] = Registry("success criterion")
+CRITERIA.add(
+    "target-door",
+    Criterion(target_door),
+    "the task's: the target door open to >= threshold of its range",
+)
+CRITERIA.add("any-door", Criterion(any_door), "some door open to >= threshold")
+CRITERIA.add("all-doors", Criterion(all_doors), "every door open to >= threshold")
+CRITERIA.add(
+    "env", Criterion(env_success, uses_threshold=False), "robosuite's own (hinge > 0.3 rad)"
+)
 
 
 def get_criterion(name: str) -> Criterion:
-    if name not in CRITERIA:
-        raise OptionError(
-            f"unknown success criterion {name!r}; choose one of: {', '.join(CRITERIA)}"
-        )
-    return CRITERIA[name]
+    return CRITERIA.get(name)
 
 
 def check_threshold(threshold: float) -> float:

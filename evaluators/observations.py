@@ -18,6 +18,7 @@ from evaluators.sim_env import (
 )
 from extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
 from extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
+from extractors.state_layout import declared_names
 
 IMAGE_PREFIX = "observation.images."
 ENVIRONMENT_STATE = "observation.environment_state"  # LeRobot's slot for privileged object state
@@ -46,7 +47,7 @@ class ObservationSpec:
     def from_features(cls, features: dict[str, dict], fps: int = 20) -> ObservationSpec:
         """The spec of a dataset's ``info.json`` features; errors name what the env lacks."""
         state = features.get("observation.state", {})
-        names = tuple(state.get("names") or STATE_NAMES)
+        names = tuple(declared_names(state) or STATE_NAMES)
         known = set(STATE_NAMES) | set(HANDLE_NAMES)
         unknown = [n for n in names if n not in known]
         env_names, env_problem = _environment_state_names(features.get(ENVIRONMENT_STATE))
@@ -96,9 +97,7 @@ def _environment_state_names(spec: dict | None) -> tuple[tuple[str, ...], str | 
     if spec is None:
         return (), None
     shape = tuple(spec.get("shape") or ())
-    names = spec.get("names")
-    if isinstance(names, dict):
-        names = next(iter(names.values()), None)
+    names = declared_names(spec)
     if not names:
         if shape == (len(HANDLE_NAMES),):
             return tuple(HANDLE_NAMES), None

@@ -15,6 +15,7 @@ import numpy as np
 
 from demoforge.errors import OptionError
 from demoforge.options import NAMES, option
+from demoforge.registry import Registry
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -132,15 +133,17 @@ class CabinetEnvConfig(DoorEnvConfig):
         return {"x": x, "y": y, "yaw": yaw}
 
 
-ENV_CONFIGS: dict[str, type[DoorEnvConfig]] = {"door": DoorEnvConfig, "cabinet": CabinetEnvConfig}
-SUPPORTED_ENVS = tuple(ENV_CONFIGS)
+ENV_CONFIGS: Registry[type[DoorEnvConfig]] = Registry("env")
+ENV_CONFIGS.add("door", DoorEnvConfig, "robosuite's Door (one door, Panda)")
+ENV_CONFIGS.add(
+    "cabinet", CabinetEnvConfig, "a two-door hinge cabinet with RoboCasa's HingeCabinet names"
+)
+SUPPORTED_ENVS = ENV_CONFIGS.names()
 
 
 def env_config(env: str, **kwargs) -> DoorEnvConfig:
     """The config of a ``SUPPORTED_ENVS`` task (``door``, ``cabinet``) with ``kwargs`` set."""
-    if env not in ENV_CONFIGS:
-        raise OptionError(f"unknown env {env!r}; supported: {', '.join(SUPPORTED_ENVS)}")
-    return ENV_CONFIGS[env](**kwargs)
+    return ENV_CONFIGS.get(env)(**kwargs)
 
 
 def env_key(cfg: DoorEnvConfig) -> str:

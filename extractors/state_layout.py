@@ -111,6 +111,15 @@ def robocasa_names(key: str, width: int, robot_type: str | None) -> list[str] | 
     return None
 
 
+def declared_names(spec: dict | None) -> list[str] | None:
+    """The element names a LeRobot feature spec declares: its ``names`` list, or the list in
+    lerobot's ``{"axes": [...]}`` form, as strings; None when it declares none."""
+    names = (spec or {}).get("names")
+    if isinstance(names, dict):
+        names = next(iter(names.values()), None)
+    return [str(n) for n in names] if isinstance(names, list) else None
+
+
 def element_names(
     key: str,
     width: int,
@@ -121,10 +130,9 @@ def element_names(
     """Names for the ``width`` elements of feature ``key``: its own ``names`` when they are a
     list of ``width``, else from ``modality.json``, else RoboCasa's documented layout, else
     ``state_0 ..`` (``observation.state``) or ``<key>_0 ..``."""
-    if isinstance(names, dict):
-        names = next(iter(names.values()), None)
-    if isinstance(names, list) and len(names) == width:
-        return ElementNames([str(n) for n in names], RULE_NAMES)
+    names = declared_names({"names": names})
+    if names is not None and len(names) == width:
+        return ElementNames(names, RULE_NAMES)
     group = "state" if key.startswith("observation.") else key
     from_modality = names_from_modality(modality or {}, group, key, width)
     if from_modality is not None:

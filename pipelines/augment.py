@@ -76,7 +76,7 @@ class AugmentConfig:
     out: Path = output_path(help="Output dataset folder (v3.0; must not exist).", positional=True)
     feature_source: str = option(
         "handles",
-        "Feature source (eef: the end-effector position, for a blind baseline).",
+        f"Feature source: {FEATURE_SOURCES.describe()}.",
         flag="features",
         choices=lambda: tuple(FEATURE_SOURCES),
     )

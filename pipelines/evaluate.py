@@ -30,7 +30,6 @@ from evaluators.criteria import (
     CRITERIA,
     DEFAULT_CRITERION,
     DEFAULT_THRESHOLD,
-    USES_THRESHOLD,
     check_threshold,
     criterion_column,
     get_criterion,
@@ -64,6 +63,7 @@ from evaluators.stats import (
     paired_difference_interval,
     wilson_interval,
 )
+from extractors.state_layout import declared_names
 from pipelines.machinery.atomic import atomic_output_dir
 from pipelines.machinery.dataset_io import (
     DatasetView,
@@ -108,8 +108,7 @@ class SimEvalConfig:
     max_steps: int = option(500, "Steps per episode at most.", minimum=1)
     success: str = option(
         DEFAULT_CRITERION,
-        "Success criterion: target-door (the task's: target door >= threshold of its range), "
-        "any-door, all-doors, or env (robosuite's own, hinge > 0.3 rad).",
+        f"Success criterion: {CRITERIA.describe()}.",
         choices=lambda: tuple(CRITERIA),
     )
     threshold: float = option(
@@ -419,7 +418,7 @@ def sim_summary(cfg: SimEvalConfig, results: list[EpisodeResult], spec: Observat
     successes = sum(r.success for r in results)
     interval = wilson_interval(successes, len(results))
     steps = np.array([r.steps for r in results])
-    uses_threshold = USES_THRESHOLD[cfg.success]
+    uses_threshold = CRITERIA[cfg.success].uses_threshold
     return {
         "kind": "sim",
         "policy": cfg.policy,
@@ -500,7 +499,7 @@ def _episode_openness(view: DatasetView, episode: int) -> np.ndarray:
 
 def _dataset_observations(view: DatasetView, episode: int, spec: ObservationSpec) -> list[dict]:
     """Per-frame observations for ``spec`` from the dataset's columns (state reordered by name)."""
-    names = list(view.features["observation.state"].get("names") or [])
+    names = declared_names(view.features["observation.state"]) or []
     missing = [n for n in spec.state_names if n not in names]
     if missing:
         raise ObservationError(f"{view.root}: observation.state lacks the policy's names {missing}")
@@ -527,7 +526,7 @@ def _environment_state_column(
     """(T, E) float32 ``observation.environment_state`` in ``spec``'s name order, from the
     dataset's own column (reordered by its names) or from its separate handle features."""
     if ENVIRONMENT_STATE in view.features:
-        names = _feature_names(view.features[ENVIRONMENT_STATE]) or list(spec.environment_state)
+        names = declared_names(view.features[ENVIRONMENT_STATE]) or list(spec.environment_state)
         missing = [n for n in spec.environment_state if n not in names]
         if missing:
             raise ObservationError(
@@ -548,13 +547,6 @@ def _environment_state_column(
             f"{view.root}: the policy needs {ENVIRONMENT_STATE} {missing}, which the dataset lacks"
         )
     return np.stack([by_name[n] for n in spec.environment_state], axis=1).astype(np.float32)
-
-
-def _feature_names(spec: dict) -> list[str]:
-    names = spec.get("names")
-    if isinstance(names, dict):
-        names = next(iter(names.values()), None)
-    return list(names or [])
 
 
 def _action(policy, observation: dict, width: int, episode: int, frame: int) -> np.ndarray:
@@ -694,7 +686,7 @@ def _check_action_width(policy, view: DatasetView) -> int:
     if declared is not None and tuple(declared.shape) != (width,):
         raise EvalError(
             f"{policy.name}: its action has {list(declared.shape)} dims but {view.root}'s "
-            f"action has {width} ({', '.join(view.features['action'].get('names') or [])})"
+            f"action has {width} ({', '.join(declared_names(view.features['action']) or [])})"
         )
     return width
 
@@ -716,7 +708,7 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
         from evaluators.sim_env import make_door_env
 
         env = make_door_env(DoorEnvConfig(cameras=()))
-    names = list(view.features["action"].get("names") or ACTION_NAMES)
+    names = declared_names(view.features["action"]) or list(ACTION_NAMES)
     mean, std = _action_stats(view)
     with atomic_output_dir(Path(cfg.out)) as tmp:
         tmp.mkdir(parents=True)

@@ -54,16 +54,6 @@ class IDMTrainConfig:
     threads: int = option(0, "torch CPU threads (0: torch's default).", minimum=0, execution=True)
 
 
-def feature_names(view: DatasetView, key: str) -> list[str]:
-    spec = view.features[key]
-    names = spec.get("names")
-    if isinstance(names, dict):  # lerobot also allows {"axes": [...]}
-        names = next(iter(names.values()), None)
-    if isinstance(names, list) and len(names) == spec["shape"][0]:
-        return [str(n) for n in names]
-    return [f"{key}_{i}" for i in range(spec["shape"][0])]
-
-
 def pick_camera(view: DatasetView, camera: str | None) -> str:
     """The camera name (without ``observation.images.``); the only one when not given."""
     cameras = [k.removeprefix(CAMERA_PREFIX) for k in view.video_keys]
@@ -177,12 +167,12 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
     load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731
     train, val = [load(e) for e in train_ids], [load(e) for e in val_ids]
     model_cfg = IDMConfig(
-        action_names=feature_names(view, "action"),
+        action_names=view.names("action"),
         camera=camera,
         image_size=cfg.image_size,
         frame_gap=cfg.frame_gap,
         channels=cfg.channels,
-        state_names=feature_names(view, "observation.state") if cfg.with_state else [],
+        state_names=view.names("observation.state") if cfg.with_state else [],
     )
     model_cfg, result = train_idm(model_cfg, train, val, settings, on_step)
     metrics = {

@@ -39,7 +39,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from demoforge.errors import DemoforgeError
-from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA
+from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA, declared_names
 from pipelines.commands import QUERY_FORMATS
 from pipelines.machinery.dataset_io import DatasetError, DatasetView
 
@@ -114,7 +114,7 @@ def _named_columns(info: dict, columns: set[str]) -> list[str]:
     identifiers quoted (names come from the dataset); names that would collide are skipped."""
     out, taken = [], set(columns)
     for key, spec in info.get("features", {}).items():
-        names = spec.get("names")
+        names = declared_names(spec)
         shape = spec.get("shape") or []
         if key not in columns or spec.get("dtype") in ("video", "image", "string"):
             continue

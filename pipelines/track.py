@@ -85,7 +85,10 @@ class TrackConfig:
     margin: float | None = option(None, "Grid margin in pixels (default 5% of the short side).")
     jitter: float = option(0.0, "Jitter grid points by this fraction of a cell.")
     backends: tuple[str, ...] = option(
-        ("lk",), "Tracker backend(s), comma-separated.", flag="backend", codec=NAMES
+        ("lk",),
+        f"Tracker backend(s), comma-separated: {BACKENDS.describe()}.",
+        flag="backend",
+        codec=NAMES,
     )
     ground_truth: str = option(
         "auto",

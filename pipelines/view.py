@@ -30,15 +30,6 @@ HANDLE_KEYS = (
 HINGE_ARROW_M = 0.3  # drawn length of the hinge axis
 
 
-def _names(view: DatasetView, key: str) -> list[str]:
-    names = view.features[key].get("names")
-    return (
-        list(names)
-        if isinstance(names, list)
-        else [f"{key}_{i}" for i in range(view.features[key]["shape"][0])]
-    )
-
-
 def panels(timeline: str) -> tuple:
     """Side panels of every layout: the time panel open on ``timeline`` (its stream tree names
     every entity), the blueprint and selection panels folded away."""
@@ -191,7 +182,7 @@ def log_episode(view: DatasetView, episode: int, rec: rr.RecordingStream) -> dic
     }
     for path, key in series.items():
         if key in view.features:
-            rec.log(path, rr.SeriesLines(names=_names(view, key)), static=True)
+            rec.log(path, rr.SeriesLines(names=view.names(key)), static=True)
     has_handle = all(k in view.features for k in HANDLE_KEYS)
     handle = (
         {k: view.column(episode, k).reshape(ep.length, -1) for k in HANDLE_KEYS}
@@ -505,7 +496,7 @@ def view_labeled(
     view = open_dataset(root)
     if "action" not in view.features:
         raise InputError(f"{root}: no action column: not a labeled dataset")
-    names = _names(view, "action")
+    names = view.names("action")
     truth, truth_names = read_ground_truth(ground_truth)
     if truth_names != names or episode not in truth:
         raise InputError(

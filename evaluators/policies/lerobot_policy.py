@@ -29,6 +29,7 @@ import numpy as np
 
 from demoforge.errors import DemoforgeError
 from evaluators.observations import IMAGE_PREFIX, ObservationSpec
+from extractors.state_layout import declared_names
 
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 TRAIN_CONFIG = "train_config.json"
@@ -138,8 +139,7 @@ def training_feature_names(folder: Path, keys: list[str]) -> dict[str, list[str]
     check_training_stats(folder, Path(str(root)), dataset_key)
     out = {}
     for key in keys:
-        names = (features.get(dataset_key[key]) or {}).get("names")
-        out[key] = [str(n) for n in names] if isinstance(names, list) else []
+        out[key] = declared_names(features.get(dataset_key[key])) or []
     return out
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from demoforge.errors import DemoforgeError
+from demoforge.registry import Registry
 from evaluators.policies.base import Policy, missing_methods
 from evaluators.policies.replay import RecordedEpisode
 
@@ -39,7 +40,6 @@ class LoadOptions:
 @dataclass(frozen=True)
 class Adapter:
     usage: str  # the spec as the user writes it
-    help: str
     build: Callable[[str, LoadOptions], Policy]
 
 
@@ -102,16 +102,17 @@ def _python(arg: str, options: LoadOptions) -> Policy:
     return policy
 
 
-ADAPTERS: dict[str, Adapter] = {
-    "expert": Adapter("expert", "the scripted door opener (reads the simulator)", _expert),
-    "zero": Adapter("zero", "always the zero action", _zero),
-    "random": Adapter("random", "uniform actions in [-1, 1]", _random),
-    "replay": Adapter(
-        "replay:DATASET[:EPISODE]", "open-loop replay of a recorded episode", _replay
-    ),
-    "lerobot": Adapter("lerobot:PATH", "a LeRobot checkpoint folder", _lerobot),
-    "python": Adapter("python:module:factory", "your own object with reset() and act()", _python),
-}
+ADAPTERS: Registry[Adapter] = Registry("policy", error=PolicySpecError)
+ADAPTERS.add("expert", Adapter("expert", _expert), "the scripted door opener (reads the simulator)")
+ADAPTERS.add("zero", Adapter("zero", _zero), "always the zero action")
+ADAPTERS.add("random", Adapter("random", _random), "uniform actions in [-1, 1]")
+ADAPTERS.add(
+    "replay", Adapter("replay:DATASET[:EPISODE]", _replay), "open-loop replay of a recorded episode"
+)
+ADAPTERS.add("lerobot", Adapter("lerobot:PATH", _lerobot), "a LeRobot checkpoint folder")
+ADAPTERS.add(
+    "python", Adapter("python:module:factory", _python), "your own object with reset() and act()"
+)
 
 
 def spec_usage() -> str:

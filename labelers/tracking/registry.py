@@ -7,19 +7,31 @@ A new backend (a learned tracker such as CoTracker3 on a GPU) is one new module 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from importlib import import_module
 
+from demoforge.registry import Registry
 from labelers.tracking.base import Tracker, TrackerError
 
-# name -> (module, class, default options, one-line description)
-BACKENDS: dict[str, tuple[str, str, dict, str]] = {
-    "lk": (
-        "labelers.tracking.lk",
-        "LucasKanade",
-        {},
-        "OpenCV pyramidal Lucas-Kanade, forward-backward check, lost once stays lost",
-    ),
-    "lk-anchored": (
+
+@dataclass(frozen=True)
+class Backend:
+    """Where a backend's ``Tracker`` class lives, and the options it is made with."""
+
+    module: str
+    cls: str
+    options: dict = field(default_factory=dict)
+
+
+BACKENDS: Registry[Backend] = Registry("tracker backend", error=TrackerError)
+BACKENDS.add(
+    "lk",
+    Backend("labelers.tracking.lk", "LucasKanade"),
+    "OpenCV pyramidal Lucas-Kanade, forward-backward check, lost once stays lost",
+)
+BACKENDS.add(
+    "lk-anchored",
+    Backend(
         "labelers.tracking.lk",
         "LucasKanade",
         {
@@ -29,16 +41,15 @@ BACKENDS: dict[str, tuple[str, str, dict, str]] = {
             "min_eigen": 0.003,
             "hold_threshold": 4.0,
         },
-        "lk re-tracked from the query frame each frame (less drift, lost points come back); "
-        "textureless points held still while their patch still matches (a fixed-camera prior)",
     ),
-    "dis": (
-        "labelers.tracking.dis",
-        "DenseInverseSearch",
-        {},
-        "OpenCV DIS dense flow chained frame to frame, bilinear sampling, forward-backward check",
-    ),
-}
+    "lk re-tracked from the query frame each frame (less drift, lost points come back); "
+    "textureless points held still while their patch still matches (a fixed-camera prior)",
+)
+BACKENDS.add(
+    "dis",
+    Backend("labelers.tracking.dis", "DenseInverseSearch"),
+    "OpenCV DIS dense flow chained frame to frame, bilinear sampling, forward-backward check",
+)
 DEFAULT_BACKEND = "lk"
 
 
@@ -47,21 +58,19 @@ def backend_names() -> list[str]:
 
 
 def describe_backends() -> str:
-    """One line per backend, ``name: description``."""
-    return "; ".join(f"{name}: {desc}" for name, (_, _, _, desc) in BACKENDS.items())
+    """``name: description`` of every backend."""
+    return BACKENDS.describe()
 
 
 def tracker_class(name: str) -> Callable[..., Tracker]:
     """The class of backend ``name``; the error lists the backends."""
-    if name not in BACKENDS:
-        raise TrackerError(f"unknown tracker backend {name!r}; available: {', '.join(BACKENDS)}")
-    module, cls, _, _ = BACKENDS[name]
-    return getattr(import_module(module), cls)
+    backend = BACKENDS.get(name)
+    return getattr(import_module(backend.module), backend.cls)
 
 
 def make_tracker(name: str, **options) -> Tracker:
     """An instance of backend ``name``: its registry options, then ``options`` (the
     backend's dataclass fields) on top; ``tracker.name`` is the registry name."""
-    tracker = tracker_class(name)(**{**BACKENDS[name][2], **options})
+    tracker = tracker_class(name)(**{**BACKENDS.get(name).options, **options})
     tracker.name = name
     return tracker

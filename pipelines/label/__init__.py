@@ -171,14 +171,12 @@ def make_action_free(dataset: Path, out: Path, command: str | None = None) -> Pa
 def _make_action_free(dataset: Path, out: Path, command: str | None) -> Path:
     from lerobot.datasets.dataset_tools import remove_feature
 
-    from pipelines.idm import feature_names
-
     view = open_dataset(dataset)
     if "action" not in view.features:
         raise DatasetError(f"{dataset}: the dataset has no action column to remove")
     if not view.version.startswith("v3"):
         raise DatasetError(f"{dataset}: make_action_free reads v3.0 datasets")
-    names = feature_names(view, "action")
+    names = view.names("action")
     with atomic_output_dir(out) as tmp:
         remove_feature(load_lerobot(dataset), "action", output_dir=tmp, repo_id=f"local/{out.name}")
         _drop_episode_stats(tmp, "action")
@@ -300,11 +298,9 @@ def _checked_state_view(job: LabelJob, view: DatasetView | None) -> DatasetView 
     cfg = _model(job).cfg
     if not cfg.state_dim:
         return None
-    from pipelines.idm import feature_names
-
     if view is None or "observation.state" not in view.features:
         raise LabelError(f"{job.source}: the model {job.idm} needs observation.state; none here")
-    names = feature_names(view, "observation.state")
+    names = view.names("observation.state")
     if names != cfg.state_names:
         raise LabelError(
             f"{job.source}: observation.state names {names} differ from the model's {cfg.state_names}"
@@ -759,11 +755,9 @@ def bootstrap_intervals(
 def _paired_actions(view: DatasetView, gt: dict[int, np.ndarray], names: list[str], where: str):
     """``{episode: (pred, true)}``, both (T-1, A): every frame but the last, which has no
     next frame to label from."""
-    from pipelines.idm import feature_names
-
     if "action" not in view.features:
         raise LabelError(f"{view.root}: no action column: not a labeled dataset")
-    labeled_names = feature_names(view, "action")
+    labeled_names = view.names("action")
     if labeled_names != names:
         raise LabelError(
             f"{view.root}: action names {labeled_names} differ from the ground truth's {names} ({where})"

@@ -148,6 +148,15 @@ class DatasetView:
             key, int(shape[0]), spec.get("names"), self.info.get("robot_type"), self.modality
         )
 
+    def names(self, key: str) -> list[str]:
+        """The element names of feature ``key``: ``feature_names`` for vectors, else
+        ``<key>_0 ..`` for its width (a scalar: ``[<key>_0]``)."""
+        resolved = self.feature_names(key)
+        if resolved is not None:
+            return resolved.names
+        shape = list(self.features[key].get("shape") or [1])
+        return [f"{key}_{i}" for i in range(int(shape[0]))]
+
     @cached_property
     def tasks(self) -> dict[int, str]:
         if self.version.startswith("v3"):

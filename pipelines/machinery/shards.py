@@ -41,6 +41,7 @@ from typing import Any, Protocol
 
 from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
 from demoforge.options import option
+from demoforge.registry import Registry
 from pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
@@ -118,7 +119,7 @@ class ExecutorConfig:
 
     kind: str = option(
         "local",
-        "Where shards run: local (spawned processes) or ray.",
+        "Where shards run: local (spawned processes) or ray.",  # EXECUTORS.describe() reads long
         flag="executor",
         choices=lambda: EXECUTORS,
         execution=True,
@@ -136,8 +137,7 @@ class ExecutorConfig:
     gpus_per_shard: float = option(0.0, cli=False, execution=True)
 
     def __post_init__(self) -> None:
-        if self.kind not in EXECUTORS:
-            raise OptionError(f"unknown executor {self.kind!r}; choose {', '.join(EXECUTORS)}")
+        EXECUTORS.get(self.kind)  # an unknown executor: the error lists them
         if self.workers < 1:
             raise OptionError(f"workers must be >= 1, got {self.workers}")
         if self.ray_address is not None and self.kind != "ray":
@@ -551,10 +551,18 @@ class RayExecutor:
 
 
 _RAY_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "HF_HUB_OFFLINE", "TQDM_DISABLE", "PYTHONPATH")
-EXECUTORS = ("local", "ray")
+EXECUTORS: Registry[Callable[[ExecutorConfig], LocalExecutor | RayExecutor]] = Registry("executor")
+EXECUTORS.add(
+    "local",
+    lambda cfg: LocalExecutor(cfg.workers),
+    "this process (one worker) or spawned worker processes on this machine",
+)
+EXECUTORS.add(
+    "ray",
+    lambda cfg: RayExecutor(cfg.ray_address, cfg.workers, cfg.gpus_per_shard),
+    "a Ray cluster (--ray-address), or a local Ray with --workers CPUs",
+)
 
 
 def make_executor(cfg: ExecutorConfig) -> LocalExecutor | RayExecutor:
-    if cfg.kind == "ray":
-        return RayExecutor(cfg.ray_address, cfg.workers, cfg.gpus_per_shard)
-    return LocalExecutor(cfg.workers)
+    return EXECUTORS.get(cfg.kind)(cfg)

@@ -3,8 +3,8 @@
 A feature source turns one episode of a dataset into new per-frame feature columns:
 ``source.episode(view, episode, frames) -> EpisodeColumns``. ``augment`` does everything generic
 around it (shards, writing through lerobot, stats, extras, card). A new source is one module
-with a class that follows ``FeatureSource`` (``pipelines.sources.base``) plus one entry in
-``FEATURE_SOURCES``. The registry imports each source when it is made, and the sources import
+with a class that follows ``FeatureSource`` (``pipelines.sources.base``) plus one
+``FEATURE_SOURCES.add`` call. The registry imports each source when it is made, and the sources import
 only ``base``: no import cycle.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from demoforge.errors import OptionError
+from demoforge.registry import Registry
 from pipelines.sources.base import FeatureSource
 
 
@@ -40,15 +40,17 @@ def _labels_source(**options) -> FeatureSource:
     return LabelFeatureSource(**options)
 
 
-FEATURE_SOURCES: dict[str, Callable[..., FeatureSource]] = {
-    "handles": _handle_source,
-    "eef": _eef_source,
-    "tracks": _tracks_source,
-    "labels": _labels_source,
-}
+FEATURE_SOURCES: Registry[Callable[..., FeatureSource]] = Registry("feature source")
+FEATURE_SOURCES.add(
+    "handles",
+    _handle_source,
+    "the 11 handle features (handle position, handle-to-eef vector, door openness, handle "
+    "x-axis, hinge direction) replayed from the saved MuJoCo states",
+)
+FEATURE_SOURCES.add("eef", _eef_source, "the recorded end-effector position (a blind baseline)")
+FEATURE_SOURCES.add("tracks", _tracks_source, "point tracks written by demoforge track")
+FEATURE_SOURCES.add("labels", _labels_source, "IDM action labels (written by demoforge label)")
 
 
 def make_feature_source(name: str, **options) -> FeatureSource:
-    if name not in FEATURE_SOURCES:
-        raise OptionError(f"unknown feature source {name!r}; choose {', '.join(FEATURE_SOURCES)}")
-    return FEATURE_SOURCES[name](**options)
+    return FEATURE_SOURCES.get(name)(**options)
