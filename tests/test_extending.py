@@ -35,7 +35,7 @@ def test_the_worked_feature_source_of_the_docs_augments_a_dataset(door_dataset, 
     assert report.episodes == 3
     view = open_dataset(tmp_path / "out")
     for episode in range(3):
-        speed = view.column(episode, "observation.eef_speed")[:, 0]
+        speed = view.column(episode, "observation.eef_speed").reshape(-1)
         state = view.column(episode, "observation.state")
         names = view.names("observation.state")
         eef = state[:, [names.index(n) for n in ("eef_pos_x", "eef_pos_y", "eef_pos_z")]]

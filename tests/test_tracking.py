@@ -97,7 +97,7 @@ def test_anchored_lk_recovers_after_the_occlusion():
 def test_registry_and_input_checks():
     assert {"lk", "dis"} <= set(BACKENDS)
     assert all(name in describe_backends() for name in BACKENDS)
-    with pytest.raises(TrackerError, match="available: lk"):
+    with pytest.raises(TrackerError, match="choose one of: lk"):
         make_tracker("cotracker9")
     tracker = make_tracker("lk", window=11)
     assert tracker.name == "lk" and tracker.options()["window"] == 11 and tracker.device == "cpu"
