@@ -10,7 +10,7 @@ export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: setup browser lock demo test lint docs bench clean
+.PHONY: setup browser lock demo test test-fast lint docs bench clean
 
 setup: $(STAMP)
 
@@ -54,6 +54,11 @@ test: setup browser
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
 	$(VENV)/bin/pytest
+
+# the tests that neither simulate nor train (pytest -m "not sim"; see tests/conftest.py)
+test-fast: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest -m "not sim"
 
 # docs/cli.md's reference and docs/extending.md's plug-in lists, from the configs and registries
 docs: setup

@@ -288,6 +288,7 @@ def test_corrupt_data_beyond_the_fidelity_limit_is_an_error(scratch, tmp_path):
     assert report.max_eef_error > 1e3
 
 
+@pytest.mark.sim  # builds and replays a two-door MuJoCo model
 def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
     """A RoboCasa-style dataset of a two-door HingeCabinet: door_openness_all per door and the
     target door from ep_meta's fixture reference."""

@@ -121,6 +121,7 @@ def test_copy_is_independent(door_dataset, tmp_path):
     assert load_lerobot(copy).num_episodes == 3
 
 
+@pytest.mark.sim  # renders frames
 def test_encoded_videos_are_checked_against_the_rendered_frames(tmp_path):
     """collect decodes every video it wrote: a faithful encode passes, frames that do not
     match (a corrupt encode) are named with the file and the episode's seed."""

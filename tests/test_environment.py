@@ -1,14 +1,21 @@
-"""The environment ``make setup`` builds: the committed lock decides every version, and exactly
-one OpenCV (the headless build) is installed on purpose."""
+"""The environment: the versions the code needs, and exactly one OpenCV. An install made
+another way than ``make setup`` passes when it satisfies ``pyproject.toml``; the one ``make``
+builds must also match the committed lock."""
 
 from __future__ import annotations
 
 import re
+import sys
+import tomllib
 from importlib import metadata
 from pathlib import Path
 
-LOCK = Path(__file__).resolve().parents[1] / "requirements.lock"
+from packaging.requirements import Requirement
+
+ROOT = Path(__file__).resolve().parents[1]
+LOCK = ROOT / "requirements.lock"
 REMOVED_ON_PURPOSE = {"opencv-python"}  # robosuite's GUI OpenCV; see the Makefile
+MADE_BY_MAKE = Path(sys.prefix) / ".setup-stamp"  # the Makefile's stamp in its .venv
 
 
 def locked_versions() -> dict[str, str]:
@@ -20,24 +27,37 @@ def locked_versions() -> dict[str, str]:
     return pins
 
 
-def test_installed_versions_are_the_locked_ones():
-    pins = locked_versions()
-    assert {"lerobot", "robosuite", "mujoco", "duckdb", "ray", "torch"} <= set(pins)
+def declared_requirements() -> list[Requirement]:
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    return [
+        Requirement(r) for r in project["dependencies"] + project["optional-dependencies"]["dev"]
+    ]
+
+
+def test_installed_versions_satisfy_what_the_code_declares():
     wrong = {}
-    for name, version in pins.items():
-        if name in REMOVED_ON_PURPOSE:
-            continue
-        installed = metadata.version(name)
-        if installed != version:
-            wrong[name] = (installed, version)
+    for req in declared_requirements():
+        installed = metadata.version(req.name)
+        if not req.specifier.contains(installed, prereleases=True):
+            wrong[req.name] = (installed, str(req.specifier))
     assert wrong == {}
+    if MADE_BY_MAKE.exists():  # make setup installs exactly the lock
+        pins = locked_versions()
+        assert {"lerobot", "robosuite", "mujoco", "duckdb", "ray", "torch"} <= set(pins)
+        off_lock = {
+            name: (metadata.version(name), version)
+            for name, version in pins.items()
+            if name not in REMOVED_ON_PURPOSE and metadata.version(name) != version
+        }
+        assert off_lock == {}
 
 
-def test_exactly_one_opencv_the_headless_build():
+def test_exactly_one_opencv_with_what_the_trackers_use():
     import cv2
 
     installed = {d.metadata["Name"].lower() for d in metadata.distributions()}
     opencvs = sorted(n for n in installed if n.startswith("opencv"))
-    assert opencvs == ["opencv-python-headless"]
-    assert cv2.__version__ == locked_versions()["opencv-python-headless"].rsplit(".", 1)[0]
+    assert len(opencvs) == 1, opencvs  # two builds both write cv2/: one breaks the other
     assert hasattr(cv2, "calcOpticalFlowPyrLK") and hasattr(cv2, "DISOpticalFlow_create")
+    if MADE_BY_MAKE.exists():
+        assert opencvs == ["opencv-python-headless"]
