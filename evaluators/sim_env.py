@@ -229,13 +229,17 @@ def robosuite_kwargs(cfg: DoorEnvConfig) -> dict:
     }
 
 
-def make_door_env(cfg: DoorEnvConfig):
+def make_door_env(cfg: DoorEnvConfig, soft_reset: bool = False):
     """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller; a
-    ``CabinetEnvConfig`` gives the two-door cabinet env (``evaluators.cabinet_env``)."""
+    ``CabinetEnvConfig`` gives the two-door cabinet env (``evaluators.cabinet_env``).
+    ``soft_reset``: a reset re-samples the placement into the same model instead of rebuilding
+    it and its renderer (robosuite's ``hard_reset=False``)."""
     if isinstance(cfg, CabinetEnvConfig):
         from evaluators.cabinet_env import make_cabinet_env
 
-        return make_cabinet_env(cfg)
+        env = make_cabinet_env(cfg)
+        env.hard_reset = not soft_reset
+        return env
     _quiet_robosuite()
     import robosuite
 
@@ -262,6 +266,7 @@ def make_door_env(cfg: DoorEnvConfig):
         reference_pos=env.table_offset,
     )
     env.demoforge_visual_shift = cfg.visual_shift
+    env.hard_reset = not soft_reset
     return env
 
 
@@ -361,14 +366,20 @@ def observe(env) -> dict:
     return env._get_observations(force_update=True)
 
 
+def set_state(env, state: np.ndarray) -> None:
+    """Set the sim to one saved ``[time, qpos, qvel]`` state of its current model (derived
+    quantities recomputed)."""
+    env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+    env.sim.forward()
+
+
 def reset_to_state(env, model_xml: str, state: np.ndarray) -> dict:
     """Move the env to a saved episode: its model and one ``[time, qpos, qvel]`` state (as
     robomimic's ``EnvBase.reset_to``); returns the observations there. The controllers are
     refreshed: they cached the pose of the reset before the state was set, and without this
     the first delta is applied to that stale pose and a replay is offset by ~5 mm."""
     env.reset_from_xml_string(model_xml)
-    env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
-    env.sim.forward()
+    set_state(env, state)
     for robot in env.robots:
         for controller in robot.composite_controller.part_controllers.values():
             controller.update(force=True)

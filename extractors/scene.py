@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import functools
 import gzip
-import hashlib
 import importlib.util
 import re
 import xml.etree.ElementTree as ET
-from collections import OrderedDict
 from pathlib import Path
 
 import mujoco
 
+from demoforge.cache import BoundedCache, digest
 from demoforge.errors import DemoforgeError
 
 _FILE_ATTR = re.compile(r'file="([^"]+)"')
@@ -205,31 +204,28 @@ class ModelCache:
     is shared: callers must not write to it (replay only reads it)."""
 
     def __init__(self, size: int = 32) -> None:
-        self.size = size
-        self.models: OrderedDict[str, mujoco.MjModel] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
+        self.cache: BoundedCache[str, mujoco.MjModel] = BoundedCache(size)
 
     def get(
         self, xml: str, path: Path, roots: dict[str, Path] | None, kinematic: bool
     ) -> mujoco.MjModel:
-        key = hashlib.blake2b(xml.encode(), digest_size=16)
-        key.update(repr((sorted((roots or {}).items()), kinematic)).encode())
-        digest = key.hexdigest()
-        if digest in self.models:
-            self.hits += 1
-            self.models.move_to_end(digest)
-            return self.models[digest]
-        self.misses += 1
-        model = compile_model(xml, path, roots, kinematic)
-        self.models[digest] = model
-        while len(self.models) > self.size:
-            self.models.popitem(last=False)
-        return model
+        key = digest(xml.encode(), sorted((roots or {}).items()), kinematic)
+        return self.cache.get(key, lambda: compile_model(xml, path, roots, kinematic))
+
+    @property
+    def hits(self) -> int:
+        return self.cache.hits
+
+    @property
+    def misses(self) -> int:
+        return self.cache.misses
+
+    @property
+    def models(self) -> dict[str, mujoco.MjModel]:
+        return self.cache.values
 
     def clear(self) -> None:
-        self.models.clear()
-        self.hits = self.misses = 0
+        self.cache.clear()
 
 
 MODEL_CACHE = ModelCache()  # per process: each worker keeps its own

@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
+from demoforge.cache import BoundedCache
 from demoforge.options import (
     EPISODES,
     command_line,
@@ -138,21 +139,22 @@ class AugmentReport:
 
 @dataclass(frozen=True)
 class AugmentJob:
-    """What a worker needs to run a shard (picklable)."""
+    """What a worker needs to run a shard (picklable): the config and the source's info.json
+    in v3.0 form (``v3_info``)."""
 
-    source: Path
-    feature_source: str
-    options: dict
-    concat_state: bool
-    as_environment_state: bool
-    info: dict = field(default_factory=dict)  # the source's info.json in v3.0 form (v3_info)
+    cfg: AugmentConfig
+    info: dict = field(default_factory=dict)
+
+    @property
+    def source(self) -> Path:
+        return Path(self.cfg.source)
 
 
-_VIEWS: dict[Path, DatasetView] = {}  # per process: each worker reads the metadata once
+_VIEWS: BoundedCache[Path, DatasetView] = BoundedCache(4)  # each worker reads meta/ once
 
 
 def _view(root: Path) -> DatasetView:
-    return _VIEWS.get(root) or _VIEWS.setdefault(root, open_dataset(root))
+    return _VIEWS.get(Path(root), lambda: open_dataset(root))
 
 
 def _numpy(column: pa.ChunkedArray) -> np.ndarray:
@@ -189,7 +191,7 @@ def new_columns(
     ``DatasetView.feature_names``), then the appended features' names."""
     columns = dict(result.columns)
     parts = [columns[k] for k in state_keys if k in columns]
-    if job.as_environment_state:
+    if job.cfg.as_environment_state:
         for key in state_keys:
             columns.pop(key, None)
         columns[ENVIRONMENT_STATE] = FeatureColumn(
@@ -203,7 +205,7 @@ def new_columns(
                 ),
             ),
         )
-    if job.concat_state:
+    if job.cfg.concat_state:
         if "observation.state" not in frames.column_names:
             raise DatasetError("--concat-state: the dataset has no observation.state")
         state = _numpy(frames["observation.state"])
@@ -234,7 +236,7 @@ def named_features(view: DatasetView, features: dict) -> tuple[dict, dict[str, s
 def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     """Worker: the shard's episodes with their new columns, as a small v3.0 dataset."""
     view = _view(job.source)
-    source = make_feature_source(job.feature_source, **job.options)
+    source = make_feature_source(job.cfg.feature_source, **job.cfg.source_options())
     info = job.info or v3_info(view)
     features, named = named_features(view, info["features"])
     features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
@@ -349,14 +351,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
     episodes = selected_episodes(view, cfg.episodes, source.needs_extras)
     shard_size = cfg.shard_size or default_shard_size(len(episodes))
     shards = plan_shards(episodes, shard_size)
-    job = AugmentJob(
-        Path(cfg.source),
-        cfg.feature_source,
-        cfg.source_options(),
-        cfg.concat_state,
-        cfg.as_environment_state,
-        v3_info(view),
-    )
+    job = AugmentJob(cfg, v3_info(view))
     fingerprint = fingerprint_of(cfg, source, view, episodes, shard_size)
     resumed = [0]
 

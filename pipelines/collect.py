@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
+from demoforge.cache import BoundedCache
 from demoforge.options import command_line, option, options_fingerprint, output_path
 from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from evaluators.sim_env import (
@@ -168,7 +169,8 @@ def rollout_frames(rollout: Rollout, cfg: DoorEnvConfig) -> list[dict]:
     return frames
 
 
-_WORKER_ENVS: dict[DoorEnvConfig, object] = {}  # per process: the env is built once
+# per process: the env of a config is built once
+_WORKER_ENVS: BoundedCache = BoundedCache(2, on_evict=lambda env: env.close())
 
 
 def expert_rollout(
@@ -178,16 +180,16 @@ def expert_rollout(
     from evaluators.policies.expert import DoorExpert
     from evaluators.sim_env import make_door_env
 
-    if fresh_env and env_cfg in _WORKER_ENVS:
-        _WORKER_ENVS.pop(env_cfg).close()
-    if env_cfg not in _WORKER_ENVS:
-        env = make_door_env(env_cfg)
+    def make():
         # A soft reset re-samples the door pose into the same model: states, frames and model
         # XML equal a hard reset's (measured), without rebuilding the model and its renderer
         # (~0.7 s an episode). Visual shifts edit the model, so they keep the hard reset.
-        env.hard_reset = env_cfg.visual_shift != "none"
-        _WORKER_ENVS[env_cfg] = env
-    return run_episode(_WORKER_ENVS[env_cfg], env_cfg, DoorExpert(), seed, max_steps, settle_steps)
+        return make_door_env(env_cfg, soft_reset=env_cfg.visual_shift == "none")
+
+    if fresh_env:
+        _WORKER_ENVS.drop(env_cfg)
+    env = _WORKER_ENVS.get(env_cfg, make)
+    return run_episode(env, env_cfg, DoorExpert(), seed, max_steps, settle_steps)
 
 
 def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:

@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from demoforge.cache import BoundedCache
 from demoforge.errors import DemoforgeError
 from demoforge.options import (
     EPISODES,
@@ -177,33 +178,35 @@ def observation_spec(policy, dataset: Path | None) -> ObservationSpec:
     return declared if declared is not None else ObservationSpec(cameras=())
 
 
-_WORKER: dict = {}
+# per process: one policy and its env (a new policy or env replaces them)
+_WORKER: BoundedCache = BoundedCache(1, on_evict=lambda state: state[0].close())
 
 
 def _worker_state(cfg: SimEvalConfig, policy=None):
     """(env, env config, policy, spec), built once per process (``policy``: one already
     built in this process, so that it is not loaded twice)."""
-    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0, cfg.placement, cfg.env)
-    if key not in _WORKER:
-        import torch
+    key = (cfg.policy, str(cfg.dataset), cfg.videos > 0, cfg.placement, cfg.env, cfg.max_steps)
+    return _WORKER.get(key, lambda: _build_worker_state(cfg, policy))
 
-        from evaluators.sim_env import make_door_env
-        from pipelines.machinery.policy_io import make_policy
 
-        torch.set_num_threads(1)  # same numerics whatever the worker count
-        policy = policy or make_policy(cfg.policy)
-        spec = observation_spec(policy, cfg.dataset)
-        cameras = spec.cameras or (("agentview",) if cfg.videos > 0 else ())
-        env_cfg = env_config(
-            cfg.env,
-            cameras=cameras,
-            image_size=spec.image_size,
-            horizon=cfg.max_steps,
-            placement=cfg.placement,
-        )
-        _WORKER.clear()
-        _WORKER[key] = (make_door_env(env_cfg), env_cfg, policy, spec)
-    return _WORKER[key]
+def _build_worker_state(cfg: SimEvalConfig, policy=None):
+    import torch
+
+    from evaluators.sim_env import make_door_env
+    from pipelines.machinery.policy_io import make_policy
+
+    torch.set_num_threads(1)  # same numerics whatever the worker count
+    policy = policy or make_policy(cfg.policy)
+    spec = observation_spec(policy, cfg.dataset)
+    cameras = spec.cameras or (("agentview",) if cfg.videos > 0 else ())
+    env_cfg = env_config(
+        cfg.env,
+        cameras=cameras,
+        image_size=spec.image_size,
+        horizon=cfg.max_steps,
+        placement=cfg.placement,
+    )
+    return make_door_env(env_cfg), env_cfg, policy, spec
 
 
 def _eval_one(args: tuple[SimEvalConfig, int]) -> tuple[EpisodeResult, Rollout | None]:
@@ -562,15 +565,15 @@ def _action(policy, observation: dict, width: int, episode: int, frame: int) -> 
 
 def _sim_predictions(policy, view: DatasetView, episode: int, env, width: int) -> np.ndarray:
     """(T, A) actions of a policy that reads the simulator, from each saved state in turn."""
+    from evaluators.sim_env import reset_to_state, set_state
     from extractors.scene import read_model_xml
 
     extras = view.extras(episode)
-    env.reset_from_xml_string(read_model_xml(extras.model_path))
+    reset_to_state(env, read_model_xml(extras.model_path), extras.states[0])
     policy.reset(env)
     out = []
     for t in range(view.episode(episode).length):
-        env.sim.set_state_from_flattened(extras.states[t])
-        env.sim.forward()
+        set_state(env, extras.states[t])
         out.append(_action(policy, {}, width, episode, t))
     return np.stack(out)
 

@@ -126,17 +126,17 @@ class VideoItem:
 
 @dataclass(frozen=True)
 class TrackJob:
-    """What every shard needs (picklable): the source, the videos and the settings."""
+    """What every shard needs (picklable): the config, and what planning resolved from the
+    source: its camera, its videos and whether ground truth is computed."""
 
-    source: str
+    cfg: TrackConfig
     camera: str
     videos: dict[int, VideoItem]
-    clips: ClipSpec
-    grid: int
-    margin: float | None
-    jitter: float
-    backends: tuple[str, ...]
     ground_truth: bool
+
+    @property
+    def source(self) -> str:
+        return str(self.cfg.source)
 
 
 @dataclass
@@ -248,8 +248,8 @@ def shard_memory(job: TrackJob, shard: Shard) -> float:
     rows, frames = 0, 0
     for episode in shard.items:
         video = job.videos[episode]
-        clip_frames = sum(w.frames for w in cut_clips(video.frames, video.fps, job.clips))
-        rows += clip_frames * job.grid**2 * len(job.backends)
+        clip_frames = sum(w.frames for w in cut_clips(video.frames, video.fps, job.cfg.clips))
+        rows += clip_frames * job.cfg.grid**2 * len(job.cfg.backends)
         frames = max(frames, video.frames * video.width * video.height * 3)
     return rows * TRACK_BYTES_PER_POINT_FRAME + frames
 
@@ -264,7 +264,7 @@ def check_track_memory(cfg: TrackConfig, job: TrackJob, shards: list[Shard]) -> 
     check_memory(
         sum(p for p, _ in concurrent),
         f"track: {len(concurrent)} concurrent shard(s) ({worst.describe('episodes')} holds "
-        f"{job.grid**2} points x their clip frames x {len(job.backends)} backend(s))",
+        f"{job.cfg.grid**2} points x their clip frames x {len(job.cfg.backends)} backend(s))",
         "--grid, --shard-size or --workers",
         cfg.max_memory,
     )
@@ -308,10 +308,7 @@ def plan_track(cfg: TrackConfig) -> TrackJob:
         raise TrackError(f"{source}: --ground-truth on needs saved simulator states in extras/")
     _check_clips(cfg, videos)
     gt = cfg.ground_truth == "on" or (cfg.ground_truth == "auto" and has_extras)
-    return TrackJob(
-        str(source), camera, videos, cfg.clips, cfg.grid, cfg.margin, cfg.jitter,
-        tuple(cfg.backends), gt,
-    )  # fmt: skip
+    return TrackJob(cfg, camera, videos, gt)
 
 
 def source_fingerprint(source: Path) -> str:
@@ -441,7 +438,9 @@ def _track_clip(job, trackers, video, window, frames, gt_source, shard_dir) -> t
     cid = clip_id(video.episode, window)
     clip = frames[window.start : window.stop]
     seed = int(hashlib.sha256(cid.encode()).hexdigest()[:8], 16)
-    queries = query_grid(video.width, video.height, job.grid, job.margin, job.jitter, seed)
+    queries = query_grid(
+        video.width, video.height, job.cfg.grid, job.cfg.margin, job.cfg.jitter, seed
+    )
     gt = gt_source.clip(window, queries) if gt_source else None
     tables, metric_rows = [], []
     for tracker in trackers:
@@ -464,12 +463,12 @@ def _track_clip(job, trackers, video, window, frames, gt_source, shard_dir) -> t
 
 def run_track_shard(job: TrackJob, shard: Shard, shard_dir: Path) -> dict:
     """Shard worker: every clip of the shard's videos, written into ``shard_dir``."""
-    trackers = [make_tracker(name) for name in job.backends]
+    trackers = [make_tracker(name) for name in job.cfg.backends]
     clip_rows, tables, metric_rows, without_clip = [], [], [], []
     view = open_dataset(job.source) if job.ground_truth else None
     for episode in shard.items:
         video = job.videos[episode]
-        windows = cut_clips(video.frames, video.fps, job.clips)
+        windows = cut_clips(video.frames, video.fps, job.cfg.clips)
         if not windows:
             without_clip.append(episode)
             continue
@@ -594,8 +593,8 @@ def track_card(cfg: TrackConfig, job: TrackJob, summary: dict, fingerprint_: dic
         f"({cfg.clips.clip_seconds} s clips, stride {cfg.clips.stride_seconds or cfg.clips.clip_seconds} s, "
         f"min {cfg.clips.min_seconds} s); {len(without)} videos shorter than --min-seconds gave no clip"
         + (f" (episodes {without})." if without else "."),
-        f"Queries: a {job.grid}x{job.grid} grid on each clip's first frame"
-        + (f", jittered by {job.jitter} of a cell." if job.jitter else "."),
+        f"Queries: a {job.cfg.grid}x{job.cfg.grid} grid on each clip's first frame"
+        + (f", jittered by {job.cfg.jitter} of a cell." if job.cfg.jitter else "."),
         "",
         "## Accuracy against simulator ground truth (TAP-Vid, query-first, mean over clips)"
         if job.ground_truth

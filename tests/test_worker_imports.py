@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines.augment import AugmentJob, augment_shard
+from pipelines.augment import AugmentConfig, AugmentJob, augment_shard
 from pipelines.machinery.dataset_io import open_dataset, read_stats, v3_info
 from pipelines.machinery.lerobot_stats import light_compute_stats
 from pipelines.machinery.shards import Shard
@@ -38,7 +38,9 @@ def robocasa(tmp_path_factory) -> Path:
 
 def _job(root: Path) -> AugmentJob:
     view = open_dataset(root)
-    return AugmentJob(root, "handles", {}, True, False, v3_info(view))
+    return AugmentJob(
+        AugmentConfig(source=root, out=root / "unused", concat_state=True), v3_info(view)
+    )
 
 
 def run_worker(job: AugmentJob, shard: Shard, shards_dir: Path, tmp_path: Path) -> dict:

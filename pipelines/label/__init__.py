@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from demoforge.cache import BoundedCache
 from demoforge.errors import DemoforgeError, OptionError, VideoDecodeError
 from demoforge.options import (
     EPISODE_LIST,
@@ -252,16 +253,14 @@ class LabelConfig:
     max_memory: int | None = max_memory_option()  # bytes; default: half of the machine's RAM
 
 
-_MODELS: dict[tuple[str, str], object] = {}
+_MODELS: BoundedCache[tuple[str, str], object] = BoundedCache(2)  # by weights digest, device
 
 
 def _model(job: LabelJob):
     from labelers.idm import load_idm
 
-    key = (job.idm, job.device)
-    if key not in _MODELS:
-        _MODELS[key] = load_idm(Path(job.idm), job.device)
-    return _MODELS[key]
+    key = (_model_digest(job.idm), job.device)
+    return _MODELS.get(key, lambda: load_idm(Path(job.idm), job.device))
 
 
 def read_mp4(path: Path) -> tuple[np.ndarray, float]:
@@ -643,7 +642,7 @@ def label(
 # --- scoring ------------------------------------------------------------------------------
 
 
-_SIM_ENVS: dict = {}
+_SIM_ENVS: BoundedCache = BoundedCache(2, on_evict=lambda env: env.close())  # by env config
 
 
 def reexecute(args: tuple) -> dict:
@@ -665,11 +664,8 @@ def execute_for(env_cfg, policy, steps: int) -> dict:
     from evaluators.rollout import run_episode
     from evaluators.sim_env import make_door_env
 
-    if env_cfg not in _SIM_ENVS:
-        _SIM_ENVS[env_cfg] = make_door_env(env_cfg)
-    rollout = run_episode(
-        _SIM_ENVS[env_cfg], env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False
-    )
+    env = _SIM_ENVS.get(env_cfg, lambda: make_door_env(env_cfg))
+    rollout = run_episode(env, env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False)
     return {
         "success": rollout.success,
         "eef": rollout.proprio[:, :3].astype(np.float64),
