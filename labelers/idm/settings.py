@@ -16,7 +16,9 @@ DEVICES = ("auto", "cpu", "cuda")
 class TrainSettings:
     steps: int = option(2000, "Optimiser steps per ensemble member.", minimum=1)
     batch: int = option(32, "Transitions per batch.", minimum=1)
-    lr: float = option(1e-4, "Adam learning rate (UniPi: 1e-4).")
+    lr: float = option(  # docs/labeling.md's table; UniPi's 1e-4 learns far slower here
+        1e-3, "Adam learning rate (measured best at these budgets; UniPi used 1e-4)."
+    )
     warmup_steps: int = option(200, "Linear warm-up steps.", minimum=0, flag="warmup")
     grad_clip: float = option(1.0, cli=False)
     val_every: int = option(250, "Validate every N steps.", minimum=1)
