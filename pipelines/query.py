@@ -43,7 +43,34 @@ from extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA
 from pipelines.machinery.dataset_io import DatasetError, DatasetView
 
 FORMATS = ("table", "csv", "json", "parquet")
+# DuckDB's memory limit (its buffer manager: hash tables, sorts; it spills beyond it). The
+# Arrow scans that feed it hold a few row groups per thread on top.
+DEFAULT_MEMORY_LIMIT = 2**30
 EPISODE_FOLDER = re.compile(r"episode_(\d+)")
+_GLOB_CHARS = re.compile(r"[*?\[\]{}]")
+# Statements that read or compute in memory. DuckDB may open the data files of the views
+# (``allowed_paths``), so COPY, EXPORT, ATTACH, LOAD... could write over them: refused unless
+# external access is allowed.
+_IN_MEMORY_STATEMENTS = frozenset(
+    getattr(duckdb.StatementType, name)
+    for name in (
+        "SELECT",
+        "EXPLAIN",
+        "CREATE",
+        "INSERT",
+        "UPDATE",
+        "DELETE",
+        "DROP",
+        "ALTER",
+        "PREPARE",
+        "EXECUTE",
+        "SET",
+        "VARIABLE_SET",
+        "PRAGMA",
+        "TRANSACTION",
+        "ANALYZE",
+    )
+)
 
 
 class QueryError(DemoforgeError, ValueError):
@@ -84,10 +111,13 @@ def sql_literal(value: str | Path) -> str:
 class Relation:
     """One source's part of a view: the Arrow objects DuckDB scans, by key, and the SELECT
     over them, given each key's registered name as a quoted identifier. (A function rather
-    than a template: dataset names and feature names may contain any character.)"""
+    than a template: dataset names and feature names may contain any character.) ``files``:
+    the absolute paths the SELECT reads itself (``read_parquet``), the only files DuckDB may
+    then open."""
 
     tables: dict[str, pa.Table | pads.Dataset]
     select: Callable[[dict[str, str]], str]
+    files: tuple[str, ...] = ()
 
 
 # --- dataset views ---------------------------------------------------------------------
@@ -139,7 +169,22 @@ def _layout_named_info(view: DatasetView) -> dict:
     return info
 
 
+def _parquet_scan(files: list[Path]) -> tuple[str, tuple[str, ...]] | None:
+    """DuckDB's own ``read_parquet`` over exactly ``files`` (absolute paths, schemas unified by
+    name, no hive columns from folder names) and the paths it reads; None when a path holds
+    a character DuckDB would read as a glob, so that the Arrow route reads it instead."""
+    paths = tuple(str(Path(f).resolve()) for f in files)
+    if any(_GLOB_CHARS.search(p) for p in paths):
+        return None
+    listed = ", ".join(sql_literal(p) for p in paths)
+    scan = f"read_parquet([{listed}], union_by_name = true, hive_partitioning = false)"
+    return scan, paths
+
+
 def frames_relation(view: DatasetView) -> Relation:
+    """Every data file's rows. DuckDB reads the files itself (``read_parquet``: parallel over
+    row groups, only the columns the SQL names, in bounded memory), or through a lazily read
+    Arrow dataset when a path holds glob characters."""
     files = sorted(view.root.glob("data/*/*.parquet"))
     if not files:
         raise QueryError(f"{view.root / 'data'}: no data parquet files")
@@ -147,7 +192,11 @@ def frames_relation(view: DatasetView) -> Relation:
     named = _named_columns(_layout_named_info(view), set(dataset.schema.names))
     extra = "".join(f", {c}" for c in named)
     head = f"SELECT {sql_literal(view.root.name)} AS dataset, *{extra} FROM "
-    return Relation({"rel": dataset}, lambda rel: head + rel["rel"])
+    native = _parquet_scan(files)
+    if native is None:
+        return Relation({"rel": dataset}, lambda rel: head + rel["rel"])
+    scan, paths = native
+    return Relation({}, lambda rel: head + scan, files=paths)
 
 
 def _without_empty_dicts(value: object) -> object:
@@ -335,15 +384,24 @@ def _collect_views(sources: list[Source]) -> _Views:
 
 
 def connect(
-    paths: list[Path | str], allow_external_access: bool = False
+    paths: list[Path | str],
+    allow_external_access: bool = False,
+    memory_limit: int = DEFAULT_MEMORY_LIMIT,
 ) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with the views above over ``paths``. Unless
-    ``allow_external_access``, DuckDB may touch no file and its configuration is locked."""
+    """An in-memory DuckDB connection with the views above over ``paths``, DuckDB's memory
+    held to ``memory_limit`` bytes (larger aggregations and sorts spill to its temporary
+    directory) and no progress bar. Unless ``allow_external_access``, DuckDB may touch no file
+    and its configuration is locked."""
     sources = [classify(Path(p)) for p in paths]
     if not sources:
         raise QueryError("no dataset or eval run given")
+    if memory_limit < 1:
+        raise QueryError(f"memory limit {memory_limit} bytes: expected a positive size")
     views = _collect_views(sources)
-    con = duckdb.connect(config={"python_enable_replacements": False})
+    con = duckdb.connect(
+        config={"python_enable_replacements": False, "memory_limit": f"{int(memory_limit)}B"}
+    )
+    con.execute("SET enable_progress_bar = false")
     for name, relations in views.relations.items():
         selects = []
         for i, relation in enumerate(relations):
@@ -354,15 +412,39 @@ def connect(
             selects.append(f"({relation.select(names)})")
         con.execute(f"CREATE VIEW {quote_ident(name)} AS " + " UNION ALL BY NAME ".join(selects))
     if not allow_external_access:
+        files = sorted({f for rels in views.relations.values() for r in rels for f in r.files})
+        if files:
+            con.execute(f"SET allowed_paths = [{', '.join(sql_literal(f) for f in files)}]")
         con.execute("SET enable_external_access = false")
         con.execute("SET lock_configuration = true")
     return con
 
 
-def query(paths: list[Path | str], sql: str, allow_external_access: bool = False) -> pa.Table:
-    """Run ``sql`` over the views of ``paths``; DuckDB's errors come back as ``QueryError``."""
-    con = connect(paths, allow_external_access)
+def check_statements(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    """Refuse ``sql`` holding a statement that could write a file (COPY, EXPORT, ATTACH,
+    LOAD, INSTALL, CALL...): the views' data files are open to DuckDB."""
+    for statement in con.extract_statements(sql):
+        if statement.type not in _IN_MEMORY_STATEMENTS:
+            kind = statement.type.name
+            raise QueryError(
+                f"SQL error: {kind} statements are refused (demoforge query reads only the "
+                "views over the given paths and writes nothing; pass --allow-external-access "
+                "to let SQL read or write other files)"
+            )
+
+
+def query(
+    paths: list[Path | str],
+    sql: str,
+    allow_external_access: bool = False,
+    memory_limit: int = DEFAULT_MEMORY_LIMIT,
+) -> pa.Table:
+    """Run ``sql`` over the views of ``paths`` (DuckDB streams the parquet files; only the
+    result is held whole); DuckDB's errors come back as ``QueryError``."""
+    con = connect(paths, allow_external_access, memory_limit)
     try:
+        if not allow_external_access:
+            check_statements(con, sql)
         return con.sql(sql).to_arrow_table()
     except duckdb.PermissionException as exc:
         raise QueryError(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -112,3 +113,32 @@ def test_empty_ep_meta_objects_are_null(tmp_path):
         'SELECT "observation.state"[4] AS q, "observation.state.base_quat_x" AS x FROM frames',
     ).to_pydict()
     assert frames["x"] == frames["q"] and len(frames["x"]) == 40
+
+
+def test_duckdb_reads_frames_itself_and_the_arrow_route_agrees(door_dataset, tmp_path):
+    """The frames view reads the data files with DuckDB's own parquet reader; a path with glob
+    characters goes through the Arrow route instead, with the same rows."""
+    from pipelines.machinery.dataset_io import DatasetView
+    from pipelines.query import frames_relation
+
+    globbed = tmp_path / "ds[1]*"
+    shutil.copytree(door_dataset, globbed)
+    assert frames_relation(DatasetView(door_dataset)).files
+    assert not frames_relation(DatasetView(globbed)).files
+    sql = (
+        'SELECT episode_index, frame_index, "observation.state", "action.gripper", "action" '
+        "FROM frames ORDER BY 1, 2"
+    )
+    # the same values; DuckDB's reader gives FLOAT[] where the Arrow route keeps FLOAT[16]
+    assert query([door_dataset], sql).to_pylist() == query([globbed], sql).to_pylist()
+
+
+def test_memory_limit_is_set_and_checked(door_dataset):
+    sql = "SELECT current_setting('memory_limit') AS m, current_setting('enable_progress_bar') AS p"
+    row = query([door_dataset], sql, memory_limit=256 * 2**20).to_pylist()[0]
+    assert row == {"m": "256.0 MiB", "p": False}
+    runner = CliRunner()
+    ok = runner.invoke(app, ["query", str(door_dataset), "-q", sql, "--max-memory", "300M"])
+    assert ok.exit_code == 0 and "300.0 MiB" in ok.output, ok.output
+    bad = runner.invoke(app, ["query", str(door_dataset), "-q", sql, "--max-memory", "lots"])
+    assert bad.exit_code == 2 and "--max-memory" in bad.output, bad.output

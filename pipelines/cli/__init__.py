@@ -608,6 +608,13 @@ def query(
             help="Let the SQL read and write files other than the views (read_csv, COPY TO...)."
         ),
     ] = False,
+    max_memory: Annotated[
+        str,
+        typer.Option(
+            help="DuckDB's memory limit, e.g. 4G: larger aggregations and sorts spill to its "
+            "temporary directory (.tmp in the working directory)."
+        ),
+    ] = "1G",
 ) -> None:
     """Run SQL over datasets and eval runs with DuckDB, reading the files in place.
 
@@ -627,7 +634,12 @@ def query(
     with user_errors(writing=out):
         if out is not None:
             check_output_path(out, paths)
-        table = run_query(paths, sql, allow_external_access=allow_external_access)
+        table = run_query(
+            paths,
+            sql,
+            allow_external_access=allow_external_access,
+            memory_limit=parse_memory(max_memory),
+        )
         text = format_table(table, format, out, inputs=paths)
     if text:
         typer.echo(text)
