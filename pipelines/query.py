@@ -390,7 +390,8 @@ def connect(
 ) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB connection with the views above over ``paths``, DuckDB's memory
     held to ``memory_limit`` bytes (larger aggregations and sorts spill to its temporary
-    directory) and no progress bar. Unless ``allow_external_access``, DuckDB may touch no file
+    directory), parquet footers parsed once per connection (lerobot writes one row group per
+    episode: a 100 MB file's footer is ~7 MB) and no progress bar. Unless ``allow_external_access``, DuckDB may touch no file
     and its configuration is locked."""
     sources = [classify(Path(p)) for p in paths]
     if not sources:
@@ -402,6 +403,7 @@ def connect(
         config={"python_enable_replacements": False, "memory_limit": f"{int(memory_limit)}B"}
     )
     con.execute("SET enable_progress_bar = false")
+    con.execute("SET parquet_metadata_cache = true")
     for name, relations in views.relations.items():
         selects = []
         for i, relation in enumerate(relations):
