@@ -15,10 +15,13 @@ Views, each with a ``dataset`` (or ``run``) column naming the folder it came fro
 - ``clips``, ``tracks``, ``track_metrics``: ``demoforge track`` output folders
   (``clips.parquet``, ``tracks/*.parquet``, ``metrics.parquet``), with a ``run`` column.
 
-Datasets are untrusted input: nothing read from one is spliced into SQL unquoted. Files are
-opened by pyarrow and handed to DuckDB as Arrow relations, so DuckDB itself needs no file
-access and runs with ``enable_external_access = false`` and a locked configuration: SQL can
-neither read other files (``read_csv('/etc/passwd')``) nor write any (``COPY ... TO``).
+Datasets are untrusted input: nothing read from one is spliced into SQL unquoted. The
+``frames`` data files are read by DuckDB's ``read_parquet`` over an explicit list of absolute
+paths, which is also ``allowed_paths``; metadata and the other views are opened by pyarrow and
+handed to DuckDB as Arrow relations (so are data files whose path holds glob characters).
+DuckDB runs with ``enable_external_access = false`` and a locked configuration, and statements
+that could write a file (COPY, EXPORT, ATTACH, ...) are refused: SQL can neither read other
+files (``read_csv('/etc/passwd')``) nor write any, the data files included.
 ``allow_external_access=True`` lifts that for SQL the user trusts. A new view is one
 function plus one entry in ``DATASET_VIEWS`` or ``EVAL_VIEWS``.
 """
