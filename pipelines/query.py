@@ -32,7 +32,7 @@ import io
 import json
 import re
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -364,7 +364,17 @@ class _Views:
             self.relations.setdefault(name, []).append(relation)
 
 
-def _collect_views(sources: list[Source]) -> _Views:
+def referenced_views(sql: str) -> set[str]:
+    """The view names that occur in ``sql`` as words (case-insensitive, quoted or not): the
+    views a query may read. A name in a string or an alias also counts, which only costs
+    building a view the query does not read."""
+    names = {*DATASET_VIEWS, *EVAL_VIEWS, *TRACK_VIEWS}
+    return {n for n in names if re.search(rf"(?<![\w$]){n}(?![\w$])", sql, re.IGNORECASE)}
+
+
+def _collect_views(sources: list[Source], wanted: Collection[str] | None = None) -> _Views:
+    """The relations of every view over ``sources``, or only of the views in ``wanted``
+    (each dataset's info.json is read either way)."""
     views = _Views()
     for source in sources:
         if source.kind == "dataset":
@@ -372,7 +382,8 @@ def _collect_views(sources: list[Source]) -> _Views:
             try:
                 dataset = DatasetView(source.path)
                 for name, build in DATASET_VIEWS.items():
-                    views.add(name, build(dataset))
+                    if wanted is None or name in wanted:
+                        views.add(name, build(dataset))
             except QueryError:
                 raise
             except KeyError as exc:
@@ -382,7 +393,8 @@ def _collect_views(sources: list[Source]) -> _Views:
         else:
             builders = TRACK_VIEWS if source.kind == "track" else EVAL_VIEWS
             for name, build in builders.items():
-                views.add(name, build(source.path))
+                if wanted is None or name in wanted:
+                    views.add(name, build(source.path))
     return views
 
 
@@ -390,26 +402,28 @@ def connect(
     paths: list[Path | str],
     allow_external_access: bool = False,
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
+    views: Collection[str] | None = None,
 ) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with the views above over ``paths``, DuckDB's memory
-    held to ``memory_limit`` bytes (larger aggregations and sorts spill to its temporary
-    directory), parquet footers parsed once per connection (lerobot writes one row group per
-    episode: a 100 MB file's footer is ~7 MB) and no progress bar. Unless ``allow_external_access``, DuckDB may touch no file
-    and its configuration is locked."""
+    """An in-memory DuckDB connection with the views above over ``paths`` (only those named in
+    ``views``, None: all), DuckDB's memory held to ``memory_limit`` bytes (larger aggregations
+    and sorts spill to its temporary directory), parquet footers parsed once per connection
+    (lerobot writes one row group per episode: a 100 MB file's footer is ~7 MB) and no
+    progress bar. Unless ``allow_external_access``, DuckDB may touch no file and its
+    configuration is locked."""
     sources = [classify(Path(p)) for p in paths]
     if not sources:
         raise QueryError("no dataset or eval run given")
     if memory_limit < 1:
         raise QueryError(f"memory limit {memory_limit} bytes: expected a positive size")
-    views = _collect_views(sources)
+    relations = _collect_views(sources, views)
     con = duckdb.connect(
         config={"python_enable_replacements": False, "memory_limit": f"{int(memory_limit)}B"}
     )
     con.execute("SET enable_progress_bar = false")
     con.execute("SET parquet_metadata_cache = true")
-    for name, relations in views.relations.items():
+    for name, parts in relations.relations.items():
         selects = []
-        for i, relation in enumerate(relations):
+        for i, relation in enumerate(parts):
             names = {}
             for key, arrow in relation.tables.items():
                 names[key] = quote_ident(f"_{name}_{i}_{key}")
@@ -417,7 +431,7 @@ def connect(
             selects.append(f"({relation.select(names)})")
         con.execute(f"CREATE VIEW {quote_ident(name)} AS " + " UNION ALL BY NAME ".join(selects))
     if not allow_external_access:
-        files = sorted({f for rels in views.relations.values() for r in rels for f in r.files})
+        files = sorted({f for rels in relations.relations.values() for r in rels for f in r.files})
         if files:
             con.execute(f"SET allowed_paths = [{', '.join(sql_literal(f) for f in files)}]")
         con.execute("SET enable_external_access = false")
@@ -444,9 +458,11 @@ def query(
     allow_external_access: bool = False,
     memory_limit: int = DEFAULT_MEMORY_LIMIT,
 ) -> pa.Table:
-    """Run ``sql`` over the views of ``paths`` (DuckDB streams the parquet files; only the
-    result is held whole); DuckDB's errors come back as ``QueryError``."""
-    con = connect(paths, allow_external_access, memory_limit)
+    """Run ``sql`` over the views of ``paths`` that it names (DuckDB streams the parquet files;
+    only the result is held whole; a frames-only query reads no ep_meta.json); DuckDB's errors
+    come back as ``QueryError``."""
+    views = referenced_views(sql) or None  # none named (SHOW TABLES...): all of them
+    con = connect(paths, allow_external_access, memory_limit, views)
     try:
         if not allow_external_access:
             check_statements(con, sql)

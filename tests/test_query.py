@@ -142,3 +142,20 @@ def test_memory_limit_is_set_and_checked(door_dataset):
     assert ok.exit_code == 0 and "300.0 MiB" in ok.output, ok.output
     bad = runner.invoke(app, ["query", str(door_dataset), "-q", sql, "--max-memory", "lots"])
     assert bad.exit_code == 2 and "--max-memory" in bad.output, bad.output
+
+
+def test_only_the_views_a_query_names_are_built(door_dataset, tmp_path):
+    """A frames-only query reads no ep_meta.json (a 10M-frame dataset has ~100k of them)."""
+    from pipelines.query import referenced_views
+
+    copy = tmp_path / "ds"
+    shutil.copytree(door_dataset, copy)
+    (copy / "extras" / "episode_000001" / "ep_meta.json").write_text("{not json")
+    rows = query([copy], "SELECT count(*) AS n FROM frames").to_pylist()
+    assert rows == [{"n": open_dataset(copy).info["total_frames"]}]
+    with pytest.raises(QueryError, match="episode 1: invalid JSON"):
+        query([copy], "SELECT * FROM episodes")
+    sql = 'SELECT * FROM "Episodes" e JOIN frames USING (episode_index) -- track_metrics'
+    assert referenced_views(sql) == {"episodes", "frames", "track_metrics"}
+    shown = query([door_dataset], "SHOW TABLES").column("name").to_pylist()  # names none: all
+    assert {"frames", "episodes", "tasks"} <= set(shown)
