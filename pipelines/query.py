@@ -407,8 +407,8 @@ def connect(
     """An in-memory DuckDB connection with the views above over ``paths`` (only those named in
     ``views``, None: all), DuckDB's memory held to ``memory_limit`` bytes (larger aggregations
     and sorts spill to its temporary directory), parquet footers parsed once per connection
-    (lerobot writes one row group per episode: a 100 MB file's footer is ~7 MB) and no
-    progress bar. Unless ``allow_external_access``, DuckDB may touch no file and its
+    (lerobot writes one row group per episode: a 100 MB file's footer is ~7 MB), no parquet
+    prefetching and no progress bar. Unless ``allow_external_access``, DuckDB may touch no file and its
     configuration is locked."""
     sources = [classify(Path(p)) for p in paths]
     if not sources:
@@ -421,6 +421,9 @@ def connect(
     )
     con.execute("SET enable_progress_bar = false")
     con.execute("SET parquet_metadata_cache = true")
+    # prefetching costs ~4x the CPU on lerobot's files of ~80-row row groups (measured on 3
+    # files of 10M frames: 3.5 s user+sys -> 1.1 s)
+    con.execute("SET disable_parquet_prefetching = true")
     for name, parts in relations.relations.items():
         selects = []
         for i, relation in enumerate(parts):
