@@ -10,6 +10,7 @@ from pathlib import Path
 
 from demoforge.errors import OptionError
 from demoforge.options import input_path, option, output_path
+from pipelines.machinery.memory import MEMORY
 
 QUERY_FORMATS = ("table", "csv", "json", "parquet")
 COMPARE_FORMATS = ("table", "json")
@@ -68,6 +69,13 @@ class QueryConfig:
     )
     allow_external_access: bool = option(
         False, "Let the SQL read and write files other than the views (read_csv, COPY TO...)."
+    )
+    max_memory: int = option(
+        2**30,
+        "DuckDB's memory limit, e.g. 4G: larger aggregations and sorts spill to its temporary "
+        "directory (.tmp in the working directory).",
+        codec=MEMORY,
+        execution=True,
     )
 
     def __post_init__(self) -> None:

@@ -360,7 +360,12 @@ def query(cfg: QueryConfig) -> None:
     with user_errors(writing=cfg.out):
         if cfg.out is not None:
             check_output_path(cfg.out, cfg.paths)
-        table = run_query(cfg.paths, cfg.sql, allow_external_access=cfg.allow_external_access)
+        table = run_query(
+            cfg.paths,
+            cfg.sql,
+            allow_external_access=cfg.allow_external_access,
+            memory_limit=cfg.max_memory,
+        )
         text = format_table(table, cfg.format, cfg.out, inputs=cfg.paths)
     if text:
         typer.echo(text)
