@@ -95,6 +95,14 @@ class CollectConfig:
         "them either way). Seeds stay those of the episodes' ep_meta.",
         off_flag="keep_failed",
     )
+    action_noise: float = option(
+        0.0,
+        "Std of Gaussian noise added to the expert's arm actions (action units, not the "
+        "gripper), drawn from each episode's seed (DART): the closed-loop expert corrects the "
+        "drift, so the data holds off-path states and the actions back. The recorded action is "
+        "the executed one (clipped to [-1, 1]). 0: the clean expert.",
+        minimum=0.0,
+    )
 
     def episode_seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.episodes)]
@@ -172,10 +180,18 @@ _WORKER_ENVS: dict[DoorEnvConfig, object] = {}  # per process: the env is built 
 
 
 def expert_rollout(
-    env_cfg: DoorEnvConfig, seed: int, max_steps: int, settle_steps: int, fresh_env: bool = False
+    env_cfg: DoorEnvConfig,
+    seed: int,
+    max_steps: int,
+    settle_steps: int,
+    fresh_env: bool = False,
+    action_noise: float = 0.0,
 ) -> Rollout:
-    """One scripted-expert episode with ``seed`` (on a newly built env if ``fresh_env``)."""
+    """One scripted-expert episode with ``seed`` (on a newly built env if ``fresh_env``);
+    ``action_noise`` > 0: Gaussian noise of that std on its executed arm actions, drawn from
+    ``seed`` (``evaluators.policies.noise``)."""
     from evaluators.policies.expert import DoorExpert
+    from evaluators.policies.noise import NoisyActions
     from evaluators.sim_env import make_door_env
 
     if fresh_env and env_cfg in _WORKER_ENVS:
@@ -187,7 +203,10 @@ def expert_rollout(
         # (~0.7 s an episode). Visual shifts edit the model, so they keep the hard reset.
         env.hard_reset = env_cfg.visual_shift != "none"
         _WORKER_ENVS[env_cfg] = env
-    return run_episode(_WORKER_ENVS[env_cfg], env_cfg, DoorExpert(), seed, max_steps, settle_steps)
+    policy = DoorExpert()
+    if action_noise > 0:
+        policy = NoisyActions(policy, action_noise, seed)
+    return run_episode(_WORKER_ENVS[env_cfg], env_cfg, policy, seed, max_steps, settle_steps)
 
 
 def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
@@ -199,7 +218,12 @@ def collect_shard(cfg: CollectConfig, shard: Shard, shard_dir: Path) -> dict:
     for attempt in range(2):
         recorded = [  # a retry builds the env anew once, before its first episode
             expert_rollout(
-                cfg.env, seed, cfg.max_steps, cfg.settle_steps, fresh_env=attempt > 0 and i == 0
+                cfg.env,
+                seed,
+                cfg.max_steps,
+                cfg.settle_steps,
+                fresh_env=attempt > 0 and i == 0,
+                action_noise=cfg.action_noise,
             )
             for i, seed in enumerate(shard.items)
         ]
@@ -296,12 +320,18 @@ def card_meta(
     command: str | None = None,
 ) -> CardMeta:
     texts = _TASK_TEXTS[env_key(cfg.env)]
+    noise = (
+        f", arm dims with Gaussian noise of std {cfg.action_noise:g} added (executed as recorded)"
+        if cfg.action_noise
+        else ""
+    )
     docs = {
         "observation.state": FeatureDoc(
             STATE_UNITS, "Panda proprioception: eef pos, eef quat, gripper qpos, joint pos"
         ),
         "action": FeatureDoc(
-            ACTION_UNITS, "scripted expert's command to robosuite's OSC_POSE delta controller"
+            ACTION_UNITS,
+            f"scripted expert's command to robosuite's OSC_POSE delta controller{noise}",
         ),
         "next.reward": FeatureDoc("", texts["reward"]),
         "next.done": FeatureDoc("", "true on the last frame of the episode"),
@@ -347,6 +377,7 @@ def card_meta(
                     "seed": cfg.seed,
                     "max_steps": cfg.max_steps,
                     "env": cfg.env.to_dict(),
+                    **({"action_noise": cfg.action_noise} if cfg.action_noise else {}),
                 },
                 figures={"expert success rate": round(report.success_rate, 4)},
             )

@@ -212,3 +212,71 @@ def test_soft_reset_episodes_equal_hard_reset_episodes():
         np.testing.assert_array_equal(soft.states, hard.states)
         np.testing.assert_array_equal(soft.images["agentview"], hard.images["agentview"])
     hard_env.close()
+
+
+def test_action_noise_is_seeded_executed_and_recorded():
+    """--action-noise (DART): 0 is the clean expert exactly; > 0 changes the arm actions, the
+    same way for the same seed, and the recorded actions are the executed ones: replayed from
+    the saved initial state they reproduce the saved states (the pre-noise actions do not)."""
+    from evaluators.policies.replay import RecordedEpisode, ReplayPolicy
+    from evaluators.rollout import run_episode
+    from evaluators.sim_env import make_door_env
+    from pipelines.collect import expert_rollout
+
+    steps, seed = 30, 5
+    clean = expert_rollout(SMALL_ENV, seed, steps, settle_steps=10)
+    zero = expert_rollout(SMALL_ENV, seed, steps, settle_steps=10, action_noise=0.0)
+    np.testing.assert_array_equal(zero.actions, clean.actions)
+    np.testing.assert_array_equal(zero.states, clean.states)
+    noisy = expert_rollout(SMALL_ENV, seed, steps, settle_steps=10, action_noise=0.3)
+    again = expert_rollout(SMALL_ENV, seed, steps, settle_steps=10, action_noise=0.3)
+    other = expert_rollout(SMALL_ENV, seed + 1, steps, settle_steps=10, action_noise=0.3)
+    np.testing.assert_array_equal(again.actions, noisy.actions)
+    np.testing.assert_array_equal(again.states, noisy.states)
+    assert noisy.placement == clean.placement  # the noise does not touch the env's draws
+    arm_change = np.abs(noisy.actions[:, :6] - clean.actions[:, :6])
+    assert arm_change.mean() > 0.1 and np.abs(noisy.actions[:, :6]).max() <= 1.0
+    assert not np.allclose(other.actions[:, :6] - noisy.actions[:, :6], 0)
+
+    env = make_door_env(SMALL_ENV)
+    try:
+
+        def replay_error(actions, recorded):
+            episode = RecordedEpisode("x", 0, actions, recorded.states[:1], recorded.model_xml)
+            states = run_episode(env, SMALL_ENV, ReplayPolicy(episode), seed, steps, 10).states
+            return float(np.abs(states - recorded.states).max())
+
+        # a clean episode's own replay sets the bar: from the saved state it drifts ~5e-3
+        # (qvel; ~3e-3 qpos) over 30 steps, the noise or not
+        fidelity = replay_error(clean.actions, clean)
+        worst = replay_error(noisy.actions, noisy)
+        without = replay_error(clean.actions, noisy)  # actions that were not the executed ones
+    finally:
+        env.close()
+    print(f"replay: clean {fidelity:.2e}, noisy {worst:.2e}, noisy states from clean {without:.2e}")
+    assert worst < max(2 * fidelity, 1e-6) and worst < 1e-2 and without > 0.1
+
+
+def test_noisy_actions_perturb_the_arm_only_and_restart_at_reset():
+    from evaluators.policies.noise import NoisyActions
+
+    class Constant:
+        name, needs_sim = "constant", True
+
+        def reset(self, env):
+            return None
+
+        def act(self, observation):
+            return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.95, 1.0])
+
+    noisy = NoisyActions(Constant(), 0.3, seed=7)
+    noisy.reset(None)
+    first = np.stack([noisy.act({}) for _ in range(2000)])
+    noisy.reset(None)
+    second = np.stack([noisy.act({}) for _ in range(2000)])
+    np.testing.assert_array_equal(first, second)
+    assert noisy.needs_sim and (first[:, 6] == 1.0).all()
+    assert abs(first[:, :5].std() - 0.3) < 0.02 and abs(first[:, :5].mean()) < 0.02
+    assert first[:, 5].max() == 1.0  # clipped to the controller's range, as executed
+    other = NoisyActions(Constant(), 0.3, seed=8)
+    assert not np.array_equal(other.act({}), first[0])
