@@ -101,6 +101,8 @@ def rewrite(path: Path) -> bool:
     """Replace the generated part of ``path`` (between ``BEGIN`` and ``END``); True if it
     changed."""
     text = path.read_text(encoding="utf-8")
+    if text.count(BEGIN) != 1 or text.count(END) != 1:
+        raise SystemExit(f"{path}: expected one {BEGIN!r} line and one {END!r} line")
     head, _, rest = text.partition(BEGIN)
     _, _, tail = rest.partition(END)
     new = f"{head}{BEGIN}\n\n{generated(path)}\n\n{END}{tail}"
