@@ -160,13 +160,17 @@ def test_fingerprint_covers_every_option_but_execution_and_paths(words):
             assert after != before, p.flag
 
 
-def test_the_cli_reference_in_the_docs_is_generated_from_the_configs():
-    from pipelines.cli.reference import BEGIN, END, cli_reference
+def test_the_reference_docs_are_generated_from_the_configs_and_registries():
+    from pipelines.cli.reference import BEGIN, END, cli_reference, plugins_reference
+    from pipelines.sources import FEATURE_SOURCES
 
-    text = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text(encoding="utf-8")
-    generated = text.partition(BEGIN)[2].partition(END)[0].strip()
-    assert generated == cli_reference().strip(), (
-        "run: python -m pipelines.cli.reference docs/cli.md"
-    )
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    for name, expected in (("cli.md", cli_reference()), ("extending.md", plugins_reference())):
+        text = (docs / name).read_text(encoding="utf-8")
+        assert text.count(BEGIN) == 1 and text.count(END) == 1, name
+        generated = text.partition(BEGIN)[2].partition(END)[0].strip()
+        assert generated == expected.strip(), f"{name}: run make docs"
     for words in COMMANDS:
-        assert f"### demoforge {words}" in generated
+        assert f"### demoforge {words}" in cli_reference()
+    for name in FEATURE_SOURCES:
+        assert f"- `{name}`: " in plugins_reference()
