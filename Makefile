@@ -62,7 +62,7 @@ test-fast: setup
 
 # docs/cli.md's reference and docs/extending.md's plug-in lists, from the configs and registries
 docs: setup
-	$(PY) -m pipelines.cli.reference docs/cli.md docs/extending.md
+	$(PY) -m demoforge.pipelines.cli.reference docs/cli.md docs/extending.md
 
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

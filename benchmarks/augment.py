@@ -18,14 +18,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import mujoco  # noqa: E402
-
-from evaluators.sim_env import DoorEnvConfig, make_door_env  # noqa: E402
-from extractors.doors import discover_doors, find_eef  # noqa: E402
-from extractors.replay import replay  # noqa: E402
-from extractors.scene import load_model, read_model_xml  # noqa: E402
-from pipelines.augment import AugmentConfig, augment  # noqa: E402
-from pipelines.collect import CollectConfig, collect  # noqa: E402
-from pipelines.machinery.dataset_io import open_dataset  # noqa: E402
+from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env  # noqa: E402
+from demoforge.extractors.doors import discover_doors, find_eef  # noqa: E402
+from demoforge.extractors.replay import replay  # noqa: E402
+from demoforge.extractors.scene import load_model, read_model_xml  # noqa: E402
+from demoforge.pipelines.augment import AugmentConfig, augment  # noqa: E402
+from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
+from demoforge.pipelines.machinery.dataset_io import open_dataset  # noqa: E402
 
 
 def bare_kinematics_fps(models, states) -> float:

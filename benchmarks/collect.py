@@ -17,9 +17,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
-
-from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env  # noqa: E402
-from pipelines.collect import CollectConfig, collect  # noqa: E402
+from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env  # noqa: E402
+from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
 
 
 def bare_step_fps(cfg: DoorEnvConfig, frames: int, seed: int = 0) -> float:

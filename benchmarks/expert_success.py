@@ -15,9 +15,9 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from evaluators.policies.expert import DoorExpert  # noqa: E402
-from evaluators.rollout import run_episode  # noqa: E402
-from evaluators.sim_env import SUPPORTED_ENVS, env_config, make_door_env  # noqa: E402
+from demoforge.evaluators.policies.expert import DoorExpert  # noqa: E402
+from demoforge.evaluators.rollout import run_episode  # noqa: E402
+from demoforge.evaluators.sim_env import SUPPORTED_ENVS, env_config, make_door_env  # noqa: E402
 
 
 def main() -> None:

@@ -18,12 +18,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from dataclasses import replace
 
-from evaluators.observations import ObservationBuilder, ObservationSpec
-from evaluators.sim_env import make_door_env, reset_door_env, reset_to_state
-from extractors.scene import read_model_xml
-from labelers.idm import label_video, load_idm
-from pipelines.label import _sim_env_config, read_ground_truth
-from pipelines.machinery.dataset_io import open_dataset, read_video_frames
+from demoforge.evaluators.observations import ObservationBuilder, ObservationSpec
+from demoforge.evaluators.sim_env import make_door_env, reset_door_env, reset_to_state
+from demoforge.extractors.scene import read_model_xml
+from demoforge.labelers.idm import label_video, load_idm
+from demoforge.pipelines.label import _sim_env_config, read_ground_truth
+from demoforge.pipelines.machinery.dataset_io import open_dataset, read_video_frames
 
 root = Path(sys.argv[1])
 view = open_dataset(root / "labeled")

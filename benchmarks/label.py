@@ -17,11 +17,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
-from labelers.idm import Episode, IDMConfig, TrainSettings, build_model, label_video  # noqa: E402
-from labelers.idm.infer import frames_to_tensor, resize_frames  # noqa: E402
-from labelers.idm.model import Normalisation, resolve_device  # noqa: E402
-from labelers.idm.train import _Windows, train_member  # noqa: E402
+from demoforge.labelers.idm import Episode, IDMConfig, TrainSettings, build_model, label_video  # noqa: E402
+from demoforge.labelers.idm.infer import frames_to_tensor, resize_frames  # noqa: E402
+from demoforge.labelers.idm.model import Normalisation, resolve_device  # noqa: E402
+from demoforge.labelers.idm.train import _Windows, train_member  # noqa: E402
 
 
 def best_of(fn, repeats: int = 3) -> float:

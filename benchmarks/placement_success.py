@@ -18,9 +18,9 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from evaluators.policies.expert import DoorExpert  # noqa: E402
-from evaluators.rollout import run_episode  # noqa: E402
-from evaluators.sim_env import PLACEMENTS, DoorEnvConfig, make_door_env  # noqa: E402
+from demoforge.evaluators.policies.expert import DoorExpert  # noqa: E402
+from demoforge.evaluators.rollout import run_episode  # noqa: E402
+from demoforge.evaluators.sim_env import PLACEMENTS, DoorEnvConfig, make_door_env  # noqa: E402
 
 
 class OpenLoop:

@@ -47,16 +47,15 @@ sys.path.insert(0, str(ROOT))
 
 import mujoco  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
-
-from extractors.scene import read_model_xml  # noqa: E402
-from pipelines.machinery.dataset_io import data_files, open_dataset  # noqa: E402
-from pipelines.machinery.merge import copy_extras  # noqa: E402
+from demoforge.extractors.scene import read_model_xml  # noqa: E402
+from demoforge.pipelines.machinery.dataset_io import data_files, open_dataset  # noqa: E402
+from demoforge.pipelines.machinery.merge import copy_extras  # noqa: E402
 
 DRIVER = """
 import json, resource, sys, time
 from pathlib import Path
-from pipelines.augment import AugmentConfig, augment
-from pipelines.machinery.shards import ExecutorConfig
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.machinery.shards import ExecutorConfig
 kind, workers, src, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), Path(sys.argv[4])
 start = time.perf_counter()
 report = augment(AugmentConfig(source=src, out=out, executor=ExecutorConfig(kind=kind, workers=workers)))
@@ -78,18 +77,20 @@ start = time.perf_counter()
 print(time.perf_counter() - start, int("torch" in sys.modules), int("lerobot" in sys.modules))
 """
 WORKER_IMPORTS = (
-    "import pipelines.augment, pipelines.machinery.shards, pipelines.sources.handles\n"
-    "from pipelines.machinery.lerobot_stats import compute_stats; compute_stats()"
+    "import demoforge.pipelines.augment, demoforge.pipelines.machinery.shards\n"
+    "import demoforge.pipelines.sources.handles\n"
+    "from demoforge.pipelines.machinery.lerobot_stats import compute_stats; compute_stats()"
 )
-FORMER_WORKER_IMPORTS = "import pipelines.augment, pipelines.sources.handles\n" + (
-    "import lerobot.datasets.compute_stats, lerobot.datasets.io_utils"
+FORMER_WORKER_IMPORTS = (
+    "import demoforge.pipelines.augment, demoforge.pipelines.sources.handles\n"
+    + ("import lerobot.datasets.compute_stats, lerobot.datasets.io_utils")
 )
 
 
 def collect_source(tmp: Path, episodes: int) -> Path:
-    from evaluators.sim_env import DoorEnvConfig
-    from pipelines.collect import CollectConfig, collect
-    from pipelines.machinery.shards import ExecutorConfig
+    from demoforge.evaluators.sim_env import DoorEnvConfig
+    from demoforge.pipelines.collect import CollectConfig, collect
+    from demoforge.pipelines.machinery.shards import ExecutorConfig
 
     src = tmp / "src"
     env = DoorEnvConfig(cameras=())
@@ -161,7 +162,7 @@ def io_limit_seconds(root: Path, tmp: Path) -> float:
 def replay_limit_seconds(root: Path) -> float:
     """Reading every episode's extras, compiling each distinct model once (uncached
     ``load_model``) and a bare ``mj_kinematics`` pass over every saved state."""
-    from extractors.scene import load_model
+    from demoforge.extractors.scene import load_model
 
     view = open_dataset(root)
     models: dict[bytes, mujoco.MjModel] = {}

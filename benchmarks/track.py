@@ -28,15 +28,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-
-from evaluators.sim_env import DoorEnvConfig  # noqa: E402
-from extractors.gt_tracks import SceneRenderer, focal_length, ground_truth_tracks  # noqa: E402
-from extractors.scene import load_model  # noqa: E402
-from labelers.tracking.clips import ClipSpec, cut_clips, query_grid  # noqa: E402
-from labelers.tracking.registry import backend_names  # noqa: E402
-from pipelines.collect import CollectConfig, collect  # noqa: E402
-from pipelines.machinery.dataset_io import open_dataset, read_video_frames  # noqa: E402
-from pipelines.track import TrackConfig, track  # noqa: E402
+from demoforge.evaluators.sim_env import DoorEnvConfig  # noqa: E402
+from demoforge.extractors.gt_tracks import SceneRenderer, focal_length, ground_truth_tracks  # noqa: E402
+from demoforge.extractors.scene import load_model  # noqa: E402
+from demoforge.labelers.tracking.clips import ClipSpec, cut_clips, query_grid  # noqa: E402
+from demoforge.labelers.tracking.registry import backend_names  # noqa: E402
+from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
+from demoforge.pipelines.machinery.dataset_io import open_dataset, read_video_frames  # noqa: E402
+from demoforge.pipelines.track import TrackConfig, track  # noqa: E402
 
 KEY = "observation.images.agentview"
 

@@ -20,9 +20,8 @@ from pathlib import Path
 
 import jinja2
 import yaml
-
-from evaluators.criteria import DEFAULT_THRESHOLD
-from extractors.state_layout import declared_names
+from demoforge.evaluators.criteria import DEFAULT_THRESHOLD
+from demoforge.extractors.state_layout import declared_names
 
 CARD_META = Path("meta") / "demoforge.json"
 _TEMPLATE = Path(__file__).parent / "templates" / "dataset_card.md"

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-
-from extractors.doors import Door, Frame, frame_body
-from extractors.handle_features import frame_pos
+from demoforge.extractors.doors import Door, Frame, frame_body
+from demoforge.extractors.handle_features import frame_pos
 
 CLOSE_NEAR_HANDLE_M = 0.02  # a gripper closing within this distance of the handle counts
 

@@ -6,18 +6,17 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from evaluators.criteria import (
+from demoforge.evaluators.criteria import (
     DEFAULT_CRITERION,
     DEFAULT_THRESHOLD,
     DoorStatus,
     all_criteria,
     get_criterion,
 )
-from evaluators.observations import ObservationBuilder, ObservationSpec
-from evaluators.policies.base import Policy
-from evaluators.progress import first_close_near_handle, handle_distance, handle_geoms
-from evaluators.sim_env import (
+from demoforge.evaluators.observations import ObservationBuilder, ObservationSpec
+from demoforge.evaluators.policies.base import Policy
+from demoforge.evaluators.progress import first_close_near_handle, handle_distance, handle_geoms
+from demoforge.evaluators.sim_env import (
     DoorEnvConfig,
     door_placement,
     episode_meta,
@@ -26,8 +25,8 @@ from evaluators.sim_env import (
     reset_door_env,
     robosuite_success,
 )
-from extractors.doors import discover_doors
-from extractors.handle_features import door_openness
+from demoforge.extractors.doors import discover_doors
+from demoforge.extractors.handle_features import door_openness
 
 SUCCESS_OPENNESS = DEFAULT_THRESHOLD  # the task's success: target door >= 0.9 of its range
 

@@ -52,7 +52,7 @@ PLACEMENTS: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[floa
 
 
 def _visual_shifts() -> tuple[str, ...]:
-    from evaluators.visual_shift import VISUAL_SHIFTS
+    from demoforge.evaluators.visual_shift import VISUAL_SHIFTS
 
     return VISUAL_SHIFTS
 
@@ -235,7 +235,7 @@ def make_door_env(cfg: DoorEnvConfig, soft_reset: bool = False):
     ``soft_reset``: a reset re-samples the placement into the same model instead of rebuilding
     it and its renderer (robosuite's ``hard_reset=False``)."""
     if isinstance(cfg, CabinetEnvConfig):
-        from evaluators.cabinet_env import make_cabinet_env
+        from demoforge.evaluators.cabinet_env import make_cabinet_env
 
         env = make_cabinet_env(cfg)
         env.hard_reset = not soft_reset
@@ -277,7 +277,7 @@ def reset_door_env(env, seed: int) -> dict:
     obs = env.reset()
     shift = getattr(env, "demoforge_visual_shift", "none")
     if shift != "none":
-        from evaluators.visual_shift import apply_visual_shift
+        from demoforge.evaluators.visual_shift import apply_visual_shift
 
         apply_visual_shift(env, shift, seed)
         env.sim.forward()  # camera poses are derived quantities

@@ -10,20 +10,20 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-
-from demoforge.options import option
-from extractors.alignment import (
+from demoforge.extractors.alignment import (
     REPRODUCE_LIMIT_M,
     RULE_GIVEN,
     StateAlignment,
     choose_alignment,
     frame_rows,
 )
-from extractors.doors import HANDLE_POINTS, Door, discover_doors, find_eef, frame_body
-from extractors.handle_features import door_openness
-from extractors.replay import StateError, check_states, trace_kinematics
-from extractors.scene import load_model
-from extractors.target_door import choose_target_door, finger_bodies, first_grasp_frame
+from demoforge.extractors.doors import HANDLE_POINTS, Door, discover_doors, find_eef, frame_body
+from demoforge.extractors.handle_features import door_openness
+from demoforge.extractors.replay import StateError, check_states, trace_kinematics
+from demoforge.extractors.scene import load_model
+from demoforge.extractors.target_door import choose_target_door, finger_bodies, first_grasp_frame
+
+from demoforge.options import option
 
 FIDELITY_LIMIT_M = REPRODUCE_LIMIT_M  # hard limit on the eef replay error (issue 9: 1 cm)
 

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
-from extractors.doors import DiscoveryError, Door, is_ancestor
+from demoforge.extractors.doors import DiscoveryError, Door, is_ancestor
 
 TARGET_OPENED = "opened"
 TARGET_NEAREST = "nearest"

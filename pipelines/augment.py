@@ -20,21 +20,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
-from demoforge.cache import BoundedCache
-from demoforge.options import (
-    EPISODES,
-    command_line,
-    input_path,
-    option,
-    options_fingerprint,
-    output_path,
-)
-from extractors.episode_features import Overrides
-from extractors.state_layout import RULE_NAMES
-from pipelines.cards import write_card
-from pipelines.machinery.dataset_io import (
+from demoforge.data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
+from demoforge.extractors.episode_features import Overrides
+from demoforge.extractors.state_layout import RULE_NAMES
+from demoforge.pipelines.cards import write_card
+from demoforge.pipelines.machinery.dataset_io import (
     AUGMENT_EPISODES_PATH,
     SOURCE_STATS_PATH,
     DatasetError,
@@ -45,16 +35,16 @@ from pipelines.machinery.dataset_io import (
     v3_info,
     write_frames_dataset,
 )
-from pipelines.machinery.extras import episode_dir
-from pipelines.machinery.guard import guarded
-from pipelines.machinery.lerobot_stats import compute_episode_stats
-from pipelines.machinery.merge import (
+from demoforge.pipelines.machinery.extras import episode_dir
+from demoforge.pipelines.machinery.guard import guarded
+from demoforge.pipelines.machinery.lerobot_stats import compute_episode_stats
+from demoforge.pipelines.machinery.merge import (
     FrameShardMerger,
     add_source_videos,
     copy_extras,
     copy_source_meta,
 )
-from pipelines.machinery.shards import (
+from demoforge.pipelines.machinery.shards import (
     ExecutorConfig,
     Shard,
     default_shard_size,
@@ -63,8 +53,18 @@ from pipelines.machinery.shards import (
     run_sharded,
     shard_size_option,
 )
-from pipelines.sources import FEATURE_SOURCES, make_feature_source
-from pipelines.sources.base import EpisodeColumns, FeatureColumn, FeatureSource
+from demoforge.pipelines.sources import FEATURE_SOURCES, make_feature_source
+from demoforge.pipelines.sources.base import EpisodeColumns, FeatureColumn, FeatureSource
+
+from demoforge.cache import BoundedCache
+from demoforge.options import (
+    EPISODES,
+    command_line,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+)
 
 ENVIRONMENT_STATE = "observation.environment_state"
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from evaluators.sim_env import CabinetEnvConfig
-from pipelines.augment import AugmentConfig, augment
-from pipelines.collect import CollectConfig, collect
-from pipelines.machinery.extras import read_episode_meta
-from pipelines.machinery.shards import ExecutorConfig
+from demoforge.evaluators.sim_env import CabinetEnvConfig
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.collect import CollectConfig, collect
+from demoforge.pipelines.machinery.extras import read_episode_meta
+from demoforge.pipelines.machinery.shards import ExecutorConfig
 
 
 @dataclass

@@ -13,8 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
-
-from data_cards.card import (
+from demoforge.data_cards.card import (
     SUCCESS_OPENNESS,
     CardMeta,
     DataFacts,
@@ -23,10 +22,11 @@ from data_cards.card import (
     render_card,
     write_card_meta,
 )
+from demoforge.pipelines.machinery.atomic import write_text_atomic
+from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView, open_dataset
+from demoforge.pipelines.machinery.extras import episode_dir
+
 from demoforge.errors import VideoDecodeError
-from pipelines.machinery.atomic import write_text_atomic
-from pipelines.machinery.dataset_io import DatasetError, DatasetView, open_dataset
-from pipelines.machinery.extras import episode_dir
 
 
 def _read_table(path: Path) -> pa.Table:

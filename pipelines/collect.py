@@ -13,12 +13,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-
-from data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
-from demoforge.cache import BoundedCache
-from demoforge.options import command_line, option, options_fingerprint, output_path
-from evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
-from evaluators.sim_env import (
+from demoforge.data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
+from demoforge.evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
+from demoforge.evaluators.sim_env import (
     ACTION_NAMES,
     ACTION_UNITS,
     ENV_CONFIGS,
@@ -27,17 +24,21 @@ from evaluators.sim_env import (
     DoorEnvConfig,
     env_key,
 )
-from pipelines.cards import write_card
-from pipelines.machinery.dataset_io import (
+from demoforge.pipelines.cards import write_card
+from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
     open_dataset,
     read_video_frames,
     write_dataset,
 )
-from pipelines.machinery.extras import episode_dir, write_dataset_meta, write_episode_extras
-from pipelines.machinery.guard import check_outputs, guarded
-from pipelines.machinery.merge import merge_frame_shards
-from pipelines.machinery.shards import (
+from demoforge.pipelines.machinery.extras import (
+    episode_dir,
+    write_dataset_meta,
+    write_episode_extras,
+)
+from demoforge.pipelines.machinery.guard import check_outputs, guarded
+from demoforge.pipelines.machinery.merge import merge_frame_shards
+from demoforge.pipelines.machinery.shards import (
     ExecutorConfig,
     Shard,
     default_shard_size,
@@ -46,6 +47,9 @@ from pipelines.machinery.shards import (
     run_sharded,
     shard_size_option,
 )
+
+from demoforge.cache import BoundedCache
+from demoforge.options import command_line, option, options_fingerprint, output_path
 
 LOG = logging.getLogger(__name__)
 TASK = "open the door"
@@ -192,9 +196,9 @@ def expert_rollout(
     """One scripted-expert episode with ``seed`` (on a newly built env if ``fresh_env``);
     ``action_noise`` > 0: Gaussian noise of that std on its executed arm actions, drawn from
     ``seed`` (``evaluators.policies.noise``)."""
-    from evaluators.policies.expert import DoorExpert
-    from evaluators.policies.noise import NoisyActions
-    from evaluators.sim_env import make_door_env
+    from demoforge.evaluators.policies.expert import DoorExpert
+    from demoforge.evaluators.policies.noise import NoisyActions
+    from demoforge.evaluators.sim_env import make_door_env
 
     def make():
         # A soft reset re-samples the door pose into the same model: states, frames and model
@@ -396,7 +400,7 @@ def collect(
     output, then copied without the action column."""
     if not cfg.action_free:
         return _collect(cfg, on_episodes)
-    from pipelines.label import make_action_free
+    from demoforge.pipelines.label import make_action_free
 
     check_outputs([cfg.out], [])
     hidden = replace(cfg, out=cfg.out.with_name(f".{cfg.out.name}.with-actions"), action_free=False)

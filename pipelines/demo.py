@@ -16,19 +16,17 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from rich.table import Table
-
-from evaluators.sim_env import DoorEnvConfig
-from pipelines.augment import AugmentConfig, augment
-from pipelines.collect import CollectConfig, collect
-from pipelines.evaluate import (
+from demoforge.evaluators.sim_env import DoorEnvConfig
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.collect import CollectConfig, collect
+from demoforge.pipelines.evaluate import (
     OfflineEvalConfig,
     SimEvalConfig,
     compare_runs,
     eval_offline,
     eval_sim,
 )
-from pipelines.machinery.atomic import (
+from demoforge.pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
     OutputExistsError,
@@ -36,11 +34,12 @@ from pipelines.machinery.atomic import (
     owner,
     remove_owned,
 )
-from pipelines.machinery.guard import output_lock
-from pipelines.machinery.progress import console, run_with_progress, wide_console
-from pipelines.machinery.shards import ExecutorConfig
-from pipelines.query import format_table, query
-from pipelines.view import Sink, view_dataset
+from demoforge.pipelines.machinery.guard import output_lock
+from demoforge.pipelines.machinery.progress import console, run_with_progress, wide_console
+from demoforge.pipelines.machinery.shards import ExecutorConfig
+from demoforge.pipelines.query import format_table, query
+from demoforge.pipelines.view import Sink, view_dataset
+from rich.table import Table
 
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
@@ -234,7 +233,7 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
     features (the ablation), and on annotated / annotated + IDM-labeled / all true actions
     (label usefulness), all scored on the same wide-placement seeds; the labeled videos are
     also executed by the IDM closed-loop (follow)."""
-    from pipelines.label.downstream import ARMS, DownstreamConfig, run_downstream
+    from demoforge.pipelines.label.downstream import ARMS, DownstreamConfig, run_downstream
 
     cfg = DownstreamConfig(
         out=out / "policy",
@@ -278,7 +277,7 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
 def track_stage(stages: Stages, out: Path, dataset: Path, executor: ExecutorConfig) -> None:
     """Point tracks of 4.5 s clips of a few episodes, each backend against simulator ground
     truth (TAP-Vid AJ, delta_avg, OA)."""
-    from pipelines.track import TrackConfig, track
+    from demoforge.pipelines.track import TrackConfig, track
 
     cfg = TrackConfig(
         dataset,
@@ -299,7 +298,7 @@ def track_stage(stages: Stages, out: Path, dataset: Path, executor: ExecutorConf
 def cabinet_row(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
     """The two-door cabinet (RoboCasa's HingeCabinet, our MJCF): expert episodes, augmented,
     and whether augment found each episode's own target door."""
-    from pipelines.cabinet import cabinet_stage
+    from demoforge.pipelines.cabinet import cabinet_stage
 
     result = cabinet_stage(out, episodes=CABINET_EPISODES, executor=executor)
     stages.done("cabinet (two doors)", result.augmented, result.figure())

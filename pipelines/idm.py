@@ -10,21 +10,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from demoforge.labelers.idm.settings import TrainSettings
 
 from demoforge.options import EPISODES, input_path, option, output_path
-from labelers.idm.settings import TrainSettings
 
 if TYPE_CHECKING:
-    from labelers.idm import Episode
-from pipelines.machinery.atomic import atomic_output_dir
-from pipelines.machinery.dataset_io import (
+    from demoforge.labelers.idm import Episode
+from demoforge.pipelines.machinery.atomic import atomic_output_dir
+from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
     open_dataset,
     read_video_frames,
 )
-from pipelines.machinery.guard import guarded
-from pipelines.machinery.memory import check_memory, max_memory_option
+from demoforge.pipelines.machinery.guard import guarded
+from demoforge.pipelines.machinery.memory import check_memory, max_memory_option
 
 CAMERA_PREFIX = "observation.images."
 
@@ -79,7 +79,7 @@ def episode_frames(view: DatasetView, episode: int, camera: str, size: int) -> n
         raise DatasetError(
             f"{path}: episode {episode}: {len(frames)} video frames, metadata says {ep.length}"
         )
-    from labelers.idm.infer import resize_frames
+    from demoforge.labelers.idm.infer import resize_frames
 
     return resize_frames(frames, size)
 
@@ -88,7 +88,7 @@ def load_episode(
     view: DatasetView, episode: int, camera: str, size: int, with_state: bool
 ) -> Episode:
     """An episode with frames, actions and (when asked) ``observation.state``."""
-    from labelers.idm import Episode
+    from demoforge.labelers.idm import Episode
 
     frames = episode_frames(view, episode, camera, size)
     actions = view.column(episode, "action").astype(np.float32)
@@ -155,8 +155,8 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
     camera = pick_camera(view, cfg.camera)
     train_ids, val_ids = split_episodes(view, cfg.val_episodes, cfg.episodes)
     check_train_memory(cfg, view, camera, train_ids + val_ids)
-    from labelers.idm import IDMConfig, save_idm, train_idm
-    from labelers.idm.model import resolve_device
+    from demoforge.labelers.idm import IDMConfig, save_idm, train_idm
+    from demoforge.labelers.idm.model import resolve_device
 
     if cfg.threads:
         import torch

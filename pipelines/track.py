@@ -30,8 +30,29 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from demoforge.data_cards.card import tool_versions
+from demoforge.evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
+from demoforge.labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
+from demoforge.labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
+from demoforge.pipelines.machinery.dataset_io import (
+    DatasetError,
+    DatasetView,
+    dataset_fingerprint,
+    open_dataset,
+    read_video_frames,
+)
+from demoforge.pipelines.machinery.guard import check_outputs, guarded
+from demoforge.pipelines.machinery.memory import check_memory, max_memory_option
+from demoforge.pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    default_shard_size,
+    plan_shards,
+    resume_option,
+    run_sharded,
+    shard_size_option,
+)
 
-from data_cards.card import tool_versions
 from demoforge.errors import DemoforgeError
 from demoforge.options import (
     EPISODES,
@@ -41,27 +62,6 @@ from demoforge.options import (
     option,
     options_fingerprint,
     output_path,
-)
-from evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
-from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
-from labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
-from pipelines.machinery.dataset_io import (
-    DatasetError,
-    DatasetView,
-    dataset_fingerprint,
-    open_dataset,
-    read_video_frames,
-)
-from pipelines.machinery.guard import check_outputs, guarded
-from pipelines.machinery.memory import check_memory, max_memory_option
-from pipelines.machinery.shards import (
-    ExecutorConfig,
-    Shard,
-    default_shard_size,
-    plan_shards,
-    resume_option,
-    run_sharded,
-    shard_size_option,
 )
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")
@@ -356,9 +356,9 @@ class _GroundTruth:
     """Renders ground truth for the clips of one episode (model loaded once)."""
 
     def __init__(self, job: TrackJob, view: DatasetView, episode: int, width: int, height: int):
-        from extractors.gt_tracks import SceneRenderer, focal_length
-        from extractors.replay import check_states, qpos_of
-        from extractors.scene import load_model
+        from demoforge.extractors.gt_tracks import SceneRenderer, focal_length
+        from demoforge.extractors.replay import check_states, qpos_of
+        from demoforge.extractors.scene import load_model
 
         extras = view.extras(episode)
         model = load_model(extras.model_path, kinematic=False)  # meshes: occlusion needs them
@@ -371,7 +371,7 @@ class _GroundTruth:
         self.focal = focal_length(model, self.renderer.camera, height)
 
     def clip(self, window: ClipWindow, queries: np.ndarray):
-        from extractors.gt_tracks import ground_truth_tracks
+        from demoforge.extractors.gt_tracks import ground_truth_tracks
 
         frames = self.renderer.render(self.qpos[window.start : window.stop])
         return ground_truth_tracks(frames, queries, self.focal, self.renderer.near)
@@ -667,7 +667,7 @@ def write_track_features(
     ``observation.tracks.<camera>`` (2N: x, y per point) and ``observation.tracks_visible.
     <camera>`` (N) from ``backend``'s tracks in ``tracks_dir``, through augment's feature
     path (see ``pipelines.sources.tracks``)."""
-    from pipelines.augment import AugmentConfig, augment
+    from demoforge.pipelines.augment import AugmentConfig, augment
 
     check_as_features(source, tracks_dir, out)
     clips = pq.read_table(Path(tracks_dir) / "clips.parquet", columns=["camera"])

@@ -18,11 +18,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from demoforge.pipelines.machinery.atomic import atomic_output_dir
+from demoforge.pipelines.machinery.dataset_io import VIDEO_BACKEND
+from demoforge.pipelines.machinery.guard import guarded
+
 from demoforge.errors import OptionError
 from demoforge.options import EPISODES, KEY_VALUES, input_path, option, output_path
-from pipelines.machinery.atomic import atomic_output_dir
-from pipelines.machinery.dataset_io import VIDEO_BACKEND
-from pipelines.machinery.guard import guarded
 
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 NO_NETWORK = {"pretrained_backbone_weights": None}  # never fetch ImageNet weights
@@ -190,7 +191,9 @@ def train_command(cfg: TrainConfig, output_dir: Path) -> list[str]:
     args = [
         sys.executable,
         "-m",
-        "pipelines.machinery.cached_items" if cfg.cache_items else "lerobot.scripts.lerobot_train",
+        "demoforge.pipelines.machinery.cached_items"
+        if cfg.cache_items
+        else "lerobot.scripts.lerobot_train",
         f"--policy.type={policy}",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
@@ -272,7 +275,7 @@ def train_side_by_side(configs: dict[str, TrainConfig]) -> dict[str, Path]:
     run; returns each run's checkpoint folder."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from pipelines.machinery.progress import progress_bar
+    from demoforge.pipelines.machinery.progress import progress_bar
 
     with progress_bar() as bar, ThreadPoolExecutor(len(configs)) as pool:
         futures = {}

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from demoforge.pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
+from demoforge.pipelines.machinery.guard import output_guard, output_path
 
 from demoforge.errors import DemoforgeError, InputError, OptionError
-from pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
-from pipelines.machinery.guard import output_guard, output_path
 
 HANDLE_KEYS = (
     "observation.handle_pos",
@@ -163,7 +163,7 @@ def _hinge(view: DatasetView, episode: int) -> tuple[np.ndarray, np.ndarray] | N
     """Hinge anchor and axis (T, 3) of the episode's target door, from its saved states."""
     if not view.extras_dir.is_dir():
         return None
-    from extractors.episode_features import episode_features
+    from demoforge.extractors.episode_features import episode_features
 
     extras = view.extras(episode)
     fixture = (extras.ep_meta.get("fixture_refs") or {}).get("fxtr")
@@ -491,7 +491,7 @@ def view_labeled(
     per action dimension, one plot with the true and the predicted series overlaid
     (``actions/<name>/true``, ``actions/<name>/predicted``) on ``frame_index``; returns rows
     logged per entity path."""
-    from pipelines.label import ground_truth_paths, read_ground_truth
+    from demoforge.pipelines.label import ground_truth_paths, read_ground_truth
 
     view = open_dataset(root)
     if "action" not in view.features:

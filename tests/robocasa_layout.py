@@ -360,7 +360,7 @@ def _write_meta(root: Path, tables: list[pa.Table], task: str) -> None:
 
 def scene_model() -> mujoco.MjModel:
     """The scene's kinematics (its textures and meshes are files of the recording machine)."""
-    from extractors.scene import kinematic_xml
+    from demoforge.extractors.scene import kinematic_xml
 
     return mujoco.MjModel.from_xml_string(kinematic_xml(MODEL_XML))
 

@@ -11,24 +11,23 @@ import mujoco
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from typer.testing import CliRunner
-
-from evaluators.cabinet_env import (
+from demoforge.evaluators.cabinet_env import (
     BAR_STANDOFF_M,
     FIXTURE,
     HINGE_RANGES,
     handle_geom,
     hinge_joint,
 )
-from evaluators.policies.expert import DoorExpert
-from evaluators.rollout import run_episode
-from evaluators.sim_env import CabinetEnvConfig, make_door_env, mujoco_of, reset_door_env
-from extractors.doors import RULE_ROBOCASA_BAR, discover_doors
-from pipelines.augment import AugmentConfig, augment
-from pipelines.cabinet import cabinet_stage
-from pipelines.cli import app
-from pipelines.collect import CollectConfig, collect
-from pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from demoforge.evaluators.policies.expert import DoorExpert
+from demoforge.evaluators.rollout import run_episode
+from demoforge.evaluators.sim_env import CabinetEnvConfig, make_door_env, mujoco_of, reset_door_env
+from demoforge.extractors.doors import RULE_ROBOCASA_BAR, discover_doors
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.cabinet import cabinet_stage
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.collect import CollectConfig, collect
+from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from typer.testing import CliRunner
 
 CFG = CabinetEnvConfig(cameras=())
 ROBOCASA_EP_META_KEYS = {

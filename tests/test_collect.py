@@ -7,14 +7,14 @@ import shutil
 
 import numpy as np
 import pytest
+from demoforge.evaluators.sim_env import ACTION_NAMES, STATE_NAMES
+from demoforge.extractors.doors import discover_doors, find_eef
+from demoforge.extractors.replay import replay
+from demoforge.extractors.scene import load_model
+from demoforge.pipelines.collect import TASK, CollectConfig, collect
+from demoforge.pipelines.machinery.atomic import OutputExistsError
+from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
 
-from evaluators.sim_env import ACTION_NAMES, STATE_NAMES
-from extractors.doors import discover_doors, find_eef
-from extractors.replay import replay
-from extractors.scene import load_model
-from pipelines.collect import TASK, CollectConfig, collect
-from pipelines.machinery.atomic import OutputExistsError
-from pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from tests.conftest import SMALL_ENV
 
 
@@ -127,14 +127,14 @@ def test_encoded_videos_are_checked_against_the_rendered_frames(tmp_path):
     match (a corrupt encode) are named with the file and the episode's seed."""
     import dataclasses
 
-    from pipelines.collect import (
+    from demoforge.pipelines.collect import (
         TASK,
         dataset_features,
         expert_rollout,
         rollout_frames,
         video_problem,
     )
-    from pipelines.machinery.dataset_io import write_dataset
+    from demoforge.pipelines.machinery.dataset_io import write_dataset
 
     rollout = expert_rollout(SMALL_ENV, seed=3, max_steps=8, settle_steps=10)
     root = tmp_path / "ds"
@@ -158,9 +158,9 @@ def test_a_corrupt_recording_is_recorded_again_from_a_new_env(tmp_path, monkeypa
     import dataclasses
     import logging
 
-    import pipelines.collect as collect_module
-    from pipelines.machinery.dataset_io import open_dataset, read_video_frames
-    from pipelines.machinery.shards import ShardError
+    import demoforge.pipelines.collect as collect_module
+    from demoforge.pipelines.machinery.dataset_io import open_dataset, read_video_frames
+    from demoforge.pipelines.machinery.shards import ShardError
 
     real_rollout, glitches = collect_module.expert_rollout, []
 
@@ -177,7 +177,7 @@ def test_a_corrupt_recording_is_recorded_again_from_a_new_env(tmp_path, monkeypa
     monkeypatch.setattr(collect_module, "expert_rollout", glitching_rollout)
     glitches_wanted = 1
     out = tmp_path / "door"
-    with caplog.at_level(logging.WARNING, logger="pipelines.collect"):
+    with caplog.at_level(logging.WARNING, logger="demoforge.pipelines.collect"):
         collect(CollectConfig(out=out, episodes=1, seed=4, max_steps=12, env=SMALL_ENV))
     assert glitches == [False]
     assert "frame 5" in caplog.text and "seed 4" in caplog.text
@@ -198,10 +198,10 @@ def test_a_corrupt_recording_is_recorded_again_from_a_new_env(tmp_path, monkeypa
 def test_soft_reset_episodes_equal_hard_reset_episodes():
     """collect resets softly (the door pose re-sampled into the same model): two seeds in a
     row give the states, frames and model XML that hard resets give."""
-    from evaluators.policies.expert import DoorExpert
-    from evaluators.rollout import run_episode
-    from evaluators.sim_env import make_door_env
-    from pipelines.collect import _WORKER_ENVS, expert_rollout
+    from demoforge.evaluators.policies.expert import DoorExpert
+    from demoforge.evaluators.rollout import run_episode
+    from demoforge.evaluators.sim_env import make_door_env
+    from demoforge.pipelines.collect import _WORKER_ENVS, expert_rollout
 
     hard_env = make_door_env(SMALL_ENV)
     assert hard_env.hard_reset
@@ -219,10 +219,10 @@ def test_action_noise_is_seeded_executed_and_recorded():
     """--action-noise (DART): 0 is the clean expert exactly; > 0 changes the arm actions, the
     same way for the same seed, and the recorded actions are the executed ones: replayed from
     the saved initial state they reproduce the saved states (the pre-noise actions do not)."""
-    from evaluators.policies.replay import RecordedEpisode, ReplayPolicy
-    from evaluators.rollout import run_episode
-    from evaluators.sim_env import make_door_env
-    from pipelines.collect import expert_rollout
+    from demoforge.evaluators.policies.replay import RecordedEpisode, ReplayPolicy
+    from demoforge.evaluators.rollout import run_episode
+    from demoforge.evaluators.sim_env import make_door_env
+    from demoforge.pipelines.collect import expert_rollout
 
     steps, seed = 30, 5
     clean = expert_rollout(SMALL_ENV, seed, steps, settle_steps=10)
@@ -259,7 +259,7 @@ def test_action_noise_is_seeded_executed_and_recorded():
 
 
 def test_noisy_actions_perturb_the_arm_only_and_restart_at_reset():
-    from evaluators.policies.noise import NoisyActions
+    from demoforge.evaluators.policies.noise import NoisyActions
 
     class Constant:
         name, needs_sim = "constant", True

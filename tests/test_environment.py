@@ -61,3 +61,23 @@ def test_exactly_one_opencv_with_what_the_trackers_use():
     assert hasattr(cv2, "calcOpticalFlowPyrLK") and hasattr(cv2, "DISOpticalFlow_create")
     if MADE_BY_MAKE.exists():
         assert opencvs == ["opencv-python-headless"]
+
+
+def test_every_package_folder_installs_under_the_demoforge_namespace():
+    """pyproject.toml lists every package (a new subpackage left out would be missing from an
+    install) and maps the design's folders under ``demoforge``: no generic top-level name."""
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {"demoforge.pipelines": "pipelines", "demoforge.extractors": "extractors"}
+    assert setuptools["package-dir"] == folders | {
+        "demoforge.labelers": "labelers",
+        "demoforge.evaluators": "evaluators",
+        "demoforge.data_cards": "data_cards",
+    }
+    found = {"demoforge"}
+    for package, folder in setuptools["package-dir"].items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            parts = init.parent.relative_to(ROOT / folder).parts
+            found.add(".".join((package, *parts)))
+    assert set(setuptools["packages"]) == found
+    top_level = metadata.distribution("demoforge").read_text("top_level.txt") or "demoforge"
+    assert top_level.split() == ["demoforge"]

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.machinery.guard import OutputWriteError, guard_paths
 from typer.testing import CliRunner
 
 from demoforge.errors import DemoforgeError, VideoDecodeError, user_error_message
-from pipelines.cli import app
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.machinery.guard import OutputWriteError, guard_paths
 
 DEMOFORGE = Path(sys.executable).with_name("demoforge")
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,10 +106,10 @@ def _logged_bug(result, log_dir: Path, *needles: str) -> str:
 def test_a_bug_exits_1_with_its_traceback_in_a_log_file(
     door_dataset, tmp_path, monkeypatch, bug, message
 ):
-    import pipelines.query
+    from demoforge.pipelines import query as query_module
 
     monkeypatch.setenv("DEMOFORGE_LOG_DIR", str(tmp_path / "logs"))
-    monkeypatch.setattr(pipelines.query, "query", bug)
+    monkeypatch.setattr(query_module, "query", bug)
     result = runner.invoke(app, ["query", str(door_dataset), "-q", "SELECT 1"])
     line = _logged_bug(result, tmp_path / "logs", message, bug.__name__)
     assert "ValueError" in line and message in line
@@ -124,10 +124,10 @@ def test_a_user_error_is_exit_2_and_writes_no_log(tmp_path, monkeypatch):
 
 
 def test_a_bug_in_a_shard_is_a_bug_not_a_user_error(door_dataset, tmp_path, monkeypatch):
-    import pipelines.track
+    from demoforge.pipelines import track as track_module
 
     monkeypatch.setenv("DEMOFORGE_LOG_DIR", str(tmp_path / "logs"))
-    monkeypatch.setattr(pipelines.track, "run_track_shard", _zip_bug)
+    monkeypatch.setattr(track_module, "run_track_shard", _zip_bug)
     out = tmp_path / "tracks"
     args = ["track", str(door_dataset), str(out), "--episodes", "0", "--grid", "3"]
     result = runner.invoke(app, [*args, "--clip-seconds", "2", "--min-seconds", "1"])
@@ -296,7 +296,7 @@ def test_user_errors_carry_their_place_through_a_worker():
 
 
 def test_camera_options_on_a_dataset_without_cameras_say_it_has_none(door_dataset, tmp_path):
-    from pipelines.augment import AugmentConfig, augment
+    from demoforge.pipelines.augment import AugmentConfig, augment
 
     states = tmp_path / "states"
     augment(AugmentConfig(source=door_dataset, out=states, videos=False))

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-
-from evaluators.observations import ObservationError
-from evaluators.policies.lerobot_policy import CheckpointError
-from pipelines.evaluate import (
+from demoforge.evaluators.observations import ObservationError
+from demoforge.evaluators.policies.lerobot_policy import CheckpointError
+from demoforge.pipelines.evaluate import (
     EvalError,
     OfflineEvalConfig,
     SimEvalConfig,
@@ -20,8 +19,8 @@ from pipelines.evaluate import (
     eval_offline,
     eval_sim,
 )
-from pipelines.machinery.shards import ExecutorConfig
-from pipelines.train import TrainConfig, train_policy
+from demoforge.pipelines.machinery.shards import ExecutorConfig
+from demoforge.pipelines.train import TrainConfig, train_policy
 
 
 def test_expert_opens_the_door_in_most_seeds(tmp_path):
@@ -150,12 +149,11 @@ def test_bad_inputs_are_clear_errors_and_write_nothing(tmp_path):
 def test_live_observation_matches_augment_features(door_dataset, tmp_path):
     """A policy trained on an augmented dataset sees, live, the values augment computes."""
     import numpy as np
-
-    from evaluators.observations import ObservationBuilder, ObservationSpec
-    from evaluators.policies.expert import DoorExpert
-    from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
-    from pipelines.augment import AugmentConfig, augment
-    from pipelines.machinery.dataset_io import open_dataset
+    from demoforge.evaluators.observations import ObservationBuilder, ObservationSpec
+    from demoforge.evaluators.policies.expert import DoorExpert
+    from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
+    from demoforge.pipelines.augment import AugmentConfig, augment
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
 
     augmented = tmp_path / "aug"
     augment(AugmentConfig(source=door_dataset, out=augmented, episodes=[0], concat_state=True))
@@ -203,10 +201,9 @@ def test_offline_errors_each_under_its_own_name(act_checkpoint, door_dataset, tm
     """One-step = first chunk step from every frame; the whole chunk from every frame; the
     open-loop queue; normalised by the dataset's action std; constant baseline beside."""
     import numpy as np
-
-    from evaluators.policies.lerobot_policy import LeRobotPolicy
-    from pipelines.evaluate import _dataset_observations
-    from pipelines.machinery.dataset_io import open_dataset
+    from demoforge.evaluators.policies.lerobot_policy import LeRobotPolicy
+    from demoforge.pipelines.evaluate import _dataset_observations
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
 
     summary = eval_offline(
         OfflineEvalConfig(
@@ -268,9 +265,8 @@ def wrong_width_policy():
 
 
 def test_policy_with_another_action_dimension_is_a_clear_error(door_dataset, tmp_path):
+    from demoforge.pipelines.cli import app
     from typer.testing import CliRunner
-
-    from pipelines.cli import app
 
     result = CliRunner().invoke(
         app,
@@ -295,9 +291,8 @@ def test_policy_with_another_action_dimension_is_a_clear_error(door_dataset, tmp
 
 
 def test_compare_prints_a_table_and_json_on_request(tmp_path):
+    from demoforge.pipelines.cli import app
     from typer.testing import CliRunner
-
-    from pipelines.cli import app
 
     for policy in ("zero", "random"):
         eval_sim(SimEvalConfig(policy=policy, out=tmp_path / policy, episodes=2, max_steps=5))
@@ -314,8 +309,8 @@ def test_compare_prints_a_table_and_json_on_request(tmp_path):
 
 
 def test_training_episodes_follow_lerobots_eval_split(door_dataset):
-    from pipelines.evaluate import TrainingRecord, _trained_episodes
-    from pipelines.machinery.dataset_io import open_dataset
+    from demoforge.pipelines.evaluate import TrainingRecord, _trained_episodes
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
 
     view = open_dataset(door_dataset)
     record = TrainingRecord(Path("train_config.json"), door_dataset, None, 0.34)

@@ -8,10 +8,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
-from pipelines.augment import AugmentConfig, augment
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.sources import FEATURE_SOURCES
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.sources import FEATURE_SOURCES
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 

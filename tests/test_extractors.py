@@ -6,10 +6,14 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-
-from extractors.doors import DiscoveryError, discover_doors, find_eef, select_target_door
-from extractors.handle_features import door_openness, frame_pos, handle_features, hinge_direction
-from extractors.replay import first_frame_positions, replay
+from demoforge.extractors.doors import DiscoveryError, discover_doors, find_eef, select_target_door
+from demoforge.extractors.handle_features import (
+    door_openness,
+    frame_pos,
+    handle_features,
+    hinge_direction,
+)
+from demoforge.extractors.replay import first_frame_positions, replay
 
 # Seen from the robot at -x looking toward +x: the left door is hinged at y = +0.3 and opens
 # toward the robot by turning clockwise about +z (negative range); the right door is hinged
@@ -129,7 +133,7 @@ def test_target_is_fixed_from_the_first_frame(cabinet):
 
 
 def test_one_pass_trace_gives_every_door_the_single_frame_features(cabinet):
-    from extractors.replay import trace_kinematics
+    from demoforge.extractors.replay import trace_kinematics
 
     doors, eef = discover_doors(cabinet), find_eef(cabinet)
     angles = np.linspace(0.0, 1.0, 7)
@@ -164,7 +168,12 @@ def test_override_naming_nothing_lists_existing_names(cabinet):
 def test_asset_paths_are_rewritten_to_this_machine(tmp_path):
     import gzip
 
-    from extractors.scene import SceneError, load_model, local_asset_roots, rewrite_asset_paths
+    from demoforge.extractors.scene import (
+        SceneError,
+        load_model,
+        local_asset_roots,
+        rewrite_asset_paths,
+    )
 
     local = local_asset_roots()["robosuite/models/assets/"]
     foreign = '<mujoco><asset><mesh name="m" file="/home/someone/robosuite/robosuite/models/assets/robots/panda/meshes/link0.stl"/></asset><worldbody><geom type="mesh" mesh="m"/></worldbody></mujoco>'
@@ -183,10 +192,10 @@ def test_asset_paths_are_rewritten_to_this_machine(tmp_path):
 
 
 def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
-    from pipelines.machinery.dataset_io import open_dataset
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
 
     extras = open_dataset(door_dataset).extras(0)
-    from extractors.scene import load_model
+    from demoforge.extractors.scene import load_model
 
     full, kinematic = load_model(extras.model_path, kinematic=False), load_model(extras.model_path)
     assert (full.nq, full.nbody, full.nsite, full.njnt) == (
@@ -205,7 +214,7 @@ def test_kinematic_model_keeps_frames_of_the_full_model(door_dataset):
 
 
 def test_latch_joint_is_not_a_door():
-    from evaluators.sim_env import DoorEnvConfig, make_door_env
+    from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env
 
     env = make_door_env(DoorEnvConfig(cameras=(), use_latch=True))
     model = env.sim.model._model

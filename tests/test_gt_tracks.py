@@ -5,17 +5,16 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-
-from extractors.gt_tracks import (
+from demoforge.extractors.gt_tracks import (
     GroundTruthError,
     SceneRenderer,
     focal_length,
     ground_truth_tracks,
     project,
 )
-from extractors.scene import load_model
-from labelers.tracking.clips import query_grid
-from pipelines.machinery.dataset_io import open_dataset, read_video_frames
+from demoforge.extractors.scene import load_model
+from demoforge.labelers.tracking.clips import query_grid
+from demoforge.pipelines.machinery.dataset_io import open_dataset, read_video_frames
 
 SIZE = 48  # the fixture's video size
 

@@ -8,9 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from torch import nn
-
-from labelers.idm import (
+from demoforge.labelers.idm import (
     Episode,
     IDMConfig,
     IDMLoadError,
@@ -25,7 +23,8 @@ from labelers.idm import (
     save_idm,
     train_idm,
 )
-from labelers.idm.model import Normalisation
+from demoforge.labelers.idm.model import Normalisation
+from torch import nn
 
 NAMES = ["dx", "dy", "gripper"]
 
@@ -198,7 +197,7 @@ def test_label_video_with_a_frame_gap_covers_every_frame():
 
 
 def test_label_diagnostics_split_phases_at_the_true_grasp():
-    from labelers.idm.metrics import label_diagnostics
+    from demoforge.labelers.idm.metrics import label_diagnostics
 
     names = ["dx", "dy", "gripper"]
     true = np.zeros((10, 3))
@@ -218,7 +217,7 @@ def test_label_diagnostics_split_phases_at_the_true_grasp():
 
 
 def test_binary_action_labels_are_snapped_to_their_training_values():
-    from labelers.idm.model import discrete_action_values, snap_discrete
+    from demoforge.labelers.idm.model import discrete_action_values, snap_discrete
 
     train = np.array([[0.1, -1.0], [0.3, 1.0], [0.2, 1.0]])
     discrete = discrete_action_values(train, ["dx", "gripper"])
@@ -232,7 +231,7 @@ def test_binary_action_labels_are_snapped_to_their_training_values():
 
 
 def test_random_shift_moves_both_frames_of_a_pair_alike():
-    from labelers.idm.train import random_shift
+    from demoforge.labelers.idm.train import random_shift
 
     gen = torch.Generator().manual_seed(0)
     frame = torch.rand(4, 3, 16, 16)

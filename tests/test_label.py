@@ -9,12 +9,10 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from typer.testing import CliRunner
-
-from labelers.idm import IDMLoadError, TrainSettings, load_idm
-from pipelines.cli import app
-from pipelines.idm import IDMTrainConfig, train_on_dataset
-from pipelines.label import (
+from demoforge.labelers.idm import IDMLoadError, TrainSettings, load_idm
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.idm import IDMTrainConfig, train_on_dataset
+from demoforge.pipelines.label import (
     GROUND_TRUTH,
     LabelConfig,
     LabelError,
@@ -24,9 +22,10 @@ from pipelines.label import (
     read_ground_truth,
     score_labels,
 )
-from pipelines.label.downstream import label_usefulness
-from pipelines.machinery.dataset_io import load_lerobot, open_dataset
-from pipelines.machinery.shards import ShardError
+from demoforge.pipelines.label.downstream import label_usefulness
+from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from demoforge.pipelines.machinery.shards import ShardError
+from typer.testing import CliRunner
 
 runner = CliRunner()
 # a floor well under what this tiny model reaches on its own training episodes, far above
@@ -176,7 +175,7 @@ def _write_mp4(path, frames: np.ndarray, fps: int = 20) -> None:
 
 
 def test_mp4_folder_is_labeled_and_a_short_video_is_an_error(door_dataset, idm_model, tmp_path):
-    from pipelines.idm import episode_frames
+    from demoforge.pipelines.idm import episode_frames
 
     frames = episode_frames(open_dataset(door_dataset), 2, "agentview", 48)
     videos = tmp_path / "videos"
@@ -210,7 +209,8 @@ def test_cli_label_and_score(action_free, idm_model, tmp_path):
 
 
 def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path):
-    from pipelines.view import Sink, view_labeled
+    from demoforge.pipelines.view import Sink, view_labeled
+
     from tests.test_view import _column, read_blueprint, read_rrd
 
     rrd = tmp_path / "labels.rrd"
@@ -285,7 +285,7 @@ def test_score_refuses_ground_truth_of_another_action_dimension(labeled, action_
 
 
 def test_two_workers_label_exactly_as_one(labeled, action_free, idm_model, tmp_path):
-    from pipelines.machinery.shards import ExecutorConfig
+    from demoforge.pipelines.machinery.shards import ExecutorConfig
 
     out = tmp_path / "w2"
     executor = ExecutorConfig(workers=2)
@@ -348,10 +348,10 @@ def test_follow_executes_the_video_closed_loop_from_the_matching_view(
 ):
     """--follow: the IDM's live frame at the saved initial state is the video's first frame
     (same camera, size and orientation), and the followed run is scored beside the bounds."""
-    from evaluators.rollout import run_episode
-    from evaluators.sim_env import make_door_env
-    from pipelines.label import _follow_env_config, _sim_env_config
-    from pipelines.label.follow import FollowPolicy, follow_jobs
+    from demoforge.evaluators.rollout import run_episode
+    from demoforge.evaluators.sim_env import make_door_env
+    from demoforge.pipelines.label import _follow_env_config, _sim_env_config
+    from demoforge.pipelines.label.follow import FollowPolicy, follow_jobs
 
     view = open_dataset(labeled)
     env_cfg = _follow_env_config(view, _sim_env_config(view), idm_model[0])

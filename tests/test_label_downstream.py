@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from pipelines.label import read_ground_truth
-from pipelines.label.downstream import DownstreamConfig, label_usefulness, run_downstream
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.machinery.shards import ExecutorConfig
+from demoforge.pipelines.label import read_ground_truth
+from demoforge.pipelines.label.downstream import DownstreamConfig, label_usefulness, run_downstream
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.machinery.shards import ExecutorConfig
 
 
 def test_every_arm_is_trained_and_scored_on_the_same_seeds(tmp_path):

@@ -12,9 +12,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-
-from pipelines.machinery.dataset_io import data_files, episode_meta_files, load_lerobot
-from pipelines.machinery.merge import merge_frame_shards
+from demoforge.pipelines.machinery.dataset_io import data_files, episode_meta_files, load_lerobot
+from demoforge.pipelines.machinery.merge import merge_frame_shards
 
 RENUMBERED = ("episode_index", "index")
 EPISODE_COLUMNS = ["episode_index", "length", "dataset_from_index", "dataset_to_index", "tasks"]

@@ -9,9 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from extractors.episode_features import EpisodeFeatures, episode_features
-from extractors.scene import (
+from demoforge.extractors.episode_features import EpisodeFeatures, episode_features
+from demoforge.extractors.scene import (
     ModelCache,
     kinematic_text,
     kinematic_xml,
@@ -19,8 +18,9 @@ from extractors.scene import (
     load_model_reference,
     read_model_xml,
 )
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.sources.handles import recorded_eef
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.sources.handles import recorded_eef
+
 from tests.robocasa_layout import write_robocasa_dataset
 
 ARRAYS = ("handle", "openness_all", "eef_pos", "hinge_anchor", "hinge_axis")

@@ -17,17 +17,16 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
-from labelers.tracking.clips import ClipSpec
-from pipelines.demo import DEMO_MARK, prepare_demo_folder, run_demo
-from pipelines.machinery.atomic import (
+from demoforge.labelers.tracking.clips import ClipSpec
+from demoforge.pipelines.demo import DEMO_MARK, prepare_demo_folder, run_demo
+from demoforge.pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
     OutputExistsError,
     claim,
     remove_leftovers,
 )
-from pipelines.track import TrackConfig, track
+from demoforge.pipelines.track import TrackConfig, track
 
 DEMOFORGE = Path(sys.executable).with_name("demoforge")
 
@@ -187,7 +186,7 @@ def test_outputs_inside_inputs_are_refused(ds, tmp_path):
 HOLD_LOCK = textwrap.dedent(
     """
     import sys
-    from pipelines.machinery.guard import output_lock
+    from demoforge.pipelines.machinery.guard import output_lock
     with output_lock(sys.argv[1]):
         print("locked", flush=True)
         sys.stdin.read()
@@ -265,8 +264,7 @@ def _bad_invocations(ds: Path, tmp_path: Path) -> dict[tuple[tuple[str, ...], st
 
 def test_every_command_that_writes_is_guarded(ds, tmp_path):
     import typer.main
-
-    from pipelines.cli import app
+    from demoforge.pipelines.cli import app
 
     commands = _commands(typer.main.get_command(app))
     outputs = set()

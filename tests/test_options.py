@@ -11,6 +11,9 @@ from typing import Any
 
 import pytest
 import typer.main
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.cli.derive import COMMANDS, parse_command_line
+from demoforge.pipelines.machinery.memory import MEMORY
 
 from demoforge.options import (
     EPISODE_LIST,
@@ -25,9 +28,6 @@ from demoforge.options import (
     params,
     value_of,
 )
-from pipelines.cli import app
-from pipelines.cli.derive import COMMANDS, parse_command_line
-from pipelines.machinery.memory import MEMORY
 
 # option values that the configs refuse together (the cabinet has no latch and no Door texture;
 # view shows in one place at a time)
@@ -161,8 +161,8 @@ def test_fingerprint_covers_every_option_but_execution_and_paths(words):
 
 
 def test_the_reference_docs_are_generated_from_the_configs_and_registries():
-    from pipelines.cli.reference import BEGIN, END, cli_reference, plugins_reference
-    from pipelines.sources import FEATURE_SOURCES
+    from demoforge.pipelines.cli.reference import BEGIN, END, cli_reference, plugins_reference
+    from demoforge.pipelines.sources import FEATURE_SOURCES
 
     docs = Path(__file__).resolve().parents[1] / "docs"
     for name, expected in (("cli.md", cli_reference()), ("extending.md", plugins_reference())):

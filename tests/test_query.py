@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.query import QueryError, query
 from typer.testing import CliRunner
 
-from pipelines.cli import app
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.query import QueryError, query
 from tests.test_dataset_io import make_v21_copy
 
 
@@ -118,8 +118,8 @@ def test_empty_ep_meta_objects_are_null(tmp_path):
 def test_duckdb_reads_frames_itself_and_the_arrow_route_agrees(door_dataset, tmp_path):
     """The frames view reads the data files with DuckDB's own parquet reader; a path with glob
     characters goes through the Arrow route instead, with the same rows."""
-    from pipelines.machinery.dataset_io import DatasetView
-    from pipelines.query import frames_relation
+    from demoforge.pipelines.machinery.dataset_io import DatasetView
+    from demoforge.pipelines.query import frames_relation
 
     globbed = tmp_path / "ds[1]*"
     shutil.copytree(door_dataset, globbed)
@@ -146,7 +146,7 @@ def test_memory_limit_is_set_and_checked(door_dataset):
 
 def test_only_the_views_a_query_names_are_built(door_dataset, tmp_path):
     """A frames-only query reads no ep_meta.json (a 10M-frame dataset has ~100k of them)."""
-    from pipelines.query import referenced_views
+    from demoforge.pipelines.query import referenced_views
 
     copy = tmp_path / "ds"
     shutil.copytree(door_dataset, copy)

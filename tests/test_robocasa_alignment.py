@@ -9,8 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-
-from extractors.alignment import (
+from demoforge.extractors.alignment import (
     RULE_DEFAULT,
     RULE_ONE_ROW_PER_FRAME,
     RULE_RECORDED_EEF,
@@ -18,14 +17,14 @@ from extractors.alignment import (
     StateAlignmentError,
     dataset_state_alignment,
 )
-from extractors.episode_features import (
+from demoforge.extractors.episode_features import (
     EpisodeFeatures,
     ReplayFidelityError,
     check_replay_fidelity,
     episode_features,
 )
-from extractors.scene import load_model
-from pipelines.machinery.dataset_io import DatasetView, open_dataset
+from demoforge.extractors.scene import load_model
+from demoforge.pipelines.machinery.dataset_io import DatasetView, open_dataset
 
 EEF_NAMES = ["eef_pos_x", "eef_pos_y", "eef_pos_z"]
 

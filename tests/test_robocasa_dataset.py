@@ -13,10 +13,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from typer.testing import CliRunner
-
-from extractors.handle_features import HANDLE_FEATURE_NAMES
-from extractors.state_layout import (
+from demoforge.extractors.handle_features import HANDLE_FEATURE_NAMES
+from demoforge.extractors.state_layout import (
     ROBOCASA_STATE_NAMES,
     RULE_GENERIC,
     RULE_MODALITY,
@@ -25,11 +23,13 @@ from extractors.state_layout import (
     element_names,
     quat_xyzw_to_mat,
 )
-from pipelines.augment import AugmentConfig, augment
-from pipelines.cards import check_card
-from pipelines.cli import app
-from pipelines.machinery.dataset_io import load_lerobot, open_dataset
-from pipelines.machinery.shards import ShardError
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.cards import check_card
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from demoforge.pipelines.machinery.shards import ShardError
+from typer.testing import CliRunner
+
 from tests.robocasa_layout import (
     BAR_OFFSET_M,
     FRAMES,

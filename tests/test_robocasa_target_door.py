@@ -9,11 +9,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from extractors.doors import DiscoveryError
-from extractors.episode_features import Overrides, episode_features
-from extractors.target_door import (
+from demoforge.extractors.doors import DiscoveryError
+from demoforge.extractors.episode_features import Overrides, episode_features
+from demoforge.extractors.target_door import (
     RULE_FRAME0,
     RULE_GRASP,
     RULE_OPENED,
@@ -21,6 +19,8 @@ from extractors.target_door import (
     finger_bodies,
     first_grasp_frame,
 )
+from typer.testing import CliRunner
+
 from tests.test_extractors import HINGE_CABINET
 
 # The cabinet of tests/test_extractors.py without its drawer (left handle at world (0.47, 0.05, 1), right
@@ -191,8 +191,8 @@ def _two_door_dataset(root: Path, model: mujoco.MjModel) -> Path:
 def test_augment_cli_target_door(model, tmp_path):
     """``demoforge augment --target-door``: the default writes the opened door's handle; an
     override by name writes the other one."""
-    from pipelines.cli import app
-    from pipelines.machinery.dataset_io import open_dataset
+    from demoforge.pipelines.cli import app
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
 
     src = _two_door_dataset(tmp_path / "cabinet", model)
     runner = CliRunner()

@@ -13,13 +13,18 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.collect import CollectConfig, collect
+from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
+from demoforge.pipelines.machinery.dataset_io import (
+    data_files,
+    load_lerobot,
+    open_dataset,
+    read_stats,
+)
+from demoforge.pipelines.machinery.merge import replicate_dataset
+from demoforge.pipelines.machinery.shards import ExecutorConfig, ShardError
 
-from pipelines.augment import AugmentConfig, augment
-from pipelines.collect import CollectConfig, collect
-from pipelines.evaluate import SimEvalConfig, eval_sim
-from pipelines.machinery.dataset_io import data_files, load_lerobot, open_dataset, read_stats
-from pipelines.machinery.merge import replicate_dataset
-from pipelines.machinery.shards import ExecutorConfig, ShardError
 from tests.conftest import SMALL_ENV
 
 EXECUTORS = {
@@ -128,7 +133,7 @@ def test_killed_augment_resumes_without_redoing_finished_shards(big_dataset, tmp
     command = [
         sys.executable,
         "-m",
-        "pipelines.cli",
+        "demoforge.pipelines.cli",
         "augment",
         str(big_dataset),
         str(out),
@@ -150,7 +155,7 @@ def test_killed_eval_sim_resumes_to_the_same_rows(tmp_path):
     command = [
         sys.executable,
         "-m",
-        "pipelines.cli",
+        "demoforge.pipelines.cli",
         "eval",
         "sim",
         "--policy",

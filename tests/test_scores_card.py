@@ -8,10 +8,9 @@ import shutil
 
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+from demoforge.pipelines.cards import read_data_facts
+from demoforge.pipelines.cli import app
 from typer.testing import CliRunner
-
-from pipelines.cards import read_data_facts
-from pipelines.cli import app
 
 runner = CliRunner()
 

@@ -5,20 +5,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from evaluators.observations import (
+from demoforge.evaluators.observations import (
     ENVIRONMENT_STATE,
     HANDLE_NAMES,
     ObservationBuilder,
     ObservationError,
     ObservationSpec,
 )
-from evaluators.policies.expert import DoorExpert
-from evaluators.sim_env import STATE_NAMES, DoorEnvConfig, make_door_env, reset_door_env
-from extractors.handle_features import HANDLE_FEATURE_NAMES
-from pipelines.augment import AugmentConfig, augment
-from pipelines.evaluate import _dataset_observations
-from pipelines.machinery.dataset_io import open_dataset
+from demoforge.evaluators.policies.expert import DoorExpert
+from demoforge.evaluators.sim_env import STATE_NAMES, DoorEnvConfig, make_door_env, reset_door_env
+from demoforge.extractors.handle_features import HANDLE_FEATURE_NAMES
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.evaluate import _dataset_observations
+from demoforge.pipelines.machinery.dataset_io import open_dataset
 
 # what a LeRobot policy config declares: a shape, no names
 POLICY_FEATURES = {

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from demoforge.evaluators.sim_env import PLACEMENTS, DoorEnvConfig
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
 from typer.testing import CliRunner
-
-from evaluators.sim_env import PLACEMENTS, DoorEnvConfig
-from pipelines.cli import app
-from pipelines.evaluate import SimEvalConfig, eval_sim
 
 
 def test_wide_placement_spreads_the_door_wider_on_the_same_seeds(tmp_path):

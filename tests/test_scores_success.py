@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import pyarrow.parquet as pq
 import pytest
+from demoforge.evaluators.policies.expert import DoorExpert, ExpertParams
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
 from typer.testing import CliRunner
-
-from evaluators.policies.expert import DoorExpert, ExpertParams
-from pipelines.cli import app
-from pipelines.evaluate import SimEvalConfig, eval_sim
 
 
 def half_open_expert() -> DoorExpert:
@@ -91,11 +90,10 @@ def test_bad_thresholds_are_refused_before_any_output(tmp_path, threshold):
 def test_handle_distance_is_to_the_geometry_not_the_site():
     import mujoco
     import numpy as np
-
-    from evaluators.progress import distance_to_geoms, handle_geoms
-    from evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
-    from extractors.doors import discover_doors
-    from extractors.handle_features import frame_pos, frame_xaxis
+    from demoforge.evaluators.progress import distance_to_geoms, handle_geoms
+    from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
+    from demoforge.extractors.doors import discover_doors
+    from demoforge.extractors.handle_features import frame_pos, frame_xaxis
 
     env = make_door_env(DoorEnvConfig(cameras=()))
     reset_door_env(env, 3)

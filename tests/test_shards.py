@@ -6,9 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-
-from demoforge.errors import InputError
-from pipelines.machinery.shards import (
+from demoforge.pipelines.machinery.shards import (
     ExecutorConfig,
     ResumeError,
     Shard,
@@ -18,6 +16,8 @@ from pipelines.machinery.shards import (
     plan_shards,
     run_sharded,
 )
+
+from demoforge.errors import InputError
 
 
 def square_shard(job: dict, shard: Shard, shard_dir: Path) -> dict:
@@ -120,7 +120,7 @@ def test_a_changed_or_missing_shard_file_redoes_that_shard(tmp_path, caplog):
     (shards / "shard-00001" / "squares.json").unlink()
     bad.unlink()
     log.write_text("")
-    with caplog.at_level("WARNING", logger="pipelines.machinery.shards"):
+    with caplog.at_level("WARNING", logger="demoforge.pipelines.machinery.shards"):
         run(out, job, resume=True)
     assert sorted(log.read_text().split()) == ["shard-00000", "shard-00001", "shard-00002"]
     assert "shard-00000: squares.json changed since the shard finished" in caplog.text

@@ -5,10 +5,9 @@ from __future__ import annotations
 import gc
 
 import numpy as np
-
-from evaluators.policies.expert import DoorExpert
-from evaluators.rollout import run_episode
-from evaluators.sim_env import DoorEnvConfig, make_door_env
+from demoforge.evaluators.policies.expert import DoorExpert
+from demoforge.evaluators.rollout import run_episode
+from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env
 
 CAMERA_ENV = DoorEnvConfig(cameras=("agentview",), image_size=32)
 

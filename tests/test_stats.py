@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import pytest
-
-from evaluators.stats import (
+from demoforge.evaluators.stats import (
     PairedCounts,
     mcnemar_exact,
     paired_difference_interval,
@@ -61,8 +60,7 @@ def test_invalid_counts():
 
 def test_balanced_accuracy_sees_through_a_constant_gripper():
     import numpy as np
-
-    from evaluators.offline import balanced_accuracy, chunk_mse_by_horizon, chunk_targets
+    from demoforge.evaluators.offline import balanced_accuracy, chunk_mse_by_horizon, chunk_targets
 
     recorded = np.array([False] * 52 + [True] * 48)  # 52% open frames
     always_open = np.zeros(100, dtype=bool)

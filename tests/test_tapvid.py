@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from evaluators.tapvid import MetricsError, mean_metrics, tapvid_metrics
+from demoforge.evaluators.tapvid import MetricsError, mean_metrics, tapvid_metrics
 
 
 def _straight_tracks(n: int, t: int, size: float = 256.0) -> np.ndarray:

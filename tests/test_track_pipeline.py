@@ -11,12 +11,12 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from demoforge.labelers.tracking.clips import ClipSpec
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import open_dataset, read_video_frames
+from demoforge.pipelines.track import TrackConfig, TrackError, track
 from typer.testing import CliRunner
 
-from labelers.tracking.clips import ClipSpec
-from pipelines.cli import app
-from pipelines.machinery.dataset_io import open_dataset, read_video_frames
-from pipelines.track import TrackConfig, TrackError, track
 from tests.test_tracking import texture_video
 
 SHORT = ClipSpec(clip_seconds=2.0, min_seconds=1.0)  # the fixture's episodes last about 3 s
@@ -156,8 +156,9 @@ def test_bad_input_is_named_and_nothing_is_written(door_dataset, tmp_path):
 
 
 def test_query_views_and_clip_view(tracked, tmp_path):
-    from pipelines.query import query
-    from pipelines.view import Sink, view_track_clip
+    from demoforge.pipelines.query import query
+    from demoforge.pipelines.view import Sink, view_track_clip
+
     from tests.test_view import read_blueprint, read_rrd
 
     cfg, _ = tracked
@@ -221,10 +222,9 @@ def test_tracks_as_per_frame_features_of_a_dataset_copy(tracked, door_dataset, t
     """--as-features: the tracks land in a LeRobot copy of the dataset, frame by frame, with
     -1 / invisible outside the clips."""
     import pyarrow.parquet as pq
-
-    from pipelines.machinery.dataset_io import load_lerobot, open_dataset
-    from pipelines.machinery.shards import ExecutorConfig
-    from pipelines.track import write_track_features
+    from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
+    from demoforge.pipelines.machinery.shards import ExecutorConfig
+    from demoforge.pipelines.track import write_track_features
 
     _, report = tracked
     out = tmp_path / "with_tracks"

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from labelers.tracking.base import TrackerError
-from labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
-from labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
+from demoforge.labelers.tracking.base import TrackerError
+from demoforge.labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
+from demoforge.labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
 
 
 def texture_video(shift: tuple[float, float], frames: int, size: int = 64) -> np.ndarray:

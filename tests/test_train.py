@@ -7,13 +7,18 @@ import json
 
 import pytest
 import torch
+from demoforge.evaluators.sim_env import DoorEnvConfig
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.collect import CollectConfig, collect
+from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
+from demoforge.pipelines.train import (
+    PRESETS,
+    TrainConfig,
+    read_log_progress,
+    thread_env,
+    train_command,
+)
 from typer.testing import CliRunner
-
-from evaluators.sim_env import DoorEnvConfig
-from pipelines.cli import app
-from pipelines.collect import CollectConfig, collect
-from pipelines.machinery.dataset_io import load_lerobot, open_dataset
-from pipelines.train import PRESETS, TrainConfig, read_log_progress, thread_env, train_command
 
 runner = CliRunner()
 
@@ -141,7 +146,7 @@ def test_drop_failed_with_no_success_writes_nothing(tmp_path):
 @pytest.fixture(scope="module")
 def state_dataset(door_dataset, tmp_path_factory):
     """The door dataset with handle features as environment state and no video."""
-    from pipelines.augment import AugmentConfig, augment
+    from demoforge.pipelines.augment import AugmentConfig, augment
 
     out = tmp_path_factory.mktemp("state") / "door_state"
     augment(AugmentConfig(door_dataset, out, as_environment_state=True, videos=False))
@@ -156,9 +161,8 @@ def _same_item(a: dict, b: dict) -> bool:
 
 def test_cached_items_equal_lerobots_own_at_every_index(state_dataset):
     """Chunk windows padded at episode ends, an episode filter, and a second (cached) read."""
+    from demoforge.pipelines.machinery.cached_items import ItemCache, cache_items
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from pipelines.machinery.cached_items import ItemCache, cache_items
 
     window = {"action": [i / 20 for i in range(10)], "observation.state": [-0.05, 0.0]}
     for episodes in (None, [1, 2]):
@@ -178,9 +182,8 @@ def test_cached_items_equal_lerobots_own_at_every_index(state_dataset):
 
 
 def test_cache_is_skipped_for_video_and_over_the_limit(door_dataset, state_dataset):
+    from demoforge.pipelines.machinery.cached_items import ItemCache, cache_items
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from pipelines.machinery.cached_items import ItemCache, cache_items
 
     assert not isinstance(cache_items(LeRobotDataset("local/v", root=door_dataset)), ItemCache)
     small = LeRobotDataset("local/s", root=state_dataset)
@@ -189,11 +192,11 @@ def test_cache_is_skipped_for_video_and_over_the_limit(door_dataset, state_datas
 
 def test_training_runs_through_the_item_cache(state_dataset, tmp_path):
     """lerobot-train's own loop with the cached dataset: it trains and says it cached."""
-    from pipelines.train import train_policy
+    from demoforge.pipelines.train import train_policy
 
     cfg = TrainConfig(state_dataset, tmp_path / "ckpt", preset="door-state", steps=3,
                       batch_size=8)  # fmt: skip
-    assert "pipelines.machinery.cached_items" in train_command(cfg, tmp_path / "run")
+    assert "demoforge.pipelines.machinery.cached_items" in train_command(cfg, tmp_path / "run")
     checkpoint = train_policy(cfg)
     assert (checkpoint / "model.safetensors").exists()
     assert "items cached in memory" in (tmp_path / "ckpt" / "train_log.txt").read_text()

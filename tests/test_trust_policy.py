@@ -14,22 +14,21 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from typer.testing import CliRunner
-
-from evaluators.policies.base import (
+from demoforge.evaluators.policies.base import (
     Policy,
     as_chunking,
     declared_observation_spec,
     lerobot_config,
     needs_sim,
 )
-from evaluators.policies.lerobot_policy import CheckpointError, InputNotConsumedWarning
-from evaluators.policies.registry import PolicySpecError, make_policy, spec_usage
-from pipelines.cli import app
-from pipelines.evaluate import OfflineEvalConfig, eval_offline
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.machinery.policy_io import read_recorded_episode
-from pipelines.train import TrainConfig, train_policy
+from demoforge.evaluators.policies.lerobot_policy import CheckpointError, InputNotConsumedWarning
+from demoforge.evaluators.policies.registry import PolicySpecError, make_policy, spec_usage
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.evaluate import OfflineEvalConfig, eval_offline
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.machinery.policy_io import read_recorded_episode
+from demoforge.pipelines.train import TrainConfig, train_policy
+from typer.testing import CliRunner
 
 
 @pytest.fixture(scope="module")

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.query import QueryError, query
 from typer.testing import CliRunner
-
-from pipelines.cli import app
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.query import QueryError, query
 
 SECRET = "top-secret-contents-7f3a"
 

@@ -11,12 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import DatasetError, open_dataset
+from demoforge.pipelines.view import Sink, grpc_server, rerun_executable, view_dataset
 from rerun.experimental import RrdReader
 from typer.testing import CliRunner
-
-from pipelines.cli import app
-from pipelines.machinery.dataset_io import DatasetError, open_dataset
-from pipelines.view import Sink, grpc_server, rerun_executable, view_dataset
 
 
 def _free_port() -> int:
@@ -113,7 +112,7 @@ def test_failed_logging_removes_the_partial_recording(door_dataset, tmp_path):
 
 
 def test_view_of_an_eval_run_counts_episodes(tmp_path):
-    from pipelines.evaluate import SimEvalConfig, eval_sim
+    from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
 
     run = tmp_path / "run"
     eval_sim(SimEvalConfig(policy="zero", out=run, episodes=2, max_steps=5))

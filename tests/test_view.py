@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.view import Sink, view_dataset
 from rerun.experimental import RrdReader
-
-from pipelines.augment import AugmentConfig, augment
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.view import Sink, view_dataset
 
 
 def read_rrd(path) -> dict[str, list]:
@@ -152,9 +151,9 @@ def test_plain_dataset_has_no_world_view(door_dataset, tmp_path):
 
 
 def test_eval_run_recording_and_evals_view(tmp_path):
-    from pipelines.evaluate import SimEvalConfig, eval_sim
-    from pipelines.query import query
-    from pipelines.view import view_eval_run
+    from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
+    from demoforge.pipelines.query import query
+    from demoforge.pipelines.view import view_eval_run
 
     run = tmp_path / "run"
     eval_sim(SimEvalConfig(policy="expert", out=run, episodes=3, max_steps=150, rrd=True))

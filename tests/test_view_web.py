@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.view import rerun_executable
 from PIL import Image
 from rerun.experimental import RrdReader
 
-from pipelines.machinery.dataset_io import open_dataset
-from pipelines.view import rerun_executable
 from tests.browser import Browser, chromium_executable, save
 from tests.test_trust_view import _free_port, _listening_addresses
 
@@ -42,7 +42,7 @@ def _demoforge() -> list[str]:
     script = Path(sys.executable).parent / "demoforge"
     if script.exists():
         return [str(script)]
-    return [sys.executable, "-c", "from pipelines.cli import app; app()"]
+    return [sys.executable, "-c", "from demoforge.pipelines.cli import app; app()"]
 
 
 def _read_until(process: subprocess.Popen, marker: str, timeout_s: float) -> str:
@@ -267,7 +267,7 @@ def test_view_web_serves_an_eval_run_with_its_layout(tmp_path):
     viewer page over HTTP and, to a client of its gRPC server, the per-episode plots' layout."""
     from urllib.request import ProxyHandler, build_opener
 
-    from pipelines.evaluate import SimEvalConfig, eval_sim
+    from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
 
     run = tmp_path / "run"
     eval_sim(SimEvalConfig(policy="zero", out=run, episodes=2, max_steps=5))
@@ -280,7 +280,7 @@ def test_view_web_serves_an_eval_run_with_its_layout(tmp_path):
 
 
 def test_web_server_listens_elsewhere_only_with_host():
-    from pipelines.view import web_server
+    from demoforge.pipelines.view import web_server
 
     web_port, grpc_port = _free_port(), _free_port()
     with web_server(web_port, grpc_port, host="0.0.0.0") as viewer:
@@ -295,9 +295,8 @@ def test_web_server_listens_elsewhere_only_with_host():
 
 
 def test_web_is_one_of_the_sinks(door_dataset, tmp_path):
+    from demoforge.pipelines.cli import app
     from typer.testing import CliRunner
-
-    from pipelines.cli import app
 
     out = tmp_path / "x.rrd"
     result = CliRunner().invoke(app, ["view", str(door_dataset), "--web", "--rrd", str(out)])

@@ -12,19 +12,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from demoforge.pipelines.augment import AugmentConfig, AugmentJob, augment_shard
+from demoforge.pipelines.machinery.dataset_io import open_dataset, read_stats, v3_info
+from demoforge.pipelines.machinery.lerobot_stats import light_compute_stats
+from demoforge.pipelines.machinery.shards import Shard
 
-from pipelines.augment import AugmentConfig, AugmentJob, augment_shard
-from pipelines.machinery.dataset_io import open_dataset, read_stats, v3_info
-from pipelines.machinery.lerobot_stats import light_compute_stats
-from pipelines.machinery.shards import Shard
 from tests.robocasa_layout import write_robocasa_dataset
 
 WORKER = """
 import json, pickle, sys, time
 start = time.perf_counter()
-from pipelines.machinery.shards import execute_shard
+from demoforge.pipelines.machinery.shards import execute_shard
 job, shard, shards_dir = pickle.loads(open(sys.argv[1], "rb").read())
-from pipelines.augment import augment_shard
+from demoforge.pipelines.augment import augment_shard
 execute_shard(augment_shard, job, shard, shards_dir, "test")
 print(json.dumps({"seconds": time.perf_counter() - start,
                   "modules": sorted({m.split(".")[0] for m in sys.modules})}))

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 if TYPE_CHECKING:
-    from evaluators.observations import ObservationSpec
+    from demoforge.evaluators.observations import ObservationSpec
 
 
 @runtime_checkable

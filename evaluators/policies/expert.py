@@ -12,11 +12,10 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
-from evaluators.sim_env import env_target_door, mujoco_of
-from extractors.doors import RULE_ROBOCASA_BAR, Door, find_eef
-from extractors.doors import frame_body as frame_body_id
-from extractors.handle_features import (
+from demoforge.evaluators.sim_env import env_target_door, mujoco_of
+from demoforge.extractors.doors import RULE_ROBOCASA_BAR, Door, find_eef
+from demoforge.extractors.doors import frame_body as frame_body_id
+from demoforge.extractors.handle_features import (
     door_openness,
     frame_pos,
     frame_rotation,
@@ -86,7 +85,7 @@ class DoorExpert:
         self.phase = "approach"
 
     def reset(self, env) -> None:
-        from extractors.doors import discover_doors
+        from demoforge.extractors.doors import discover_doors
 
         self.model, self.data = mujoco_of(env)
         doors = discover_doors(self.model)

@@ -17,10 +17,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from demoforge.evaluators.policies.base import Policy, missing_methods
+from demoforge.evaluators.policies.replay import RecordedEpisode
+
 from demoforge.errors import DemoforgeError
 from demoforge.registry import Registry
-from evaluators.policies.base import Policy, missing_methods
-from evaluators.policies.replay import RecordedEpisode
 
 EpisodeReader = Callable[[Path, int], RecordedEpisode]
 # set by ``--trust-remote-code`` so that worker processes, which build their own policy, see it
@@ -44,25 +45,25 @@ class Adapter:
 
 
 def _expert(arg: str, options: LoadOptions) -> Policy:
-    from evaluators.policies.expert import DoorExpert
+    from demoforge.evaluators.policies.expert import DoorExpert
 
     return DoorExpert()
 
 
 def _zero(arg: str, options: LoadOptions) -> Policy:
-    from evaluators.policies.baselines import ZeroPolicy
+    from demoforge.evaluators.policies.baselines import ZeroPolicy
 
     return ZeroPolicy()
 
 
 def _random(arg: str, options: LoadOptions) -> Policy:
-    from evaluators.policies.baselines import RandomPolicy
+    from demoforge.evaluators.policies.baselines import RandomPolicy
 
     return RandomPolicy()
 
 
 def _replay(arg: str, options: LoadOptions) -> Policy:
-    from evaluators.policies.replay import ReplayPolicy
+    from demoforge.evaluators.policies.replay import ReplayPolicy
 
     dataset, _, episode = (
         arg.rpartition(":") if arg.rsplit(":", 1)[-1].isdigit() else (arg, "", "0")
@@ -72,13 +73,13 @@ def _replay(arg: str, options: LoadOptions) -> Policy:
     if options.read_episode is None:
         raise PolicySpecError(
             "replay:DATASET needs a dataset reader: build it with "
-            "pipelines.machinery.policy_io.make_policy"
+            "demoforge.pipelines.machinery.policy_io.make_policy"
         )
     return ReplayPolicy(options.read_episode(Path(dataset), int(episode or 0)))
 
 
 def _lerobot(arg: str, options: LoadOptions) -> Policy:
-    from evaluators.policies.lerobot_policy import LeRobotPolicy
+    from demoforge.evaluators.policies.lerobot_policy import LeRobotPolicy
 
     if not arg:
         raise PolicySpecError("lerobot needs a checkpoint folder: lerobot:PATH")

@@ -30,5 +30,5 @@ __all__ = sorted(_EXPORTS)
 
 def __getattr__(name: str) -> Any:
     if name not in _EXPORTS:
-        raise AttributeError(f"module 'labelers.idm' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"labelers.idm.{_EXPORTS[name]}"), name)
+        raise AttributeError(f"module 'demoforge.labelers.idm' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"demoforge.labelers.idm.{_EXPORTS[name]}"), name)

@@ -11,11 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-
-from demoforge.errors import InputError
-from labelers.idm.infer import frames_to_tensor, label_video, resize_frames
-from labelers.idm.metrics import action_metrics
-from labelers.idm.model import (
+from demoforge.labelers.idm.infer import frames_to_tensor, label_video, resize_frames
+from demoforge.labelers.idm.metrics import action_metrics
+from demoforge.labelers.idm.model import (
     IDMConfig,
     InverseDynamicsModel,
     Normalisation,
@@ -23,7 +21,9 @@ from labelers.idm.model import (
     discrete_action_values,
     resolve_device,
 )
-from labelers.idm.settings import TrainSettings
+from demoforge.labelers.idm.settings import TrainSettings
+
+from demoforge.errors import InputError
 
 
 @dataclass

@@ -7,9 +7,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from labelers.tracking.base import Tracker, check_clip
-from labelers.tracking.lk import CV_OFFSET, inside
+from demoforge.labelers.tracking.base import Tracker, check_clip
+from demoforge.labelers.tracking.lk import CV_OFFSET, inside
 
 PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,

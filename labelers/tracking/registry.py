@@ -10,8 +10,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import import_module
 
+from demoforge.labelers.tracking.base import Tracker, TrackerError
+
 from demoforge.registry import Registry
-from labelers.tracking.base import Tracker, TrackerError
 
 
 @dataclass(frozen=True)
@@ -26,13 +27,13 @@ class Backend:
 BACKENDS: Registry[Backend] = Registry("tracker backend", error=TrackerError)
 BACKENDS.add(
     "lk",
-    Backend("labelers.tracking.lk", "LucasKanade"),
+    Backend("demoforge.labelers.tracking.lk", "LucasKanade"),
     "OpenCV pyramidal Lucas-Kanade, forward-backward check, lost once stays lost",
 )
 BACKENDS.add(
     "lk-anchored",
     Backend(
-        "labelers.tracking.lk",
+        "demoforge.labelers.tracking.lk",
         "LucasKanade",
         {
             "anchor": True,
@@ -47,7 +48,7 @@ BACKENDS.add(
 )
 BACKENDS.add(
     "dis",
-    Backend("labelers.tracking.dis", "DenseInverseSearch"),
+    Backend("demoforge.labelers.tracking.dis", "DenseInverseSearch"),
     "OpenCV DIS dense flow chained frame to frame, bilinear sampling, forward-backward check",
 )
 DEFAULT_BACKEND = "lk"

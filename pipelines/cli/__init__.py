@@ -26,26 +26,31 @@ import click  # noqa: E402
 import typer  # noqa: E402
 import typer.core  # noqa: E402
 import typer.exceptions  # noqa: E402
-from rich.text import Text  # noqa: E402
-
-from demoforge.errors import os_error_message, user_error_message  # noqa: E402
-from pipelines import __version__  # noqa: E402
-from pipelines.augment import AugmentConfig  # noqa: E402
-from pipelines.cli.derive import command, readable_help  # noqa: E402
-from pipelines.collect import CollectConfig  # noqa: E402
-from pipelines.commands import (  # noqa: E402
+from demoforge.pipelines import __version__  # noqa: E402
+from demoforge.pipelines.augment import AugmentConfig  # noqa: E402
+from demoforge.pipelines.cli.derive import command, readable_help  # noqa: E402
+from demoforge.pipelines.collect import CollectConfig  # noqa: E402
+from demoforge.pipelines.commands import (  # noqa: E402
     CardConfig,
     CompareConfig,
     DemoConfig,
     QueryConfig,
     ViewConfig,
 )
-from pipelines.evaluate import OfflineEvalConfig, SimEvalConfig  # noqa: E402
-from pipelines.idm import IDMTrainConfig  # noqa: E402
-from pipelines.label import LabelConfig, ScoreConfig  # noqa: E402
-from pipelines.machinery.progress import console, loss_ticker, progress_bar, run_with_progress  # noqa: E402
-from pipelines.track import TrackConfig  # noqa: E402
-from pipelines.train import TrainConfig  # noqa: E402
+from demoforge.pipelines.evaluate import OfflineEvalConfig, SimEvalConfig  # noqa: E402
+from demoforge.pipelines.idm import IDMTrainConfig  # noqa: E402
+from demoforge.pipelines.label import LabelConfig, ScoreConfig  # noqa: E402
+from demoforge.pipelines.machinery.progress import (  # noqa: E402
+    console,
+    loss_ticker,
+    progress_bar,
+    run_with_progress,
+)
+from demoforge.pipelines.track import TrackConfig  # noqa: E402
+from demoforge.pipelines.train import TrainConfig  # noqa: E402
+from rich.text import Text  # noqa: E402
+
+from demoforge.errors import os_error_message, user_error_message  # noqa: E402
 
 
 class _Commands(typer.core.TyperGroup):
@@ -196,8 +201,8 @@ def collect(cfg: CollectConfig) -> None:
     A LeRobot v3.0 dataset with RoboCasa-style extras/ (saved MuJoCo states, model XML, episode
     metadata) and a data card. Runs as shards of seeds; --resume continues an interrupted run
     of the same options."""
-    from pipelines.collect import collect as run_collect
-    from pipelines.machinery.guard import check_config
+    from demoforge.pipelines.collect import collect as run_collect
+    from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)
     report = run_with_progress(
@@ -223,9 +228,9 @@ def augment(cfg: AugmentConfig) -> None:
     The features: handle_pos, handle_to_eef_pos, door_openness, handle_xaxis, hinge_direction.
     Runs as shards of episodes (OUT.partial/shards/), on local processes or Ray; --resume
     continues an interrupted run of the same input and options."""
-    from pipelines.augment import augment as run_augment
-    from pipelines.machinery.dataset_io import open_dataset
-    from pipelines.machinery.guard import check_config
+    from demoforge.pipelines.augment import augment as run_augment
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
+    from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)  # before the progress bar: nothing starts
     total = len(cfg.episodes or open_dataset(cfg.source).episodes)
@@ -248,7 +253,7 @@ def augment(cfg: AugmentConfig) -> None:
 @command(app, "card", CardConfig)
 def card(cfg: CardConfig) -> None:
     """Regenerate a dataset's card (README.md) from its files and provenance, or check it."""
-    from pipelines.cards import check_card, write_card
+    from demoforge.pipelines.cards import check_card, write_card
 
     if cfg.check:
         diff = check_card(cfg.path)
@@ -278,7 +283,7 @@ def view(cfg: ViewConfig) -> None:
     simulator ground truth. Every recording carries its layout (a Rerun blueprint)."""
     from contextlib import nullcontext
 
-    from pipelines.view import Sink, grpc_server, web_server
+    from demoforge.pipelines.view import Sink, grpc_server, web_server
 
     if cfg.serve is not None:
         server = grpc_server(cfg.serve, cfg.host)
@@ -302,7 +307,7 @@ def view(cfg: ViewConfig) -> None:
 
 def _record_view(cfg: ViewConfig, sink) -> tuple[str, int]:
     """Log what ``cfg.path`` holds into ``sink``: (what was shown, entities logged)."""
-    from pipelines import view as views
+    from demoforge.pipelines import view as views
 
     path = cfg.path
     if cfg.ground_truth is not None:
@@ -354,8 +359,8 @@ def query(cfg: QueryConfig) -> None:
 
       demoforge query runs/demo/door_demo -q "SELECT success, avg(length) FROM episodes GROUP BY 1"
     """
-    from pipelines.query import check_output_path, format_table
-    from pipelines.query import query as run_query
+    from demoforge.pipelines.query import check_output_path, format_table
+    from demoforge.pipelines.query import query as run_query
 
     with user_errors(writing=cfg.out):
         if cfg.out is not None:
@@ -373,7 +378,7 @@ def query(cfg: QueryConfig) -> None:
 
 def _trust_remote_code(trust: bool) -> None:
     """Pass --trust-remote-code to every process that builds the policy (workers too)."""
-    from evaluators.policies.registry import TRUST_REMOTE_CODE_ENV
+    from demoforge.evaluators.policies.registry import TRUST_REMOTE_CODE_ENV
 
     if trust:
         os.environ[TRUST_REMOTE_CODE_ENV] = "1"
@@ -394,8 +399,8 @@ def eval_sim_cmd(cfg: SimEvalConfig) -> None:
     Writes episodes.parquet and summary.json (success rate with a Wilson 95% interval), videos
     and a Rerun recording when asked."""
     _trust_remote_code(cfg.trust_remote_code)
-    from pipelines.evaluate import eval_sim
-    from pipelines.machinery.guard import check_config
+    from demoforge.pipelines.evaluate import eval_sim
+    from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)
     summary = run_with_progress(
@@ -426,8 +431,8 @@ def eval_offline_cmd(cfg: OfflineEvalConfig) -> None:
     normalised, gripper accuracy and balanced accuracy, and the constant-predictor baseline
     beside each."""
     _trust_remote_code(cfg.trust_remote_code)
-    from pipelines.evaluate import eval_offline
-    from pipelines.machinery.guard import check_config
+    from demoforge.pipelines.evaluate import eval_offline
+    from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)
     with progress_bar() as bar:
@@ -467,10 +472,9 @@ def eval_compare_cmd(cfg: CompareConfig) -> None:
     offline runs: per-dimension error differences."""
     import json
 
+    from demoforge.pipelines.evaluate import compare_rows, compare_runs
     from rich.table import Table
     from rich.text import Text
-
-    from pipelines.evaluate import compare_rows, compare_runs
 
     result = compare_runs(cfg.run_a, cfg.run_b)
     if cfg.format == "json":
@@ -491,8 +495,8 @@ def train(cfg: TrainConfig) -> None:
     No hub, no wandb, no pretrained backbone; evaluate the result with
     lerobot:OUT/pretrained_model. lerobot-train's log is written to OUT/train_log.txt as it
     runs. Options given explicitly override the preset's."""
-    from pipelines.machinery.guard import check_config
-    from pipelines.train import TrainError, checked_policy_kwargs, train_policy
+    from demoforge.pipelines.machinery.guard import check_config
+    from demoforge.pipelines.train import TrainError, checked_policy_kwargs, train_policy
 
     policy_type, total, _, resolved = cfg.resolved()
     checked_policy_kwargs(policy_type, resolved)
@@ -516,8 +520,8 @@ def idm_train_cmd(cfg: IDMTrainConfig) -> None:
 
     The best validation checkpoint of each member is kept. Writes model.safetensors,
     config.json, metrics.json and train_log.jsonl."""
-    from pipelines.idm import train_on_dataset
-    from pipelines.machinery.guard import check_config
+    from demoforge.pipelines.idm import train_on_dataset
+    from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)
     settings = cfg.settings
@@ -567,8 +571,8 @@ def label_cmd(cfg: LabelConfig) -> None:
     Writes a LeRobot v3.0 dataset (videos copied) with action (the training dataset's names
     and order), action.std (ensemble spread, K > 1), provenance and the model's validation
     metrics on the card."""
-    from pipelines.label import label
-    from pipelines.machinery.guard import check_config
+    from demoforge.pipelines.label import label
+    from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)
     with progress_bar() as bar:
@@ -594,7 +598,7 @@ def label_score_cmd(cfg: ScoreConfig) -> None:
     and end-effector error of the labels executed open-loop from each episode's saved initial
     state, beside the true actions (upper bound) and zero actions (lower bound). Writes
     score.parquet (per episode) and summary.json, queryable with demoforge query."""
-    from pipelines.label import score_labels
+    from demoforge.pipelines.label import score_labels
 
     with console.status("scoring labels" + (" (simulating)" if cfg.sim else "")):
         summary = score_labels(cfg)
@@ -622,9 +626,9 @@ def track(cfg: TrackConfig) -> None:
     The grid is put on each clip's first frame, first and last frames are kept, and each
     tracker is scored against simulator ground truth when the dataset has saved states. Pixel
     (x, y), (0, 0) at the top-left corner of the top-left pixel."""
-    from pipelines.machinery.guard import check_config
-    from pipelines.track import check_as_features, check_settings
-    from pipelines.track import track as run_track
+    from demoforge.pipelines.machinery.guard import check_config
+    from demoforge.pipelines.track import check_as_features, check_settings
+    from demoforge.pipelines.track import track as run_track
 
     check_settings(cfg)
     check_config(cfg)
@@ -653,7 +657,7 @@ def track(cfg: TrackConfig) -> None:
                 f"OA {m['occlusion_accuracy']:.3f}  ({m['frames_per_second']:.0f} frames/s)"
             )
     if cfg.as_features is not None:
-        from pipelines.track import write_track_features
+        from demoforge.pipelines.track import write_track_features
 
         written = write_track_features(
             cfg.source, cfg.out, cfg.as_features, cfg.backends[0], cfg.executor
@@ -666,7 +670,7 @@ def track(cfg: TrackConfig) -> None:
 @command(app, "demo", DemoConfig)
 def demo(cfg: DemoConfig) -> None:
     """Run every pipeline on a dataset it collects itself and print a summary table."""
-    from pipelines.demo import run_demo
+    from demoforge.pipelines.demo import run_demo
 
     run_demo(cfg.out, episodes=cfg.episodes, workers=cfg.workers, overwrite=cfg.overwrite)
 

@@ -1,5 +1,5 @@
-"""``python -m pipelines.cli``: the ``demoforge`` command."""
+"""``python -m demoforge.pipelines.cli``: the ``demoforge`` command."""
 
-from pipelines.cli import app
+from demoforge.pipelines.cli import app
 
 app()

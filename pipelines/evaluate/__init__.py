@@ -5,15 +5,15 @@ A run folder holds ``episodes.parquet`` (one row per episode), ``summary.json`` 
 simulation, ``videos/`` of the first K episodes and an optional ``eval.rrd``.
 """
 
-from pipelines.evaluate.compare import compare_rows, compare_runs
-from pipelines.evaluate.offline import (
+from demoforge.pipelines.evaluate.compare import compare_rows, compare_runs
+from demoforge.pipelines.evaluate.offline import (
     OfflineEvalConfig,
     TrainingRecord,
     _dataset_observations,
     _trained_episodes,
     eval_offline,
 )
-from pipelines.evaluate.sim import (
+from demoforge.pipelines.evaluate.sim import (
     SIM_TASKS,
     TRUST_REMOTE_CODE_HELP,
     EpisodeResult,

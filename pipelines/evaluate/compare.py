@@ -9,13 +9,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from evaluators.stats import (
+from demoforge.evaluators.stats import (
     mcnemar_exact,
     paired_counts,
     paired_difference_interval,
 )
-from pipelines.evaluate.sim import EvalError
+from demoforge.pipelines.evaluate.sim import EvalError
 
 
 def _load_run(path: Path) -> tuple[dict, pa.Table]:

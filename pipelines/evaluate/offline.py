@@ -13,6 +13,35 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from demoforge.evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
+from demoforge.evaluators.offline import (
+    chunk_mse_by_horizon,
+    chunk_targets,
+    constant_baseline,
+    phases_of,
+    score_actions,
+)
+from demoforge.evaluators.policies.base import (
+    as_chunking,
+    declared_observation_spec,
+    lerobot_config,
+    needs_sim,
+)
+from demoforge.evaluators.policies.registry import spec_usage
+from demoforge.evaluators.sim_env import (
+    ACTION_NAMES,
+    DoorEnvConfig,
+)
+from demoforge.extractors.state_layout import declared_names
+from demoforge.pipelines.evaluate.sim import TRUST_REMOTE_CODE_HELP, EvalError
+from demoforge.pipelines.machinery.atomic import atomic_output_dir
+from demoforge.pipelines.machinery.dataset_io import (
+    DatasetView,
+    open_dataset,
+    read_video_frames,
+)
+from demoforge.pipelines.machinery.guard import guarded
+from demoforge.pipelines.machinery.policy_io import policy_paths
 
 from demoforge.options import (
     EPISODES,
@@ -21,35 +50,6 @@ from demoforge.options import (
     output_path,
     render_episode_spec,
 )
-from evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
-from evaluators.offline import (
-    chunk_mse_by_horizon,
-    chunk_targets,
-    constant_baseline,
-    phases_of,
-    score_actions,
-)
-from evaluators.policies.base import (
-    as_chunking,
-    declared_observation_spec,
-    lerobot_config,
-    needs_sim,
-)
-from evaluators.policies.registry import spec_usage
-from evaluators.sim_env import (
-    ACTION_NAMES,
-    DoorEnvConfig,
-)
-from extractors.state_layout import declared_names
-from pipelines.evaluate.sim import TRUST_REMOTE_CODE_HELP, EvalError
-from pipelines.machinery.atomic import atomic_output_dir
-from pipelines.machinery.dataset_io import (
-    DatasetView,
-    open_dataset,
-    read_video_frames,
-)
-from pipelines.machinery.guard import guarded
-from pipelines.machinery.policy_io import policy_paths
 
 
 @dataclass
@@ -86,7 +86,7 @@ class OfflineEpisode:
 def _episode_openness(view: DatasetView, episode: int) -> np.ndarray:
     if "observation.door_openness" in view.features:
         return view.column(episode, "observation.door_openness").reshape(-1)
-    from extractors.episode_features import episode_features
+    from demoforge.extractors.episode_features import episode_features
 
     extras = view.extras(episode)
     return episode_features(episode, extras.model_path, extras.states).handle[:, 6]
@@ -129,7 +129,7 @@ def _environment_state_column(
             )
         values = view.column(episode, ENVIRONMENT_STATE).reshape(frames, -1)
         return values[:, [names.index(n) for n in spec.environment_state]].astype(np.float32)
-    from extractors.handle_features import HANDLE_FEATURE_NAMES
+    from demoforge.extractors.handle_features import HANDLE_FEATURE_NAMES
 
     by_name = {}
     for key, names in HANDLE_FEATURE_NAMES.items():
@@ -157,8 +157,8 @@ def _action(policy, observation: dict, width: int, episode: int, frame: int) -> 
 
 def _sim_predictions(policy, view: DatasetView, episode: int, env, width: int) -> np.ndarray:
     """(T, A) actions of a policy that reads the simulator, from each saved state in turn."""
-    from evaluators.sim_env import reset_to_state, set_state
-    from extractors.scene import read_model_xml
+    from demoforge.evaluators.sim_env import reset_to_state, set_state
+    from demoforge.extractors.scene import read_model_xml
 
     extras = view.extras(episode)
     reset_to_state(env, read_model_xml(extras.model_path), extras.states[0])
@@ -289,7 +289,7 @@ def _check_action_width(policy, view: DatasetView) -> int:
 @guarded
 def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | None = None) -> dict:
     """Score ``cfg.policy``'s actions against the recorded ones of held-out episodes."""
-    from pipelines.machinery.policy_io import make_policy
+    from demoforge.pipelines.machinery.policy_io import make_policy
 
     view = open_dataset(cfg.dataset)
     episodes = cfg.episodes or [e.index for e in view.episodes]
@@ -300,7 +300,7 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
     held_out = held_out_check(cfg, view, episodes, policy)
     env = None
     if needs_sim(policy):
-        from evaluators.sim_env import make_door_env
+        from demoforge.evaluators.sim_env import make_door_env
 
         env = make_door_env(DoorEnvConfig(cameras=()))
     names = declared_names(view.features["action"]) or list(ACTION_NAMES)

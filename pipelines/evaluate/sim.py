@@ -13,6 +13,44 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from demoforge.evaluators.criteria import (
+    CRITERIA,
+    DEFAULT_CRITERION,
+    DEFAULT_THRESHOLD,
+    check_threshold,
+    criterion_column,
+    get_criterion,
+)
+from demoforge.evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
+from demoforge.evaluators.policies.base import (
+    declared_observation_spec,
+    lerobot_config,
+)
+from demoforge.evaluators.policies.registry import spec_usage
+from demoforge.evaluators.rollout import Rollout, run_episode
+from demoforge.evaluators.sim_env import (
+    PLACEMENTS,
+    SUPPORTED_ENVS,
+    env_config,
+)
+from demoforge.evaluators.stats import (
+    wilson_interval,
+)
+from demoforge.pipelines.machinery.dataset_io import (
+    open_dataset,
+)
+from demoforge.pipelines.machinery.guard import guarded
+from demoforge.pipelines.machinery.policy_io import policy_paths
+from demoforge.pipelines.machinery.recordings import merge_recordings
+from demoforge.pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    default_shard_size,
+    plan_shards,
+    resume_option,
+    run_sharded,
+    shard_size_option,
+)
 
 from demoforge.cache import BoundedCache
 from demoforge.errors import DemoforgeError
@@ -21,44 +59,6 @@ from demoforge.options import (
     option,
     options_fingerprint,
     output_path,
-)
-from evaluators.criteria import (
-    CRITERIA,
-    DEFAULT_CRITERION,
-    DEFAULT_THRESHOLD,
-    check_threshold,
-    criterion_column,
-    get_criterion,
-)
-from evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
-from evaluators.policies.base import (
-    declared_observation_spec,
-    lerobot_config,
-)
-from evaluators.policies.registry import spec_usage
-from evaluators.rollout import Rollout, run_episode
-from evaluators.sim_env import (
-    PLACEMENTS,
-    SUPPORTED_ENVS,
-    env_config,
-)
-from evaluators.stats import (
-    wilson_interval,
-)
-from pipelines.machinery.dataset_io import (
-    open_dataset,
-)
-from pipelines.machinery.guard import guarded
-from pipelines.machinery.policy_io import policy_paths
-from pipelines.machinery.recordings import merge_recordings
-from pipelines.machinery.shards import (
-    ExecutorConfig,
-    Shard,
-    default_shard_size,
-    plan_shards,
-    resume_option,
-    run_sharded,
-    shard_size_option,
 )
 
 
@@ -168,9 +168,8 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
 
 def _build_worker_state(cfg: SimEvalConfig, policy=None):
     import torch
-
-    from evaluators.sim_env import make_door_env
-    from pipelines.machinery.policy_io import make_policy
+    from demoforge.evaluators.sim_env import make_door_env
+    from demoforge.pipelines.machinery.policy_io import make_policy
 
     torch.set_num_threads(1)  # same numerics whatever the worker count
     policy = policy or make_policy(cfg.policy)
@@ -286,7 +285,7 @@ def _log_rollouts(
 
 
 def _validate_sim(cfg: SimEvalConfig):
-    from pipelines.machinery.policy_io import make_policy
+    from demoforge.pipelines.machinery.policy_io import make_policy
 
     if cfg.env not in SUPPORTED_ENVS:
         raise EvalError(f"unknown env {cfg.env!r}; supported: {', '.join(SUPPORTED_ENVS)}")

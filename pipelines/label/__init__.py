@@ -7,7 +7,7 @@
 - ``downstream``: the policies trained on the labels (label usefulness).
 """
 
-from pipelines.label.action_free import (
+from demoforge.pipelines.label.action_free import (
     GROUND_TRUTH,
     LabelError,
     check_ground_truth_source,
@@ -16,8 +16,8 @@ from pipelines.label.action_free import (
     read_ground_truth,
     write_ground_truth,
 )
-from pipelines.label.labeling import DEVICES, LabelConfig, LabelJob, label, label_shard
-from pipelines.label.score import (
+from demoforge.pipelines.label.labeling import DEVICES, LabelConfig, LabelJob, label, label_shard
+from demoforge.pipelines.label.score import (
     ScoreConfig,
     _follow_env_config,
     _sim_env_config,

@@ -16,12 +16,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from data_cards.card import ProvenanceStep, command_line, read_card_meta
-from demoforge.errors import DemoforgeError
-from pipelines.cards import write_card
-from pipelines.machinery.atomic import atomic_output_dir
-from pipelines.machinery.dataset_io import (
+from demoforge.data_cards.card import ProvenanceStep, command_line, read_card_meta
+from demoforge.pipelines.cards import write_card
+from demoforge.pipelines.machinery.atomic import atomic_output_dir
+from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
     dataset_fingerprint,
@@ -30,7 +28,9 @@ from pipelines.machinery.dataset_io import (
     open_dataset,
     read_video_frames,
 )
-from pipelines.machinery.guard import guard_paths
+from demoforge.pipelines.machinery.guard import guard_paths
+
+from demoforge.errors import DemoforgeError
 
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
 

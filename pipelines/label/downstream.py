@@ -24,13 +24,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from demoforge.evaluators.sim_env import DoorEnvConfig
+from demoforge.pipelines.augment import AugmentConfig, augment
+from demoforge.pipelines.collect import CollectConfig, CollectReport, collect
+from demoforge.pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim
+from demoforge.pipelines.machinery.shards import ExecutorConfig
+from demoforge.pipelines.train import TrainConfig, train_side_by_side
+
 from demoforge.errors import OptionError
-from evaluators.sim_env import DoorEnvConfig
-from pipelines.augment import AugmentConfig, augment
-from pipelines.collect import CollectConfig, CollectReport, collect
-from pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim
-from pipelines.machinery.shards import ExecutorConfig
-from pipelines.train import TrainConfig, train_side_by_side
 
 ARMS = {
     "a": "annotated only",
@@ -99,9 +100,15 @@ def _record(cfg: DownstreamConfig, root: Path) -> CollectReport:
 def _label(cfg: DownstreamConfig, root: Path, videos: Path, annotated: list[int], episodes: int):
     """IDM trained on the annotated episodes; labels of the others (annotated keep theirs);
     their scores, and a few of them executed in simulation open-loop and followed."""
-    from labelers.idm import TrainSettings
-    from pipelines.idm import IDMTrainConfig, train_on_dataset
-    from pipelines.label import LabelConfig, ScoreConfig, label, make_action_free, score_labels
+    from demoforge.labelers.idm import TrainSettings
+    from demoforge.pipelines.idm import IDMTrainConfig, train_on_dataset
+    from demoforge.pipelines.label import (
+        LabelConfig,
+        ScoreConfig,
+        label,
+        make_action_free,
+        score_labels,
+    )
 
     settings = TrainSettings(
         steps=cfg.idm_steps, lr=cfg.idm_lr, val_every=cfg.idm_steps // 4, shift=cfg.idm_shift

@@ -8,9 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from evaluators.sim_env import reset_to_state
-from pipelines.machinery.dataset_io import DatasetView
+from demoforge.evaluators.sim_env import reset_to_state
+from demoforge.pipelines.machinery.dataset_io import DatasetView
 
 
 class FollowPolicy:
@@ -32,7 +31,7 @@ class FollowPolicy:
         return reset_to_state(env, self.model_xml, self.state)
 
     def act(self, observation: dict) -> np.ndarray:
-        from labelers.idm import label_video
+        from demoforge.labelers.idm import label_video
 
         t, self._t = self._t, self._t + 1
         k = self.loaded.cfg.frame_gap
@@ -48,8 +47,8 @@ def follow_episode(args: tuple) -> dict:
     """Worker: follow one episode's video from its saved initial state (see
     ``pipelines.label.execute_for``). ``args``: (env config, IDM folder, camera, video frames,
     model XML, initial state)."""
-    from labelers.idm import load_idm
-    from pipelines.label import execute_for
+    from demoforge.labelers.idm import load_idm
+    from demoforge.pipelines.label import execute_for
 
     env_cfg, idm, camera, video, model_xml, state = args
     policy = FollowPolicy(load_idm(Path(idm)), camera, video, model_xml, state)
@@ -58,9 +57,9 @@ def follow_episode(args: tuple) -> dict:
 
 def follow_jobs(view: DatasetView, episodes: list[int], idm: Path, env_cfg) -> list[tuple]:
     """One ``follow_episode`` job per episode: its video at the dataset's resolution."""
-    from extractors.scene import read_model_xml
-    from labelers.idm import load_idm
-    from pipelines.machinery.dataset_io import read_video_frames
+    from demoforge.extractors.scene import read_model_xml
+    from demoforge.labelers.idm import load_idm
+    from demoforge.pipelines.machinery.dataset_io import read_video_frames
 
     camera = load_idm(Path(idm)).cfg.camera
     jobs = []

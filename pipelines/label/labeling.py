@@ -10,8 +10,26 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from demoforge.data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from demoforge.pipelines.cards import write_card
+from demoforge.pipelines.label.action_free import GROUND_TRUTH, LabelError, read_ground_truth
+from demoforge.pipelines.machinery.dataset_io import (
+    DatasetView,
+    dataset_fingerprint,
+    open_dataset,
+)
+from demoforge.pipelines.machinery.guard import guarded
+from demoforge.pipelines.machinery.memory import check_memory, max_memory_option
+from demoforge.pipelines.machinery.shards import (
+    ExecutorConfig,
+    Shard,
+    plan_shards,
+    resume_option,
+    run_sharded,
+    shard_size_option,
+)
+from demoforge.pipelines.sources.labels import ACTION_STD
 
-from data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
 from demoforge.cache import BoundedCache
 from demoforge.errors import VideoDecodeError
 from demoforge.options import (
@@ -22,24 +40,6 @@ from demoforge.options import (
     output_path,
     render_episode_spec,
 )
-from pipelines.cards import write_card
-from pipelines.label.action_free import GROUND_TRUTH, LabelError, read_ground_truth
-from pipelines.machinery.dataset_io import (
-    DatasetView,
-    dataset_fingerprint,
-    open_dataset,
-)
-from pipelines.machinery.guard import guarded
-from pipelines.machinery.memory import check_memory, max_memory_option
-from pipelines.machinery.shards import (
-    ExecutorConfig,
-    Shard,
-    plan_shards,
-    resume_option,
-    run_sharded,
-    shard_size_option,
-)
-from pipelines.sources.labels import ACTION_STD
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ _MODELS: BoundedCache[tuple[str, str], object] = BoundedCache(2)  # by weights d
 
 
 def _model(job: LabelJob):
-    from labelers.idm import load_idm
+    from demoforge.labelers.idm import load_idm
 
     key = (_model_digest(job.idm), job.device)
     return _MODELS.get(key, lambda: load_idm(Path(job.idm), job.device))
@@ -121,7 +121,7 @@ def read_mp4(path: Path) -> tuple[np.ndarray, float]:
 def _item_frames(job: LabelJob, view: DatasetView | None, item: int) -> np.ndarray:
     if job.videos:
         return read_mp4(Path(job.source) / job.videos[item])[0]
-    from pipelines.idm import episode_frames
+    from demoforge.pipelines.idm import episode_frames
 
     return episode_frames(view, item, job.camera, _model(job).cfg.image_size)
 
@@ -145,7 +145,7 @@ def _checked_state_view(job: LabelJob, view: DatasetView | None) -> DatasetView 
 def label_shard(job: LabelJob, shard: Shard, shard_dir: Path) -> dict:
     """Label every episode (or video) of ``shard``: ``item_XXXXXX.npz`` with ``action`` and
     ``std`` (T, A) float32 in action units."""
-    from labelers.idm import VideoTooShortError, label_video
+    from demoforge.labelers.idm import VideoTooShortError, label_video
 
     if job.threads:
         import torch
@@ -195,7 +195,7 @@ def _label_features(names: list[str], ensemble: int) -> dict[str, dict]:
 
 def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: int) -> None:
     meta = read_card_meta(cfg.source) if (Path(cfg.source) / "meta").is_dir() else None
-    from data_cards.card import CardMeta
+    from demoforge.data_cards.card import CardMeta
 
     meta = meta or CardMeta(title=f"{Path(cfg.source).name} (IDM-labeled)", description="")
     val = loaded.metrics.get("ensemble", {})
@@ -250,7 +250,7 @@ def _label_card(root: Path, cfg: LabelConfig, loaded, source_fp: str, frames: in
 def _merge_dataset(cfg: LabelConfig, loaded, source_fp: str, done, tmp: Path) -> None:
     """The source dataset plus ``action`` (and ``action.std``), written through augment's
     feature path (videos copied, stats by lerobot's functions, extras kept), then the card."""
-    from pipelines.augment import AugmentConfig, augment
+    from demoforge.pipelines.augment import AugmentConfig, augment
 
     predictions = {
         str(item): str(folder / f"item_{item:06d}.npz")
@@ -274,7 +274,7 @@ def _merge_dataset(cfg: LabelConfig, loaded, source_fp: str, done, tmp: Path) ->
 def _merge_videos(cfg: LabelConfig, job: LabelJob, loaded, done, tmp: Path) -> None:
     """A new dataset from a folder of mp4 files: one episode per file (re-encoded by lerobot's
     writer: a plain video file has no LeRobot layout to copy into)."""
-    from pipelines.machinery.dataset_io import write_dataset
+    from demoforge.pipelines.machinery.dataset_io import write_dataset
 
     preds = _predictions(done)
     specs = _label_features(loaded.cfg.action_names, loaded.cfg.ensemble)
@@ -429,8 +429,8 @@ def label(
     """Label every episode (or mp4 file) of ``cfg.source`` into the dataset ``cfg.out``,
     sharded by episode on ``cfg.executor``; returns the shard summaries. ``on_plan`` gets the
     number of shards before any runs."""
-    from labelers.idm import load_idm
-    from labelers.idm.model import resolve_device
+    from demoforge.labelers.idm import load_idm
+    from demoforge.labelers.idm.model import resolve_device
 
     device = str(resolve_device(cfg.device))
     executor = cfg.executor

@@ -11,8 +11,20 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from demoforge.data_cards.card import read_card_meta
+from demoforge.pipelines.label.action_free import (
+    LabelError,
+    check_ground_truth_source,
+    ground_truth_paths,
+    read_ground_truth,
+)
+from demoforge.pipelines.machinery.atomic import atomic_output_dir
+from demoforge.pipelines.machinery.dataset_io import (
+    DatasetView,
+    open_dataset,
+)
+from demoforge.pipelines.machinery.guard import guarded
 
-from data_cards.card import read_card_meta
 from demoforge.cache import BoundedCache
 from demoforge.errors import OptionError
 from demoforge.options import (
@@ -21,18 +33,6 @@ from demoforge.options import (
     option,
     output_path,
 )
-from pipelines.label.action_free import (
-    LabelError,
-    check_ground_truth_source,
-    ground_truth_paths,
-    read_ground_truth,
-)
-from pipelines.machinery.atomic import atomic_output_dir
-from pipelines.machinery.dataset_io import (
-    DatasetView,
-    open_dataset,
-)
-from pipelines.machinery.guard import guarded
 
 _SIM_ENVS: BoundedCache = BoundedCache(2, on_evict=lambda env: env.close())  # by env config
 
@@ -40,7 +40,7 @@ _SIM_ENVS: BoundedCache = BoundedCache(2, on_evict=lambda env: env.close())  # b
 def reexecute(args: tuple) -> dict:
     """Worker: execute ``actions`` (T, A) open-loop from an episode's saved state; returns
     success (the task criterion at the last frame), eef positions (T, 3) m, final openness."""
-    from evaluators.policies.replay import RecordedEpisode, ReplayPolicy
+    from demoforge.evaluators.policies.replay import RecordedEpisode, ReplayPolicy
 
     env_cfg, model_xml, initial_state, actions = args
     recorded = RecordedEpisode(
@@ -53,8 +53,8 @@ def execute_for(env_cfg, policy, steps: int) -> dict:
     """Worker side: run ``policy`` (which resets the env to its episode's saved state) for
     exactly ``steps`` frames on this process's env of ``env_cfg``; returns success (the task
     criterion at the last frame), eef positions (steps, 3) m and the final openness."""
-    from evaluators.rollout import run_episode
-    from evaluators.sim_env import make_door_env
+    from demoforge.evaluators.rollout import run_episode
+    from demoforge.evaluators.sim_env import make_door_env
 
     env = _SIM_ENVS.get(env_cfg, lambda: make_door_env(env_cfg))
     rollout = run_episode(env, env_cfg, policy, 0, steps, settle_steps=steps + 1, keep_images=False)
@@ -164,7 +164,7 @@ def _paired_actions(view: DatasetView, gt: dict[int, np.ndarray], names: list[st
 
 
 def _sim_env_config(view: DatasetView):
-    from evaluators.sim_env import DoorEnvConfig
+    from demoforge.evaluators.sim_env import DoorEnvConfig
 
     kwargs = view.dataset_meta.get("env_kwargs", {})
     return DoorEnvConfig(
@@ -180,8 +180,8 @@ def _sim_scores(
     """Per episode with saved states: labeled, true and zero actions executed open-loop from
     the initial state (and, with ``follow_idm``, the video followed by that IDM closed-loop);
     success and mean / final eef distance (m) to the original episode."""
-    from extractors.scene import read_model_xml
-    from pipelines.label.follow import follow_episode, follow_jobs
+    from demoforge.extractors.scene import read_model_xml
+    from demoforge.pipelines.label.follow import follow_episode, follow_jobs
 
     if not view.extras_dir.is_dir():
         raise LabelError(f"{view.extras_dir}: --sim needs extras/ with the saved initial states")
@@ -213,7 +213,7 @@ def _sim_scores(
 def _follow_env_config(view: DatasetView, env_cfg, idm: Path):
     """``env_cfg`` rendering the IDM's camera at the dataset's video resolution."""
 
-    from labelers.idm import load_idm
+    from demoforge.labelers.idm import load_idm
 
     camera = load_idm(Path(idm)).cfg.camera
     size = int(view.features[f"observation.images.{camera}"]["shape"][0])
@@ -221,7 +221,7 @@ def _follow_env_config(view: DatasetView, env_cfg, idm: Path):
 
 
 def _run_sim_jobs(view: DatasetView, fn, jobs: list, keys: list, workers: int) -> dict:
-    from pipelines.machinery.shards import LocalExecutor
+    from demoforge.pipelines.machinery.shards import LocalExecutor
 
     results = {}
     for i, result in LocalExecutor(workers).imap_unordered(fn, jobs):
@@ -234,7 +234,7 @@ def _run_sim_jobs(view: DatasetView, fn, jobs: list, keys: list, workers: int) -
 
 
 def _sim_rows(view: DatasetView, pairs: dict, results: dict, kinds: list[str]) -> dict[int, dict]:
-    from pipelines.sources.handles import recorded_eef
+    from demoforge.pipelines.sources.handles import recorded_eef
 
     out = {}
     for e in pairs:
@@ -255,7 +255,7 @@ def _sim_rows(view: DatasetView, pairs: dict, results: dict, kinds: list[str]) -
 
 
 def _sim_summary(sim: dict[int, dict]) -> dict:
-    from evaluators.stats import wilson_interval
+    from demoforge.evaluators.stats import wilson_interval
 
     n = len(sim)
     summary = {"episodes": n}
@@ -319,8 +319,8 @@ def score_labels(cfg: ScoreConfig) -> dict:
     """Score ``cfg.labeled`` against ``cfg.ground_truth`` (and in simulation with ``sim``);
     writes ``score.parquet`` (one row per episode; also as ``episodes.parquet`` so that
     ``demoforge query`` reads the folder as an eval run) and ``summary.json``."""
-    from labelers.idm import action_metrics
-    from labelers.idm.metrics import label_diagnostics
+    from demoforge.labelers.idm import action_metrics
+    from demoforge.labelers.idm.metrics import label_diagnostics
 
     view = open_dataset(cfg.labeled)
     gt, names = read_ground_truth(cfg.ground_truth)

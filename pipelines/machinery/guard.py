@@ -24,11 +24,7 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from demoforge.errors import DemoforgeError, os_error_message
-from demoforge.options import INPUT, OUTPUT, ROLE
-from demoforge.options import input_path as input_path
-from demoforge.options import output_path as output_path
-from pipelines.machinery.atomic import (
+from demoforge.pipelines.machinery.atomic import (
     LEFTOVER_KINDS,
     OWNER_FILE,
     NotOursError,
@@ -38,6 +34,11 @@ from pipelines.machinery.atomic import (
     leftovers,
     owner,
 )
+
+from demoforge.errors import DemoforgeError, os_error_message
+from demoforge.options import INPUT, OUTPUT, ROLE
+from demoforge.options import input_path as input_path
+from demoforge.options import output_path as output_path
 
 
 class OutputPathError(DemoforgeError, NotADirectoryError):

@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-from pipelines.machinery.dataset_io import (
+from demoforge.pipelines.machinery.dataset_io import (
     EPISODES_DIR,
     KNOWN_META_ENTRIES,
     SOURCE_STATS_PATH,
@@ -31,7 +30,7 @@ from pipelines.machinery.dataset_io import (
     write_stats,
     write_table_by_episode,
 )
-from pipelines.machinery.extras import episode_dir
+from demoforge.pipelines.machinery.extras import episode_dir
 
 
 def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
@@ -68,7 +67,7 @@ class FrameShardMerger:
 
     def add(self, root: Path) -> None:
         """Merge the shard dataset at ``root`` after those added before it."""
-        from pipelines.machinery.lerobot_stats import aggregate_stats
+        from demoforge.pipelines.machinery.lerobot_stats import aggregate_stats
 
         info, state = read_info(root), self.state
         self.info = self.info or info
@@ -94,7 +93,7 @@ class FrameShardMerger:
 
     def finish(self) -> None:
         """Write the merged metadata and stats of every shard added."""
-        from pipelines.machinery.lerobot_stats import aggregate_stats
+        from demoforge.pipelines.machinery.lerobot_stats import aggregate_stats
 
         if self.info is None:
             raise ValueError(f"{self.out}: no shard to merge")
@@ -272,7 +271,7 @@ def add_source_videos(view: DatasetView, out: Path, episodes: list[int]) -> None
     source's video features: files, info.json entries, per-episode metadata and stats."""
     if not view.video_keys:
         return
-    from pipelines.machinery.lerobot_stats import aggregate_stats
+    from demoforge.pipelines.machinery.lerobot_stats import aggregate_stats
 
     video_rows = _source_video_rows(view, out, episodes)
     position = 0
@@ -374,7 +373,7 @@ def replicate_dataset(source: Path, out: Path, copies: int) -> None:
     the same but rewrites its growing output on every copy: minutes at 100 copies.)"""
     import tempfile
 
-    from pipelines.machinery.dataset_io import open_dataset
+    from demoforge.pipelines.machinery.dataset_io import open_dataset
 
     view = open_dataset(source)
     with tempfile.TemporaryDirectory(dir=Path(out).parent, prefix=f".{Path(out).name}.work-") as t:

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from evaluators.policies.registry import make_policy as _make_policy
-from evaluators.policies.replay import RecordedEpisode
-from pipelines.machinery.dataset_io import open_dataset
+from demoforge.evaluators.policies.registry import make_policy as _make_policy
+from demoforge.evaluators.policies.replay import RecordedEpisode
+from demoforge.pipelines.machinery.dataset_io import open_dataset
 
 
 def read_recorded_episode(dataset: Path, episode: int) -> RecordedEpisode:
     """The actions, saved states and model XML of one episode of ``dataset``."""
-    from extractors.scene import read_model_xml
+    from demoforge.extractors.scene import read_model_xml
 
     view = open_dataset(dataset)
     extras = view.extras(episode)

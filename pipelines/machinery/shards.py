@@ -39,10 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
-from demoforge.options import option
-from demoforge.registry import Registry
-from pipelines.machinery.atomic import (
+from demoforge.pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
     OutputExistsError,
@@ -53,8 +50,16 @@ from pipelines.machinery.atomic import (
     remove_owned,
     write_text_atomic,
 )
-from pipelines.machinery.guard import check_outputs
-from pipelines.machinery.ray_address import check_ray_address, check_ray_reachable, init_ray
+from demoforge.pipelines.machinery.guard import check_outputs
+from demoforge.pipelines.machinery.ray_address import (
+    check_ray_address,
+    check_ray_reachable,
+    init_ray,
+)
+
+from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
+from demoforge.options import option
+from demoforge.registry import Registry
 
 LOG = logging.getLogger(__name__)
 

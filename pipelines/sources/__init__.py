@@ -12,30 +12,31 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from demoforge.pipelines.sources.base import FeatureSource
+
 from demoforge.registry import Registry
-from pipelines.sources.base import FeatureSource
 
 
 def _handle_source(**options) -> FeatureSource:
-    from pipelines.sources.handles import HandleFeatureSource
+    from demoforge.pipelines.sources.handles import HandleFeatureSource
 
     return HandleFeatureSource(**options)
 
 
 def _eef_source(**_options) -> FeatureSource:
-    from pipelines.sources.eef import EefFeatureSource
+    from demoforge.pipelines.sources.eef import EefFeatureSource
 
     return EefFeatureSource()
 
 
 def _tracks_source(**options) -> FeatureSource:
-    from pipelines.sources.tracks import TrackFeatureSource
+    from demoforge.pipelines.sources.tracks import TrackFeatureSource
 
     return TrackFeatureSource(**options)
 
 
 def _labels_source(**options) -> FeatureSource:
-    from pipelines.sources.labels import LabelFeatureSource
+    from demoforge.pipelines.sources.labels import LabelFeatureSource
 
     return LabelFeatureSource(**options)
 

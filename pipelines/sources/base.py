@@ -8,9 +8,8 @@ from typing import Protocol
 
 import numpy as np
 import pyarrow as pa
-
-from data_cards.card import FeatureDoc
-from pipelines.machinery.dataset_io import DatasetView
+from demoforge.data_cards.card import FeatureDoc
+from demoforge.pipelines.machinery.dataset_io import DatasetView
 
 
 @dataclass

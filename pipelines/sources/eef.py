@@ -9,12 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-
-from data_cards.card import FeatureDoc
-from extractors.state_layout import EEF_POS_NAMES
-from pipelines.machinery.dataset_io import DatasetError, DatasetView
-from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
-from pipelines.sources.handles import recorded_eef
+from demoforge.data_cards.card import FeatureDoc
+from demoforge.extractors.state_layout import EEF_POS_NAMES
+from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
+from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
+from demoforge.pipelines.sources.handles import recorded_eef
 
 EEF_POS = "observation.eef_pos"
 

@@ -8,24 +8,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
-
-from data_cards.card import FeatureDoc
-from extractors.alignment import StateAlignment, dataset_state_alignment
-from extractors.episode_features import (
+from demoforge.data_cards.card import FeatureDoc
+from demoforge.extractors.alignment import StateAlignment, dataset_state_alignment
+from demoforge.extractors.episode_features import (
     FIDELITY_LIMIT_M,
     EpisodeFeatures,
     Overrides,
     check_replay_fidelity,
     episode_features,
 )
-from extractors.handle_features import (
+from demoforge.extractors.handle_features import (
     HANDLE_FEATURE_NAMES,
     HANDLE_FEATURE_UNITS,
     split_handle_features,
 )
-from extractors.state_layout import RULE_NAMES, recorded_eef_from_state
-from pipelines.machinery.dataset_io import DatasetError, DatasetView
-from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
+from demoforge.extractors.state_layout import RULE_NAMES, recorded_eef_from_state
+from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
+from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 OPENNESS_ALL = "observation.door_openness_all"
 HANDLE_DEFINITIONS = {

@@ -8,10 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-
-from data_cards.card import FeatureDoc
-from pipelines.machinery.dataset_io import DatasetError, DatasetView
-from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
+from demoforge.data_cards.card import FeatureDoc
+from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
+from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 ACTION_STD = "action.std"
 

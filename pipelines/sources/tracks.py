@@ -17,10 +17,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
-
-from data_cards.card import FeatureDoc
-from pipelines.machinery.dataset_io import DatasetError, DatasetView
-from pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
+from demoforge.data_cards.card import FeatureDoc
+from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
+from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 OUTSIDE = -1.0  # position of a point in a frame that no clip covers
 
