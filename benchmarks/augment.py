@@ -18,6 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import mujoco  # noqa: E402
+
 from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env  # noqa: E402
 from demoforge.extractors.doors import discover_doors, find_eef  # noqa: E402
 from demoforge.extractors.replay import replay  # noqa: E402

@@ -17,6 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+
 from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env  # noqa: E402
 from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
 

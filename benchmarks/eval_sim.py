@@ -18,6 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
+
 from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env  # noqa: E402
 from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim  # noqa: E402
 from demoforge.pipelines.machinery.shards import ExecutorConfig  # noqa: E402

@@ -19,6 +19,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.results import write_result  # noqa: E402
 from demoforge.evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from demoforge.labelers.idm import TrainSettings  # noqa: E402
 from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
@@ -31,8 +32,6 @@ from demoforge.pipelines.label import (  # noqa: E402
     score_labels,
 )
 from demoforge.pipelines.machinery.shards import ExecutorConfig  # noqa: E402
-
-from benchmarks.results import write_result  # noqa: E402
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 

@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
 from demoforge.labelers.idm import Episode, IDMConfig, TrainSettings, build_model, label_video  # noqa: E402
 from demoforge.labelers.idm.infer import frames_to_tensor, resize_frames  # noqa: E402
 from demoforge.labelers.idm.model import Normalisation, resolve_device  # noqa: E402

@@ -18,9 +18,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from demoforge.pipelines.label.downstream import ARMS, DownstreamConfig, run_downstream  # noqa: E402
-
 from benchmarks.results import machine_line, write_result  # noqa: E402
+from demoforge.pipelines.label.downstream import ARMS, DownstreamConfig, run_downstream  # noqa: E402
 
 
 def table(result) -> list[str]:

@@ -21,14 +21,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from benchmarks.results import machine_line, write_result  # noqa: E402
 from demoforge.evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from demoforge.pipelines.augment import AugmentConfig, augment  # noqa: E402
 from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
 from demoforge.pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim  # noqa: E402
 from demoforge.pipelines.machinery.shards import ExecutorConfig  # noqa: E402
 from demoforge.pipelines.train import TrainConfig, train_side_by_side  # noqa: E402
-
-from benchmarks.results import machine_line, write_result  # noqa: E402
 
 # A small U-Net and DDIM with 10 denoising steps: lerobot's defaults (down_dims 512-2048,
 # 100 DDPM steps) take minutes per step budget and seconds per action on these CPUs.

@@ -27,13 +27,13 @@ sys.path.insert(0, str(ROOT))
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from benchmarks.results import write_result  # noqa: E402
 from demoforge.extractors.doors import discover_doors, find_eef, frame_body  # noqa: E402
 from demoforge.extractors.replay import trace_kinematics  # noqa: E402
 from demoforge.extractors.scene import kinematic_spec, read_model_xml  # noqa: E402
 from demoforge.extractors.target_door import finger_bodies  # noqa: E402
 from demoforge.pipelines.machinery.dataset_io import open_dataset  # noqa: E402
-
-from benchmarks.results import write_result  # noqa: E402
 
 TRACED = ("eef_pos", "handle_pos", "handle_rot", "hinge_anchor", "hinge_axis", "finger_pos")
 

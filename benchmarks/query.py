@@ -36,10 +36,10 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import pyarrow.parquet as pq  # noqa: E402
-from demoforge.pipelines.machinery.dataset_io import data_files, open_dataset  # noqa: E402
-from demoforge.pipelines.machinery.memory import format_bytes, parse_memory  # noqa: E402
 
 from benchmarks.results import write_result  # noqa: E402
+from demoforge.pipelines.machinery.dataset_io import data_files, open_dataset  # noqa: E402
+from demoforge.pipelines.machinery.memory import format_bytes, parse_memory  # noqa: E402
 
 SQL = (
     'SELECT episode_index, count(*) AS frames, avg("observation.state"[3]) AS mean_z, '

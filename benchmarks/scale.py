@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 
 import mujoco  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
+
 from demoforge.extractors.scene import read_model_xml  # noqa: E402
 from demoforge.pipelines.machinery.dataset_io import data_files, open_dataset  # noqa: E402
 from demoforge.pipelines.machinery.merge import copy_extras  # noqa: E402

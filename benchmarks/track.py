@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
 from demoforge.evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from demoforge.extractors.gt_tracks import SceneRenderer, focal_length, ground_truth_tracks  # noqa: E402
 from demoforge.extractors.scene import load_model  # noqa: E402

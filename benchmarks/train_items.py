@@ -18,12 +18,11 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.results import write_result  # noqa: E402
 from demoforge.evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from demoforge.pipelines.augment import AugmentConfig, augment  # noqa: E402
 from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
 from demoforge.pipelines.train import TrainConfig, train_policy  # noqa: E402
-
-from benchmarks.results import write_result  # noqa: E402
 
 
 def timed_training(cfg: TrainConfig) -> tuple[float, str]:

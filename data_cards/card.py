@@ -20,6 +20,7 @@ from pathlib import Path
 
 import jinja2
 import yaml
+
 from demoforge.evaluators.criteria import DEFAULT_THRESHOLD
 from demoforge.extractors.state_layout import declared_names
 

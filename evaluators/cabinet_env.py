@@ -24,6 +24,7 @@ import os
 import tempfile
 
 import numpy as np
+
 from demoforge.evaluators.sim_env import CabinetEnvConfig, _quiet_robosuite
 
 _quiet_robosuite()  # before robosuite's first import: its import-time warnings stay quiet
@@ -241,9 +242,10 @@ def make_cabinet_env(cfg: CabinetEnvConfig):
     """The two-door cabinet env with a Panda and robosuite's default OSC_POSE delta controller
     (the same controller and rates as ``make_door_env``)."""
     _quiet_robosuite()
-    from demoforge.evaluators.sim_env import _render_in_own_context, robosuite_kwargs
     from robosuite.controllers import load_composite_controller_config
     from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    from demoforge.evaluators.sim_env import _render_in_own_context, robosuite_kwargs
 
     _render_in_own_context()
     controller = load_composite_controller_config(controller="BASIC", robot=cfg.robot)

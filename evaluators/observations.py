@@ -7,6 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from demoforge.errors import DemoforgeError
 from demoforge.evaluators.sim_env import (
     STATE_NAMES,
     camera_frames,
@@ -17,8 +19,6 @@ from demoforge.evaluators.sim_env import (
 from demoforge.extractors.doors import Door, Frame, discover_doors, find_eef, select_target_door
 from demoforge.extractors.handle_features import HANDLE_FEATURE_NAMES, frame_pos, handle_features
 from demoforge.extractors.state_layout import declared_names
-
-from demoforge.errors import DemoforgeError
 
 IMAGE_PREFIX = "observation.images."
 ENVIRONMENT_STATE = "observation.environment_state"  # LeRobot's slot for privileged object state

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+
 from demoforge.extractors.doors import Door, Frame, frame_body
 from demoforge.extractors.handle_features import frame_pos
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from demoforge.evaluators.sim_env import mujoco_of
 
 from demoforge.errors import InputError, OptionError
+from demoforge.evaluators.sim_env import mujoco_of
 
 VISUAL_SHIFTS = ("none", "light", "camera", "texture")
 CAMERA_SHIFT_M = 0.03

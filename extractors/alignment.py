@@ -14,9 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from demoforge.extractors.replay import StateError
 
 from demoforge.errors import OptionError
+from demoforge.extractors.replay import StateError
 
 ALIGNMENTS = ("first", "last")
 REPRODUCE_LIMIT_M = 0.01  # max eef distance between replay and recording that "reproduces"

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+
 from demoforge.extractors.alignment import (
     REPRODUCE_LIMIT_M,
     RULE_GIVEN,
@@ -22,7 +23,6 @@ from demoforge.extractors.handle_features import door_openness
 from demoforge.extractors.replay import StateError, check_states, trace_kinematics
 from demoforge.extractors.scene import load_model
 from demoforge.extractors.target_door import choose_target_door, finger_bodies, first_grasp_frame
-
 from demoforge.options import option
 
 FIDELITY_LIMIT_M = REPRODUCE_LIMIT_M  # hard limit on the eef replay error (issue 9: 1 cm)

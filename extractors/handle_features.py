@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from demoforge.extractors.doors import Door, Frame
 
 from demoforge.errors import InputError
+from demoforge.extractors.doors import Door, Frame
 
 HANDLE_FEATURE_NAMES: dict[str, list[str]] = {
     "observation.handle_pos": ["handle_pos_x", "handle_pos_y", "handle_pos_z"],

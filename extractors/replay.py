@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from demoforge.extractors.doors import Door, Frame
-from demoforge.extractors.handle_features import door_openness, frame_pos, stack_features
 
 from demoforge.errors import DemoforgeError
+from demoforge.extractors.doors import Door, Frame
+from demoforge.extractors.handle_features import door_openness, frame_pos, stack_features
 
 
 class StateError(DemoforgeError, ValueError):

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
 from demoforge.extractors.doors import DiscoveryError, Door, is_ancestor
 
 TARGET_OPENED = "opened"

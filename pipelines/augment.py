@@ -20,9 +20,19 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from demoforge.cache import BoundedCache
 from demoforge.data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, read_card_meta
 from demoforge.extractors.episode_features import Overrides
 from demoforge.extractors.state_layout import RULE_NAMES
+from demoforge.options import (
+    EPISODES,
+    command_line,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+)
 from demoforge.pipelines.cards import write_card
 from demoforge.pipelines.machinery.dataset_io import (
     AUGMENT_EPISODES_PATH,
@@ -55,16 +65,6 @@ from demoforge.pipelines.machinery.shards import (
 )
 from demoforge.pipelines.sources import FEATURE_SOURCES, make_feature_source
 from demoforge.pipelines.sources.base import EpisodeColumns, FeatureColumn, FeatureSource
-
-from demoforge.cache import BoundedCache
-from demoforge.options import (
-    EPISODES,
-    command_line,
-    input_path,
-    option,
-    options_fingerprint,
-    output_path,
-)
 
 ENVIRONMENT_STATE = "observation.environment_state"
 

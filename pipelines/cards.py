@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+
 from demoforge.data_cards.card import (
     SUCCESS_OPENNESS,
     CardMeta,
@@ -22,11 +23,10 @@ from demoforge.data_cards.card import (
     render_card,
     write_card_meta,
 )
+from demoforge.errors import VideoDecodeError
 from demoforge.pipelines.machinery.atomic import write_text_atomic
 from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView, open_dataset
 from demoforge.pipelines.machinery.extras import episode_dir
-
-from demoforge.errors import VideoDecodeError
 
 
 def _read_table(path: Path) -> pa.Table:

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+from demoforge.cache import BoundedCache
 from demoforge.data_cards.card import CardMeta, FeatureDoc, ProvenanceStep, tool_versions
 from demoforge.evaluators.rollout import SUCCESS_OPENNESS, Rollout, run_episode
 from demoforge.evaluators.sim_env import (
@@ -24,6 +26,7 @@ from demoforge.evaluators.sim_env import (
     DoorEnvConfig,
     env_key,
 )
+from demoforge.options import command_line, option, options_fingerprint, output_path
 from demoforge.pipelines.cards import write_card
 from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
@@ -47,9 +50,6 @@ from demoforge.pipelines.machinery.shards import (
     run_sharded,
     shard_size_option,
 )
-
-from demoforge.cache import BoundedCache
-from demoforge.options import command_line, option, options_fingerprint, output_path
 
 LOG = logging.getLogger(__name__)
 TASK = "open the door"

@@ -8,10 +8,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from demoforge.pipelines.machinery.memory import MEMORY
-
 from demoforge.errors import OptionError
 from demoforge.options import input_path, option, output_path
+from demoforge.pipelines.machinery.memory import MEMORY
 
 QUERY_FORMATS = ("table", "csv", "json", "parquet")
 COMPARE_FORMATS = ("table", "json")

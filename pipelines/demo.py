@@ -16,6 +16,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from rich.table import Table
+
 from demoforge.evaluators.sim_env import DoorEnvConfig
 from demoforge.pipelines.augment import AugmentConfig, augment
 from demoforge.pipelines.collect import CollectConfig, collect
@@ -39,7 +41,6 @@ from demoforge.pipelines.machinery.progress import console, run_with_progress, w
 from demoforge.pipelines.machinery.shards import ExecutorConfig
 from demoforge.pipelines.query import format_table, query
 from demoforge.pipelines.view import Sink, view_dataset
-from rich.table import Table
 
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz

@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from demoforge.labelers.idm.settings import TrainSettings
 
+from demoforge.labelers.idm.settings import TrainSettings
 from demoforge.options import EPISODES, input_path, option, output_path
 
 if TYPE_CHECKING:

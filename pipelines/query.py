@@ -40,11 +40,11 @@ import duckdb
 import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
+
+from demoforge.errors import DemoforgeError
 from demoforge.extractors.state_layout import RULE_MODALITY, RULE_ROBOCASA, declared_names
 from demoforge.pipelines.commands import QUERY_FORMATS
 from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
-
-from demoforge.errors import DemoforgeError
 
 FORMATS = QUERY_FORMATS
 # DuckDB's memory limit (its buffer manager: hash tables, sorts; it spills beyond it). The

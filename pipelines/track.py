@@ -30,10 +30,21 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from demoforge.data_cards.card import tool_versions
+from demoforge.errors import DemoforgeError
 from demoforge.evaluators.tapvid import TrackMetrics, mean_metrics, tapvid_metrics
 from demoforge.labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from demoforge.labelers.tracking.registry import BACKENDS, describe_backends, make_tracker
+from demoforge.options import (
+    EPISODES,
+    NAMES,
+    command_line,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+)
 from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
@@ -51,17 +62,6 @@ from demoforge.pipelines.machinery.shards import (
     resume_option,
     run_sharded,
     shard_size_option,
-)
-
-from demoforge.errors import DemoforgeError
-from demoforge.options import (
-    EPISODES,
-    NAMES,
-    command_line,
-    input_path,
-    option,
-    options_fingerprint,
-    output_path,
 )
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm")

@@ -18,12 +18,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from demoforge.errors import OptionError
+from demoforge.options import EPISODES, KEY_VALUES, input_path, option, output_path
 from demoforge.pipelines.machinery.atomic import atomic_output_dir
 from demoforge.pipelines.machinery.dataset_io import VIDEO_BACKEND
 from demoforge.pipelines.machinery.guard import guarded
-
-from demoforge.errors import OptionError
-from demoforge.options import EPISODES, KEY_VALUES, input_path, option, output_path
 
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 NO_NETWORK = {"pretrained_backbone_weights": None}  # never fetch ImageNet weights

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from demoforge.pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
-from demoforge.pipelines.machinery.guard import output_guard, output_path
 
 from demoforge.errors import DemoforgeError, InputError, OptionError
+from demoforge.pipelines.machinery.dataset_io import DatasetView, open_dataset, read_video_frames
+from demoforge.pipelines.machinery.guard import output_guard, output_path
 
 HANDLE_KEYS = (
     "observation.handle_pos",

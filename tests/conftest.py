@@ -12,6 +12,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+
 from demoforge.evaluators.sim_env import DoorEnvConfig  # noqa: E402
 from demoforge.pipelines.collect import CollectConfig, collect  # noqa: E402
 

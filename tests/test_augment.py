@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from demoforge.errors import OptionError
 from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env
 from demoforge.extractors.episode_features import Overrides
 from demoforge.extractors.handle_features import HANDLE_FEATURE_NAMES
 from demoforge.extractors.scene import read_model_xml
+from demoforge.options import parse_episode_spec, render_episode_spec
 from demoforge.pipelines.augment import AugmentConfig, augment
 from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from demoforge.pipelines.machinery.shards import ShardError
-
-from demoforge.errors import OptionError
-from demoforge.options import parse_episode_spec, render_episode_spec
 from tests.test_dataset_io import make_v21_copy
 
 NEW_FEATURES = list(HANDLE_FEATURE_NAMES)
@@ -293,9 +293,9 @@ def test_two_door_cabinet_dataset_gets_per_door_openness(tmp_path):
     """A RoboCasa-style dataset of a two-door HingeCabinet: door_openness_all per door and the
     target door from ep_meta's fixture reference."""
     import mujoco
+
     from demoforge.pipelines.machinery.dataset_io import write_dataset
     from demoforge.pipelines.machinery.extras import write_episode_extras
-
     from tests.test_extractors import HINGE_CABINET
 
     model = mujoco.MjModel.from_xml_string(HINGE_CABINET)

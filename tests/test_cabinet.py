@@ -11,6 +11,8 @@ import mujoco
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.evaluators.cabinet_env import (
     BAR_STANDOFF_M,
     FIXTURE,
@@ -27,7 +29,6 @@ from demoforge.pipelines.cabinet import cabinet_stage
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.collect import CollectConfig, collect
 from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
-from typer.testing import CliRunner
 
 CFG = CabinetEnvConfig(cameras=())
 ROBOCASA_EP_META_KEYS = {

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from typer.testing import CliRunner
+
 from demoforge.pipelines import __version__
 from demoforge.pipelines.cli import app
-from typer.testing import CliRunner
 
 runner = CliRunner()
 
@@ -143,8 +144,9 @@ def test_progress_prints_lines_where_the_output_is_a_log(monkeypatch):
     """rich draws no live bar into a file; a log still gets a line at each tenth."""
     import io
 
-    from demoforge.pipelines.machinery import progress
     from rich.console import Console
+
+    from demoforge.pipelines.machinery import progress
 
     log = io.StringIO()
     monkeypatch.setattr(progress, "console", Console(file=log, width=200))

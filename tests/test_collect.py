@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+
 from demoforge.evaluators.sim_env import ACTION_NAMES, STATE_NAMES
 from demoforge.extractors.doors import discover_doors, find_eef
 from demoforge.extractors.replay import replay
@@ -14,7 +15,6 @@ from demoforge.extractors.scene import load_model
 from demoforge.pipelines.collect import TASK, CollectConfig, collect
 from demoforge.pipelines.machinery.atomic import OutputExistsError
 from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
-
 from tests.conftest import SMALL_ENV
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from demoforge.pipelines.machinery.dataset_io import DatasetError, open_dataset
 from demoforge.pipelines.machinery.extras import ExtrasError
 
@@ -16,10 +17,11 @@ from demoforge.pipelines.machinery.extras import ExtrasError
 def make_v21_copy(v3_root: Path, out: Path) -> Path:
     """Rewrite a v3.0 dataset in the v2.1 layout RoboCasa publishes (per-episode parquet and
     mp4, jsonl metadata with per-episode stats), keeping extras/."""
-    from demoforge.pipelines.machinery.dataset_io import load_lerobot
     from lerobot.datasets.compute_stats import compute_episode_stats
     from lerobot.datasets.video_utils import encode_video_frames
     from PIL import Image
+
+    from demoforge.pipelines.machinery.dataset_io import load_lerobot
 
     view = open_dataset(v3_root)
     lerobot_ds = load_lerobot(v3_root)

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from demoforge.pipelines.cli import app
-from demoforge.pipelines.machinery.dataset_io import open_dataset
-from demoforge.pipelines.machinery.guard import OutputWriteError, guard_paths
 from typer.testing import CliRunner
 
 from demoforge.errors import DemoforgeError, VideoDecodeError, user_error_message
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.machinery.guard import OutputWriteError, guard_paths
 
 DEMOFORGE = Path(sys.executable).with_name("demoforge")
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+
 from demoforge.evaluators.observations import ObservationError
 from demoforge.evaluators.policies.lerobot_policy import CheckpointError
 from demoforge.pipelines.evaluate import (
@@ -149,6 +150,7 @@ def test_bad_inputs_are_clear_errors_and_write_nothing(tmp_path):
 def test_live_observation_matches_augment_features(door_dataset, tmp_path):
     """A policy trained on an augmented dataset sees, live, the values augment computes."""
     import numpy as np
+
     from demoforge.evaluators.observations import ObservationBuilder, ObservationSpec
     from demoforge.evaluators.policies.expert import DoorExpert
     from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
@@ -201,6 +203,7 @@ def test_offline_errors_each_under_its_own_name(act_checkpoint, door_dataset, tm
     """One-step = first chunk step from every frame; the whole chunk from every frame; the
     open-loop queue; normalised by the dataset's action std; constant baseline beside."""
     import numpy as np
+
     from demoforge.evaluators.policies.lerobot_policy import LeRobotPolicy
     from demoforge.pipelines.evaluate import _dataset_observations
     from demoforge.pipelines.machinery.dataset_io import open_dataset
@@ -265,8 +268,9 @@ def wrong_width_policy():
 
 
 def test_policy_with_another_action_dimension_is_a_clear_error(door_dataset, tmp_path):
-    from demoforge.pipelines.cli import app
     from typer.testing import CliRunner
+
+    from demoforge.pipelines.cli import app
 
     result = CliRunner().invoke(
         app,
@@ -291,8 +295,9 @@ def test_policy_with_another_action_dimension_is_a_clear_error(door_dataset, tmp
 
 
 def test_compare_prints_a_table_and_json_on_request(tmp_path):
-    from demoforge.pipelines.cli import app
     from typer.testing import CliRunner
+
+    from demoforge.pipelines.cli import app
 
     for policy in ("zero", "random"):
         eval_sim(SimEvalConfig(policy=policy, out=tmp_path / policy, episodes=2, max_steps=5))

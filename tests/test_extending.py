@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
 from demoforge.pipelines.augment import AugmentConfig, augment
 from demoforge.pipelines.machinery.dataset_io import open_dataset
 from demoforge.pipelines.sources import FEATURE_SOURCES

@@ -6,6 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+
 from demoforge.extractors.doors import DiscoveryError, discover_doors, find_eef, select_target_door
 from demoforge.extractors.handle_features import (
     door_openness,

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+
 from demoforge.labelers.idm import TrainSettings
 from demoforge.pipelines.collect import CollectConfig, collect
 from demoforge.pipelines.idm import IDMTrainConfig, train_on_dataset
 from demoforge.pipelines.label import GROUND_TRUTH, LabelConfig, label, make_action_free
 from demoforge.pipelines.machinery.dataset_io import open_dataset
-
 from tests.conftest import SMALL_ENV
 from tests.test_errors import demoforge, refused
 

@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from torch import nn
+
 from demoforge.labelers.idm import (
     Episode,
     IDMConfig,
@@ -24,7 +26,6 @@ from demoforge.labelers.idm import (
     train_idm,
 )
 from demoforge.labelers.idm.model import Normalisation
-from torch import nn
 
 NAMES = ["dx", "dy", "gripper"]
 

@@ -9,6 +9,8 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.labelers.idm import IDMLoadError, TrainSettings, load_idm
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.idm import IDMTrainConfig, train_on_dataset
@@ -25,7 +27,6 @@ from demoforge.pipelines.label import (
 from demoforge.pipelines.label.downstream import label_usefulness
 from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from demoforge.pipelines.machinery.shards import ShardError
-from typer.testing import CliRunner
 
 runner = CliRunner()
 # a floor well under what this tiny model reaches on its own training episodes, far above
@@ -210,7 +211,6 @@ def test_cli_label_and_score(action_free, idm_model, tmp_path):
 
 def test_view_overlays_true_and_predicted_actions(labeled, action_free, tmp_path):
     from demoforge.pipelines.view import Sink, view_labeled
-
     from tests.test_view import _column, read_blueprint, read_rrd
 
     rrd = tmp_path / "labels.rrd"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from demoforge.pipelines.label import read_ground_truth
 from demoforge.pipelines.label.downstream import DownstreamConfig, label_usefulness, run_downstream
 from demoforge.pipelines.machinery.dataset_io import open_dataset

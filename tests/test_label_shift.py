@@ -7,11 +7,12 @@ import json
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.evaluators.sim_env import DoorEnvConfig, flat_state, make_door_env, reset_door_env
 from demoforge.evaluators.visual_shift import VISUAL_SHIFTS, apply_visual_shift
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.machinery.dataset_io import load_lerobot
-from typer.testing import CliRunner
 
 runner = CliRunner()
 

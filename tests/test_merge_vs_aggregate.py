@@ -12,6 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+
 from demoforge.pipelines.machinery.dataset_io import data_files, episode_meta_files, load_lerobot
 from demoforge.pipelines.machinery.merge import merge_frame_shards
 

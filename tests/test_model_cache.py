@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from demoforge.extractors.episode_features import EpisodeFeatures, episode_features
 from demoforge.extractors.scene import (
     ModelCache,
@@ -20,7 +21,6 @@ from demoforge.extractors.scene import (
 )
 from demoforge.pipelines.machinery.dataset_io import open_dataset
 from demoforge.pipelines.sources.handles import recorded_eef
-
 from tests.robocasa_layout import write_robocasa_dataset
 
 ARRAYS = ("handle", "openness_all", "eef_pos", "hinge_anchor", "hinge_axis")

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from demoforge.labelers.tracking.clips import ClipSpec
 from demoforge.pipelines.demo import DEMO_MARK, prepare_demo_folder, run_demo
 from demoforge.pipelines.machinery.atomic import (
@@ -264,6 +265,7 @@ def _bad_invocations(ds: Path, tmp_path: Path) -> dict[tuple[tuple[str, ...], st
 
 def test_every_command_that_writes_is_guarded(ds, tmp_path):
     import typer.main
+
     from demoforge.pipelines.cli import app
 
     commands = _commands(typer.main.get_command(app))

@@ -11,9 +11,6 @@ from typing import Any
 
 import pytest
 import typer.main
-from demoforge.pipelines.cli import app
-from demoforge.pipelines.cli.derive import COMMANDS, parse_command_line
-from demoforge.pipelines.machinery.memory import MEMORY
 
 from demoforge.options import (
     EPISODE_LIST,
@@ -28,6 +25,9 @@ from demoforge.options import (
     params,
     value_of,
 )
+from demoforge.pipelines.cli import app
+from demoforge.pipelines.cli.derive import COMMANDS, parse_command_line
+from demoforge.pipelines.machinery.memory import MEMORY
 
 # option values that the configs refuse together (the cabinet has no latch and no Door texture;
 # view shows in one place at a time)

@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.machinery.dataset_io import open_dataset
 from demoforge.pipelines.query import QueryError, query
-from typer.testing import CliRunner
-
 from tests.test_dataset_io import make_v21_copy
 
 

@@ -11,8 +11,8 @@ import socket
 import time
 
 import pytest
-from demoforge.pipelines.machinery.ray_address import client_installed
 
+from demoforge.pipelines.machinery.ray_address import client_installed
 from tests.test_errors import demoforge, refused
 
 HINT = "start a cluster with `ray start --head --port=6379` and pass HOST:6379"

@@ -9,6 +9,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+
 from demoforge.extractors.alignment import (
     RULE_DEFAULT,
     RULE_ONE_ROW_PER_FRAME,

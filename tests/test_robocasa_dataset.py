@@ -13,6 +13,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.extractors.handle_features import HANDLE_FEATURE_NAMES
 from demoforge.extractors.state_layout import (
     ROBOCASA_STATE_NAMES,
@@ -28,8 +30,6 @@ from demoforge.pipelines.cards import check_card
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
 from demoforge.pipelines.machinery.shards import ShardError
-from typer.testing import CliRunner
-
 from tests.robocasa_layout import (
     BAR_OFFSET_M,
     FRAMES,

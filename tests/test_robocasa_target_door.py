@@ -9,6 +9,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.extractors.doors import DiscoveryError
 from demoforge.extractors.episode_features import Overrides, episode_features
 from demoforge.extractors.target_door import (
@@ -19,8 +21,6 @@ from demoforge.extractors.target_door import (
     finger_bodies,
     first_grasp_frame,
 )
-from typer.testing import CliRunner
-
 from tests.test_extractors import HINGE_CABINET
 
 # The cabinet of tests/test_extractors.py without its drawer (left handle at world (0.47, 0.05, 1), right

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from demoforge.pipelines.augment import AugmentConfig, augment
 from demoforge.pipelines.collect import CollectConfig, collect
 from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
@@ -24,7 +25,6 @@ from demoforge.pipelines.machinery.dataset_io import (
 )
 from demoforge.pipelines.machinery.merge import replicate_dataset
 from demoforge.pipelines.machinery.shards import ExecutorConfig, ShardError
-
 from tests.conftest import SMALL_ENV
 
 EXECUTORS = {

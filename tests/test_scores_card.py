@@ -8,9 +8,10 @@ import shutil
 
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+from typer.testing import CliRunner
+
 from demoforge.pipelines.cards import read_data_facts
 from demoforge.pipelines.cli import app
-from typer.testing import CliRunner
 
 runner = CliRunner()
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.evaluators.sim_env import PLACEMENTS, DoorEnvConfig
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
-from typer.testing import CliRunner
 
 
 def test_wide_placement_spreads_the_door_wider_on_the_same_seeds(tmp_path):

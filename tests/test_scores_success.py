@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.evaluators.policies.expert import DoorExpert, ExpertParams
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.evaluate import SimEvalConfig, eval_sim
-from typer.testing import CliRunner
 
 
 def half_open_expert() -> DoorExpert:
@@ -90,6 +91,7 @@ def test_bad_thresholds_are_refused_before_any_output(tmp_path, threshold):
 def test_handle_distance_is_to_the_geometry_not_the_site():
     import mujoco
     import numpy as np
+
     from demoforge.evaluators.progress import distance_to_geoms, handle_geoms
     from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env, reset_door_env
     from demoforge.extractors.doors import discover_doors

@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
+
+from demoforge.errors import InputError
 from demoforge.pipelines.machinery.shards import (
     ExecutorConfig,
     ResumeError,
@@ -16,8 +18,6 @@ from demoforge.pipelines.machinery.shards import (
     plan_shards,
     run_sharded,
 )
-
-from demoforge.errors import InputError
 
 
 def square_shard(job: dict, shard: Shard, shard_dir: Path) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 
 import numpy as np
+
 from demoforge.evaluators.policies.expert import DoorExpert
 from demoforge.evaluators.rollout import run_episode
 from demoforge.evaluators.sim_env import DoorEnvConfig, make_door_env

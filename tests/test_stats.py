@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from demoforge.evaluators.stats import (
     PairedCounts,
     mcnemar_exact,
@@ -60,6 +61,7 @@ def test_invalid_counts():
 
 def test_balanced_accuracy_sees_through_a_constant_gripper():
     import numpy as np
+
     from demoforge.evaluators.offline import balanced_accuracy, chunk_mse_by_horizon, chunk_targets
 
     recorded = np.array([False] * 52 + [True] * 48)  # 52% open frames

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from demoforge.evaluators.tapvid import MetricsError, mean_metrics, tapvid_metrics
 
 

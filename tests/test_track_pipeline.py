@@ -11,12 +11,12 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.labelers.tracking.clips import ClipSpec
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.machinery.dataset_io import open_dataset, read_video_frames
 from demoforge.pipelines.track import TrackConfig, TrackError, track
-from typer.testing import CliRunner
-
 from tests.test_tracking import texture_video
 
 SHORT = ClipSpec(clip_seconds=2.0, min_seconds=1.0)  # the fixture's episodes last about 3 s
@@ -158,7 +158,6 @@ def test_bad_input_is_named_and_nothing_is_written(door_dataset, tmp_path):
 def test_query_views_and_clip_view(tracked, tmp_path):
     from demoforge.pipelines.query import query
     from demoforge.pipelines.view import Sink, view_track_clip
-
     from tests.test_view import read_blueprint, read_rrd
 
     cfg, _ = tracked
@@ -222,6 +221,7 @@ def test_tracks_as_per_frame_features_of_a_dataset_copy(tracked, door_dataset, t
     """--as-features: the tracks land in a LeRobot copy of the dataset, frame by frame, with
     -1 / invisible outside the clips."""
     import pyarrow.parquet as pq
+
     from demoforge.pipelines.machinery.dataset_io import load_lerobot, open_dataset
     from demoforge.pipelines.machinery.shards import ExecutorConfig
     from demoforge.pipelines.track import write_track_features

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from demoforge.labelers.tracking.base import TrackerError
 from demoforge.labelers.tracking.clips import ClipError, ClipSpec, ClipWindow, cut_clips, query_grid
 from demoforge.labelers.tracking.registry import BACKENDS, describe_backends, make_tracker

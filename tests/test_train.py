@@ -7,6 +7,8 @@ import json
 
 import pytest
 import torch
+from typer.testing import CliRunner
+
 from demoforge.evaluators.sim_env import DoorEnvConfig
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.collect import CollectConfig, collect
@@ -18,7 +20,6 @@ from demoforge.pipelines.train import (
     thread_env,
     train_command,
 )
-from typer.testing import CliRunner
 
 runner = CliRunner()
 
@@ -161,8 +162,9 @@ def _same_item(a: dict, b: dict) -> bool:
 
 def test_cached_items_equal_lerobots_own_at_every_index(state_dataset):
     """Chunk windows padded at episode ends, an episode filter, and a second (cached) read."""
-    from demoforge.pipelines.machinery.cached_items import ItemCache, cache_items
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from demoforge.pipelines.machinery.cached_items import ItemCache, cache_items
 
     window = {"action": [i / 20 for i in range(10)], "observation.state": [-0.05, 0.0]}
     for episodes in (None, [1, 2]):
@@ -182,8 +184,9 @@ def test_cached_items_equal_lerobots_own_at_every_index(state_dataset):
 
 
 def test_cache_is_skipped_for_video_and_over_the_limit(door_dataset, state_dataset):
-    from demoforge.pipelines.machinery.cached_items import ItemCache, cache_items
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from demoforge.pipelines.machinery.cached_items import ItemCache, cache_items
 
     assert not isinstance(cache_items(LeRobotDataset("local/v", root=door_dataset)), ItemCache)
     small = LeRobotDataset("local/s", root=state_dataset)

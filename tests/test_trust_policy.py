@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.evaluators.policies.base import (
     Policy,
     as_chunking,
@@ -28,7 +30,6 @@ from demoforge.pipelines.evaluate import OfflineEvalConfig, eval_offline
 from demoforge.pipelines.machinery.dataset_io import open_dataset
 from demoforge.pipelines.machinery.policy_io import read_recorded_episode
 from demoforge.pipelines.train import TrainConfig, train_policy
-from typer.testing import CliRunner
 
 
 @pytest.fixture(scope="module")

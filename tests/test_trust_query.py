@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.machinery.dataset_io import open_dataset
 from demoforge.pipelines.query import QueryError, query
-from typer.testing import CliRunner
 
 SECRET = "top-secret-contents-7f3a"
 

@@ -11,11 +11,12 @@ import time
 from pathlib import Path
 
 import pytest
+from rerun.experimental import RrdReader
+from typer.testing import CliRunner
+
 from demoforge.pipelines.cli import app
 from demoforge.pipelines.machinery.dataset_io import DatasetError, open_dataset
 from demoforge.pipelines.view import Sink, grpc_server, rerun_executable, view_dataset
-from rerun.experimental import RrdReader
-from typer.testing import CliRunner
 
 
 def _free_port() -> int:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from rerun.experimental import RrdReader
+
 from demoforge.pipelines.augment import AugmentConfig, augment
 from demoforge.pipelines.machinery.dataset_io import open_dataset
 from demoforge.pipelines.view import Sink, view_dataset
-from rerun.experimental import RrdReader
 
 
 def read_rrd(path) -> dict[str, list]:

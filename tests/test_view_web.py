@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from demoforge.pipelines.machinery.dataset_io import open_dataset
-from demoforge.pipelines.view import rerun_executable
 from PIL import Image
 from rerun.experimental import RrdReader
 
+from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.view import rerun_executable
 from tests.browser import Browser, chromium_executable, save
 from tests.test_trust_view import _free_port, _listening_addresses
 
@@ -295,8 +295,9 @@ def test_web_server_listens_elsewhere_only_with_host():
 
 
 def test_web_is_one_of_the_sinks(door_dataset, tmp_path):
-    from demoforge.pipelines.cli import app
     from typer.testing import CliRunner
+
+    from demoforge.pipelines.cli import app
 
     out = tmp_path / "x.rrd"
     result = CliRunner().invoke(app, ["view", str(door_dataset), "--web", "--rrd", str(out)])

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from demoforge.pipelines.augment import AugmentConfig, AugmentJob, augment_shard
 from demoforge.pipelines.machinery.dataset_io import open_dataset, read_stats, v3_info
 from demoforge.pipelines.machinery.lerobot_stats import light_compute_stats
 from demoforge.pipelines.machinery.shards import Shard
-
 from tests.robocasa_layout import write_robocasa_dataset
 
 WORKER = """

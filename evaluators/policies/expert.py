@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
 from demoforge.evaluators.sim_env import env_target_door, mujoco_of
 from demoforge.extractors.doors import RULE_ROBOCASA_BAR, Door, find_eef
 from demoforge.extractors.doors import frame_body as frame_body_id

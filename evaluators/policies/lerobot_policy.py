@@ -26,10 +26,10 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from demoforge.evaluators.observations import IMAGE_PREFIX, ObservationSpec
-from demoforge.extractors.state_layout import declared_names
 
 from demoforge.errors import DemoforgeError
+from demoforge.evaluators.observations import IMAGE_PREFIX, ObservationSpec
+from demoforge.extractors.state_layout import declared_names
 
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 TRAIN_CONFIG = "train_config.json"

@@ -11,6 +11,7 @@ anyway, so a recorded (o_t, a_t, o_t+1) stays consistent inverse dynamics.
 from __future__ import annotations
 
 import numpy as np
+
 from demoforge.evaluators.policies.base import Policy, needs_sim
 
 ARM_DIMS = 6  # OSC_POSE delta position (3) and rotation (3); the gripper (last) is left alone

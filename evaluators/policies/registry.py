@@ -17,10 +17,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from demoforge.errors import DemoforgeError
 from demoforge.evaluators.policies.base import Policy, missing_methods
 from demoforge.evaluators.policies.replay import RecordedEpisode
-
-from demoforge.errors import DemoforgeError
 from demoforge.registry import Registry
 
 EpisodeReader = Callable[[Path, int], RecordedEpisode]

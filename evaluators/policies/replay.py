@@ -5,9 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from demoforge.evaluators.sim_env import reset_to_state
 
 from demoforge.errors import InputError
+from demoforge.evaluators.sim_env import reset_to_state
 
 
 @dataclass(frozen=True)

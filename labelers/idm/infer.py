@@ -5,9 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import torch
-from demoforge.labelers.idm.model import IDMConfig, InverseDynamicsModel, snap_discrete
 
 from demoforge.errors import DemoforgeError, InputError
+from demoforge.labelers.idm.model import IDMConfig, InverseDynamicsModel, snap_discrete
 
 
 class VideoTooShortError(DemoforgeError, ValueError):

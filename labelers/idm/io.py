@@ -10,11 +10,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from demoforge.labelers.idm.model import IDMConfig, InverseDynamicsModel
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from demoforge.errors import DemoforgeError
+from demoforge.labelers.idm.model import IDMConfig, InverseDynamicsModel
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+
+from demoforge.errors import InputError
 from demoforge.labelers.idm.infer import frames_to_tensor, label_video, resize_frames
 from demoforge.labelers.idm.metrics import action_metrics
 from demoforge.labelers.idm.model import (
@@ -22,8 +24,6 @@ from demoforge.labelers.idm.model import (
     resolve_device,
 )
 from demoforge.labelers.idm.settings import TrainSettings
-
-from demoforge.errors import InputError
 
 
 @dataclass

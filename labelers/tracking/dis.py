@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from demoforge.labelers.tracking.base import Tracker, check_clip
 from demoforge.labelers.tracking.lk import CV_OFFSET, inside
 

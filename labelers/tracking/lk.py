@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from demoforge.labelers.tracking.base import Tracker, check_clip
 
 CV_OFFSET = 0.5  # OpenCV puts (0, 0) at the centre of the top-left pixel; we put it at its corner

@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from importlib import import_module
 
 from demoforge.labelers.tracking.base import Tracker, TrackerError
-
 from demoforge.registry import Registry
 
 

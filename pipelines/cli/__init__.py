@@ -26,6 +26,9 @@ import click  # noqa: E402
 import typer  # noqa: E402
 import typer.core  # noqa: E402
 import typer.exceptions  # noqa: E402
+from rich.text import Text  # noqa: E402
+
+from demoforge.errors import os_error_message, user_error_message  # noqa: E402
 from demoforge.pipelines import __version__  # noqa: E402
 from demoforge.pipelines.augment import AugmentConfig  # noqa: E402
 from demoforge.pipelines.cli.derive import command, readable_help  # noqa: E402
@@ -48,9 +51,6 @@ from demoforge.pipelines.machinery.progress import (  # noqa: E402
 )
 from demoforge.pipelines.track import TrackConfig  # noqa: E402
 from demoforge.pipelines.train import TrainConfig  # noqa: E402
-from rich.text import Text  # noqa: E402
-
-from demoforge.errors import os_error_message, user_error_message  # noqa: E402
 
 
 class _Commands(typer.core.TyperGroup):
@@ -472,9 +472,10 @@ def eval_compare_cmd(cfg: CompareConfig) -> None:
     offline runs: per-dimension error differences."""
     import json
 
-    from demoforge.pipelines.evaluate import compare_rows, compare_runs
     from rich.table import Table
     from rich.text import Text
+
+    from demoforge.pipelines.evaluate import compare_rows, compare_runs
 
     result = compare_runs(cfg.run_a, cfg.run_b)
     if cfg.format == "json":

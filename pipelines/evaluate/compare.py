@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from demoforge.evaluators.stats import (
     mcnemar_exact,
     paired_counts,

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from demoforge.evaluators.observations import ENVIRONMENT_STATE, ObservationError, ObservationSpec
 from demoforge.evaluators.offline import (
     chunk_mse_by_horizon,
@@ -33,6 +34,13 @@ from demoforge.evaluators.sim_env import (
     DoorEnvConfig,
 )
 from demoforge.extractors.state_layout import declared_names
+from demoforge.options import (
+    EPISODES,
+    input_path,
+    option,
+    output_path,
+    render_episode_spec,
+)
 from demoforge.pipelines.evaluate.sim import TRUST_REMOTE_CODE_HELP, EvalError
 from demoforge.pipelines.machinery.atomic import atomic_output_dir
 from demoforge.pipelines.machinery.dataset_io import (
@@ -42,14 +50,6 @@ from demoforge.pipelines.machinery.dataset_io import (
 )
 from demoforge.pipelines.machinery.guard import guarded
 from demoforge.pipelines.machinery.policy_io import policy_paths
-
-from demoforge.options import (
-    EPISODES,
-    input_path,
-    option,
-    output_path,
-    render_episode_spec,
-)
 
 
 @dataclass

@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from demoforge.cache import BoundedCache
+from demoforge.errors import DemoforgeError
 from demoforge.evaluators.criteria import (
     CRITERIA,
     DEFAULT_CRITERION,
@@ -36,6 +39,12 @@ from demoforge.evaluators.sim_env import (
 from demoforge.evaluators.stats import (
     wilson_interval,
 )
+from demoforge.options import (
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+)
 from demoforge.pipelines.machinery.dataset_io import (
     open_dataset,
 )
@@ -50,15 +59,6 @@ from demoforge.pipelines.machinery.shards import (
     resume_option,
     run_sharded,
     shard_size_option,
-)
-
-from demoforge.cache import BoundedCache
-from demoforge.errors import DemoforgeError
-from demoforge.options import (
-    input_path,
-    option,
-    options_fingerprint,
-    output_path,
 )
 
 
@@ -168,6 +168,7 @@ def _worker_state(cfg: SimEvalConfig, policy=None):
 
 def _build_worker_state(cfg: SimEvalConfig, policy=None):
     import torch
+
     from demoforge.evaluators.sim_env import make_door_env
     from demoforge.pipelines.machinery.policy_io import make_policy
 

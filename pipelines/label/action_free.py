@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from demoforge.data_cards.card import ProvenanceStep, command_line, read_card_meta
+from demoforge.errors import DemoforgeError
 from demoforge.pipelines.cards import write_card
 from demoforge.pipelines.machinery.atomic import atomic_output_dir
 from demoforge.pipelines.machinery.dataset_io import (
@@ -29,8 +31,6 @@ from demoforge.pipelines.machinery.dataset_io import (
     read_video_frames,
 )
 from demoforge.pipelines.machinery.guard import guard_paths
-
-from demoforge.errors import DemoforgeError
 
 GROUND_TRUTH = Path("ground_truth") / "actions.parquet"
 

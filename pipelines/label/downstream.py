@@ -24,14 +24,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from demoforge.errors import OptionError
 from demoforge.evaluators.sim_env import DoorEnvConfig
 from demoforge.pipelines.augment import AugmentConfig, augment
 from demoforge.pipelines.collect import CollectConfig, CollectReport, collect
 from demoforge.pipelines.evaluate import SimEvalConfig, compare_runs, eval_sim
 from demoforge.pipelines.machinery.shards import ExecutorConfig
 from demoforge.pipelines.train import TrainConfig, train_side_by_side
-
-from demoforge.errors import OptionError
 
 ARMS = {
     "a": "annotated only",

@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from demoforge.evaluators.sim_env import reset_to_state
 from demoforge.pipelines.machinery.dataset_io import DatasetView
 

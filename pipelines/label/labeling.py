@@ -10,7 +10,18 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+from demoforge.cache import BoundedCache
 from demoforge.data_cards.card import FeatureDoc, ProvenanceStep, command_line, read_card_meta
+from demoforge.errors import VideoDecodeError
+from demoforge.options import (
+    EPISODE_LIST,
+    input_path,
+    option,
+    options_fingerprint,
+    output_path,
+    render_episode_spec,
+)
 from demoforge.pipelines.cards import write_card
 from demoforge.pipelines.label.action_free import GROUND_TRUTH, LabelError, read_ground_truth
 from demoforge.pipelines.machinery.dataset_io import (
@@ -29,17 +40,6 @@ from demoforge.pipelines.machinery.shards import (
     shard_size_option,
 )
 from demoforge.pipelines.sources.labels import ACTION_STD
-
-from demoforge.cache import BoundedCache
-from demoforge.errors import VideoDecodeError
-from demoforge.options import (
-    EPISODE_LIST,
-    input_path,
-    option,
-    options_fingerprint,
-    output_path,
-    render_episode_spec,
-)
 
 
 @dataclass(frozen=True)

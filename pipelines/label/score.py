@@ -11,7 +11,16 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from demoforge.cache import BoundedCache
 from demoforge.data_cards.card import read_card_meta
+from demoforge.errors import OptionError
+from demoforge.options import (
+    EPISODES,
+    input_path,
+    option,
+    output_path,
+)
 from demoforge.pipelines.label.action_free import (
     LabelError,
     check_ground_truth_source,
@@ -24,15 +33,6 @@ from demoforge.pipelines.machinery.dataset_io import (
     open_dataset,
 )
 from demoforge.pipelines.machinery.guard import guarded
-
-from demoforge.cache import BoundedCache
-from demoforge.errors import OptionError
-from demoforge.options import (
-    EPISODES,
-    input_path,
-    option,
-    output_path,
-)
 
 _SIM_ENVS: BoundedCache = BoundedCache(2, on_evict=lambda env: env.close())  # by env config
 

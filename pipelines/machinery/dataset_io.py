@@ -17,14 +17,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from demoforge.errors import DemoforgeError, VideoDecodeError
 from demoforge.extractors.state_layout import ElementNames, element_names
 from demoforge.pipelines.machinery.extras import (
     EpisodeExtras,
     read_dataset_meta,
     read_episode_extras,
 )
-
-from demoforge.errors import DemoforgeError, VideoDecodeError
 
 VIDEO_BACKEND = "pyav"  # torchcodec needs system FFmpeg libraries; pyav is self-contained
 INFO_PATH = Path("meta") / "info.json"
@@ -559,6 +559,7 @@ def write_frames_dataset(
     episode_stats: per episode ``{key: {stat: array}}`` from lerobot's ``compute_episode_stats``.
     """
     import pandas as pd
+
     from demoforge.pipelines.machinery.lerobot_stats import aggregate_stats
 
     root = Path(root)

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from demoforge.extractors.alignment import frame_rows
 
 from demoforge.errors import DemoforgeError
+from demoforge.extractors.alignment import frame_rows
 
 
 class ExtrasError(DemoforgeError, ValueError):

@@ -24,6 +24,10 @@ from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from demoforge.errors import DemoforgeError, os_error_message
+from demoforge.options import INPUT, OUTPUT, ROLE
+from demoforge.options import input_path as input_path
+from demoforge.options import output_path as output_path
 from demoforge.pipelines.machinery.atomic import (
     LEFTOVER_KINDS,
     OWNER_FILE,
@@ -34,11 +38,6 @@ from demoforge.pipelines.machinery.atomic import (
     leftovers,
     owner,
 )
-
-from demoforge.errors import DemoforgeError, os_error_message
-from demoforge.options import INPUT, OUTPUT, ROLE
-from demoforge.options import input_path as input_path
-from demoforge.options import output_path as output_path
 
 
 class OutputPathError(DemoforgeError, NotADirectoryError):

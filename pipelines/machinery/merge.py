@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from demoforge.pipelines.machinery.dataset_io import (
     EPISODES_DIR,
     KNOWN_META_ENTRIES,

@@ -39,6 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
+from demoforge.options import option
 from demoforge.pipelines.machinery.atomic import (
     OWNER_FILE,
     NotOursError,
@@ -56,9 +58,6 @@ from demoforge.pipelines.machinery.ray_address import (
     check_ray_reachable,
     init_ray,
 )
-
-from demoforge.errors import DemoforgeError, OptionError, os_error_message, user_error_message
-from demoforge.options import option
 from demoforge.registry import Registry
 
 LOG = logging.getLogger(__name__)

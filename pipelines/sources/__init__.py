@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from demoforge.pipelines.sources.base import FeatureSource
-
 from demoforge.registry import Registry
 
 

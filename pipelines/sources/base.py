@@ -8,6 +8,7 @@ from typing import Protocol
 
 import numpy as np
 import pyarrow as pa
+
 from demoforge.data_cards.card import FeatureDoc
 from demoforge.pipelines.machinery.dataset_io import DatasetView
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+
 from demoforge.data_cards.card import FeatureDoc
 from demoforge.extractors.state_layout import EEF_POS_NAMES
 from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView

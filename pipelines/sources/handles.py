@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
+
 from demoforge.data_cards.card import FeatureDoc
 from demoforge.extractors.alignment import StateAlignment, dataset_state_alignment
 from demoforge.extractors.episode_features import (

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+
 from demoforge.data_cards.card import FeatureDoc
 from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
 from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn

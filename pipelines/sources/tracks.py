@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
+
 from demoforge.data_cards.card import FeatureDoc
 from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView
 from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
