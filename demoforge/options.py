@@ -100,11 +100,10 @@ def option_of(f: dataclasses.Field) -> Option | None:
 @dataclass(frozen=True)
 class Param:
     """One command-line parameter: the field it sets, at ``path`` (attribute names from the
-    root config) in the config class ``owner``."""
+    root config)."""
 
     name: str  # the Python name of the parameter (the flag with underscores)
     path: tuple[str, ...]
-    owner: type
     field: dataclasses.Field
     option: Option
     annotation: Any  # the field's resolved type
@@ -146,13 +145,13 @@ def _walk(cls: type, path: tuple[str, ...]) -> Iterator[Param]:
             continue
         annotation = hints[f.name]
         if opt is not None and opt.variants:
-            yield Param(opt.flag or f.name, (*path, f.name), cls, f, opt, str)
+            yield Param(opt.flag or f.name, (*path, f.name), f, opt, str)
             for variant in opt.variants.values():
                 yield from _walk(variant, (*path, f.name))
         elif opt is None and isinstance(annotation, type) and is_dataclass(annotation):
             yield from _walk(annotation, (*path, f.name))
         elif opt is not None:
-            yield Param(opt.flag or f.name, (*path, f.name), cls, f, opt, annotation)
+            yield Param(opt.flag or f.name, (*path, f.name), f, opt, annotation)
 
 
 def variant_name(param: Param, value: Any) -> str:
@@ -160,9 +159,9 @@ def variant_name(param: Param, value: Any) -> str:
     return next(k for k, c in param.option.variants.items() if type(value) is c)
 
 
-def default_of(param: Param, root: type) -> Any:
-    """The value the parameter has in ``root()``'s defaults, for the config class that owns
-    it (variants: the name of the default variant)."""
+def default_of(param: Param) -> Any:
+    """The parameter's default, as its field declares it (variants: the name of the default
+    variant)."""
     value = _default(param.field)
     if param.option.variants and value is not MISSING:
         return variant_name(param, value)
@@ -239,7 +238,7 @@ def command_line(command: str, cfg: Any) -> str:
             words += [str(item) for item in value]
         elif param.option.positional:
             words.append(render_value(param, value))
-        elif value != default_of(param, type(cfg)):
+        elif value != default_of(param):
             flags += _flag_words(param, value)
     return " ".join(shlex.quote(w) for w in [*words, *flags])
 
@@ -263,7 +262,7 @@ def options_fingerprint(cfg: Any) -> dict:
     results do not depend on where the work runs, and a pipeline adds its inputs' content
     digests."""
     out: dict[str, Any] = {"options_version": OPTIONS_VERSION}
-    for name, f, value in _all_fields(cfg, ()):
+    for name, f, value in _all_fields(cfg):
         opt = option_of(f)
         if opt is not None and (opt.execution or not opt.fingerprinted):
             continue
@@ -273,7 +272,7 @@ def options_fingerprint(cfg: Any) -> dict:
     return out
 
 
-def _all_fields(cfg: Any, path: tuple) -> Iterator[tuple[str, dataclasses.Field, Any]]:
+def _all_fields(cfg: Any) -> Iterator[tuple[str, dataclasses.Field, Any]]:
     for f in fields(cfg):
         value, opt = getattr(cfg, f.name), option_of(f)
         if is_dataclass(value) and not isinstance(value, type):
@@ -283,7 +282,7 @@ def _all_fields(cfg: Any, path: tuple) -> Iterator[tuple[str, dataclasses.Field,
                     f,
                     next(k for k, c in opt.variants.items() if type(value) is c),
                 )
-            yield from _all_fields(value, (*path, f.name))
+            yield from _all_fields(value)
         else:
             yield f.name, f, value
 

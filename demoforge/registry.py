@@ -5,12 +5,12 @@ A registry maps a name to a value (a factory, a class, a record) and the entry's
 It reads as a mapping (``name in REGISTRY``, ``REGISTRY[name]``, ``list(REGISTRY)``), and gives
 what the command line and the docs need from it: the choices (``names``), a typed error that
 lists them (``get``), and the entries with their docs (``describe``, ``markdown``). Adding a
-plug-in is one ``register`` call next to its module's code.
+plug-in is one ``add`` call next to its module's code.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 from demoforge.errors import OptionError
@@ -41,19 +41,11 @@ class Registry[T](Mapping[str, T]):
         """Unregister ``name`` (a plug-in unloaded, a test's entry removed)."""
         del self._entries[name]
 
-    def register(self, name: str, doc: str) -> Callable[[T], T]:
-        """Decorator form of ``add`` for a class or a function."""
-        return lambda value: self.add(name, value, doc)
-
     def get(self, name: str) -> T:  # type: ignore[override]
         """The value of ``name``; an unknown name is an error that lists the known ones."""
         if name not in self._entries:
             raise self._error(f"unknown {self.kind} {name!r}; choose one of: {self.choices()}")
         return self._entries[name].value
-
-    def entry(self, name: str) -> Entry[T]:
-        self.get(name)
-        return self._entries[name]
 
     def names(self) -> tuple[str, ...]:
         return tuple(self._entries)

@@ -242,27 +242,19 @@ def make_cabinet_env(cfg: CabinetEnvConfig):
     """The two-door cabinet env with a Panda and robosuite's default OSC_POSE delta controller
     (the same controller and rates as ``make_door_env``)."""
     _quiet_robosuite()
-    from robosuite.controllers import load_composite_controller_config
-    from robosuite.utils.placement_samplers import UniformRandomSampler
-
-    from demoforge.evaluators.sim_env import _render_in_own_context, robosuite_kwargs
+    from demoforge.evaluators.sim_env import (
+        _render_in_own_context,
+        arm_controller,
+        placement_sampler,
+        robosuite_kwargs,
+    )
 
     _render_in_own_context()
-    controller = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
-    controller["body_parts"] = {"right": controller["body_parts"]["right"]}
-    ranges = cfg.placement_ranges
-    sampler = UniformRandomSampler(
-        name="ObjectSampler",
-        x_range=list(ranges["x"]),
-        y_range=list(ranges["y"]),
-        rotation=ranges["yaw"],
-        rotation_axis="z",
-        ensure_object_boundary_in_range=False,
-        ensure_valid_placement=False,
-        reference_pos=(0.0, 0.0, 0.0),
-    )
+    sampler = placement_sampler(cfg, ensure_valid_placement=False, reference_pos=(0.0, 0.0, 0.0))
     env = TwoDoorCabinet(
-        controller_configs=controller, placement_initializer=sampler, **robosuite_kwargs(cfg)
+        controller_configs=arm_controller(cfg.robot),
+        placement_initializer=sampler,
+        **robosuite_kwargs(cfg),
     )
     env.demoforge_visual_shift = cfg.visual_shift
     return env

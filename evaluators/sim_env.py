@@ -229,6 +229,33 @@ def robosuite_kwargs(cfg: DoorEnvConfig) -> dict:
     }
 
 
+def arm_controller(robot: str) -> dict:
+    """robosuite's BASIC composite controller of ``robot`` with its right arm only (OSC_POSE
+    delta): the controller of every env here."""
+    from robosuite.controllers import load_composite_controller_config
+
+    controller = load_composite_controller_config(controller="BASIC", robot=robot)
+    controller["body_parts"] = {"right": controller["body_parts"]["right"]}
+    return controller
+
+
+def placement_sampler(cfg: DoorEnvConfig, **kwargs):
+    """robosuite's uniform placement sampler over ``cfg.placement_ranges`` (x, y, yaw about z);
+    ``kwargs``: the sampler's other arguments (objects, validity check, reference)."""
+    from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    ranges = cfg.placement_ranges
+    return UniformRandomSampler(
+        name="ObjectSampler",
+        x_range=list(ranges["x"]),
+        y_range=list(ranges["y"]),
+        rotation=ranges["yaw"],
+        rotation_axis="z",
+        ensure_object_boundary_in_range=False,
+        **kwargs,
+    )
+
+
 def make_door_env(cfg: DoorEnvConfig, soft_reset: bool = False):
     """A robosuite Door env with a Panda arm and the default OSC_POSE delta controller; a
     ``CabinetEnvConfig`` gives the two-door cabinet env (``evaluators.cabinet_env``).
@@ -244,26 +271,15 @@ def make_door_env(cfg: DoorEnvConfig, soft_reset: bool = False):
     import robosuite
 
     _render_in_own_context()
-    from robosuite.controllers import load_composite_controller_config
-    from robosuite.utils.placement_samplers import UniformRandomSampler
-
     _quiet_robosuite()
-    controller = load_composite_controller_config(controller="BASIC", robot=cfg.robot)
-    controller["body_parts"] = {"right": controller["body_parts"]["right"]}
     env = robosuite.make(
-        "Door", controller_configs=controller, use_latch=cfg.use_latch, **robosuite_kwargs(cfg)
+        "Door",
+        controller_configs=arm_controller(cfg.robot),
+        use_latch=cfg.use_latch,
+        **robosuite_kwargs(cfg),
     )
-    ranges = cfg.placement_ranges
-    env.placement_initializer = UniformRandomSampler(
-        name="ObjectSampler",
-        mujoco_objects=env.door,
-        x_range=list(ranges["x"]),
-        y_range=list(ranges["y"]),
-        rotation=ranges["yaw"],
-        rotation_axis="z",
-        ensure_object_boundary_in_range=False,
-        ensure_valid_placement=True,
-        reference_pos=env.table_offset,
+    env.placement_initializer = placement_sampler(
+        cfg, mujoco_objects=env.door, ensure_valid_placement=True, reference_pos=env.table_offset
     )
     env.demoforge_visual_shift = cfg.visual_shift
     env.hard_reset = not soft_reset

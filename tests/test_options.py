@@ -93,10 +93,10 @@ def _samples(words: str) -> list[tuple[Any, list[Param]]]:
                 continue
             if p.option.variants:
                 values[p.name] = variant
-                if variant == default_of(p, cls):
+                if variant == default_of(p):
                     continue  # the other variants' samples move it
             else:
-                values[p.name] = _away(p, default_of(p, cls))
+                values[p.name] = _away(p, default_of(p))
             moved.append(p)
         values |= COMPATIBLE.get((words, variant), {})
         moved = [p for p in moved if p.name not in COMPATIBLE.get((words, variant), {})]
@@ -108,7 +108,7 @@ def _samples(words: str) -> list[tuple[Any, list[Param]]]:
 def test_provenance_command_parses_back_to_the_config(words):
     for cfg, moved in _samples(words):
         for p in moved:  # the sample really has each option away from its default
-            assert value_of(cfg, p) != default_of(p, type(cfg)), p.flag
+            assert value_of(cfg, p) != default_of(p), p.flag
         line = command_line(words, cfg)
         assert line.startswith(f"demoforge {words} ")
         assert parse_command_line(app, line) == cfg, line
@@ -140,9 +140,7 @@ def test_the_sharded_commands_resume():
 def test_fingerprint_covers_every_option_but_execution_and_paths(words):
     cls = COMMANDS[words].config
     required = {
-        p.name: Path(f"/tmp/{p.name}")
-        for p in params(cls)
-        if default_of(p, cls) is dataclasses.MISSING
+        p.name: Path(f"/tmp/{p.name}") for p in params(cls) if default_of(p) is dataclasses.MISSING
     }
     base = build(cls, required)
     before = options_fingerprint(base)
@@ -150,7 +148,7 @@ def test_fingerprint_covers_every_option_but_execution_and_paths(words):
     for p in params(cls):
         if p.option.variants:
             continue
-        moved = EXECUTION.get(p.name) or {p.name: _away(p, default_of(p, cls))}
+        moved = EXECUTION.get(p.name) or {p.name: _away(p, default_of(p))}
         changed = build(cls, required | moved)
         after = options_fingerprint(changed)
         is_path = p.field.metadata.get("role") is not None

@@ -38,7 +38,7 @@ class Command:
             self.run(build(self.config, {p.name: from_cli(p, values[p.name]) for p in ps}))
 
         callback.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
-            [_parameter(p, self.config) for p in _ordered(ps)]
+            [_parameter(p) for p in _ordered(ps)]
         )
         callback.__doc__ = self.run.__doc__
         callback.__name__ = self.run.__name__
@@ -74,16 +74,16 @@ def _cli_type(p: Param) -> Any:
     choices = _choices(p)
     if choices is not None:
         kind = enum.Enum(p.name, {c: c for c in choices}, type=str)
-        return kind | None if default_of(p, p.owner) is None else kind
+        return kind | None if default_of(p) is None else kind
     if p.option.codec is not None and p.option.codec.multiple:
         return list[str] | None
     if p.option.codec is not None:
-        return str | None if default_of(p, p.owner) is None else str
+        return str | None if default_of(p) is None else str
     return p.annotation
 
 
-def _parameter(p: Param, root: type) -> inspect.Parameter:
-    default = default_of(p, root)
+def _parameter(p: Param) -> inspect.Parameter:
+    default = default_of(p)
     info_kwargs: dict[str, Any] = {"help": p.option.help or None}
     if p.annotation in (bool, bool | None) and p.option.codec is None:
         info_kwargs["metavar"] = ""  # a flag takes no value: no ``<bool>`` beside it
@@ -120,7 +120,7 @@ def _choices(p: Param) -> list[str] | None:
 def from_cli(p: Param, value: Any) -> Any:
     """A parsed command-line value as the config's field takes it."""
     if value is None:  # an option not given that Typer reports as None: the field's default
-        default = default_of(p, p.owner)
+        default = default_of(p)
         return None if default is MISSING else default
     if isinstance(value, enum.Enum):
         return value.value

@@ -35,8 +35,8 @@ def _kind(p: Param) -> str:
     return {"str": "TEXT", "Path": "PATH", "int": "INT", "float": "FLOAT"}.get(name, name)
 
 
-def _default(p: Param, root: type) -> str:
-    value = default_of(p, root)
+def _default(p: Param) -> str:
+    value = default_of(p)
     if value is MISSING:
         return "required"
     if p.option.codec is not None and value is not None:
@@ -58,9 +58,7 @@ def command_reference(words: str) -> str:
     for p in ps:
         name = p.name.upper() if p.option.positional else p.flag
         help_text = p.option.help + (" *(execution)*" if p.option.execution else "")
-        lines.append(
-            f"| `{name}` | {_kind(p)} | {_cell(_default(p, cmd.config))} | {_cell(help_text)} |"
-        )
+        lines.append(f"| `{name}` | {_kind(p)} | {_cell(_default(p))} | {_cell(help_text)} |")
     return "\n".join(lines)
 
 

@@ -55,6 +55,7 @@ class LabelJob:
     batch: int = 256
     threads: int = 0  # torch CPU threads in the worker; 0 keeps torch's default
     annotated: tuple[int, ...] = ()  # episodes that keep their recorded (ground-truth) actions
+    idm_digest: str = ""  # the model's content digest (``_model_digest``), taken once per run
 
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -94,7 +95,7 @@ _MODELS: BoundedCache[tuple[str, str], object] = BoundedCache(2)  # by weights d
 def _model(job: LabelJob):
     from demoforge.labelers.idm import load_idm
 
-    key = (_model_digest(job.idm), job.device)
+    key = (job.idm, job.idm_digest, job.device)
     return _MODELS.get(key, lambda: load_idm(Path(job.idm), job.device))
 
 
@@ -439,13 +440,14 @@ def label(
     cfg = replace(cfg, device=device, executor=executor)
     loaded = load_idm(Path(cfg.idm))  # validates the folder before any shard runs
     job, items, source_fp = _plan_source(cfg, loaded)
+    job = replace(job, idm_digest=_model_digest(cfg.idm))
     check_label_memory(cfg, loaded.cfg, job, items)
     shards = plan_shards(items, cfg.shard_size)
     if on_plan:
         on_plan(len(shards))
     fp = {
         "source": source_fp,
-        "idm": _model_digest(cfg.idm),
+        "idm": job.idm_digest,
         "camera": job.camera,
         "kind": "label",
         **options_fingerprint(cfg),
