@@ -391,6 +391,18 @@ def card_meta(
     )
 
 
+def with_actions_path(cfg: CollectConfig) -> Path:
+    """Where ``--action-free`` collects before copying without the action column (deleted
+    at the end)."""
+    return Path(cfg.out).with_name(f".{Path(cfg.out).name}.with-actions")
+
+
+def check_action_free(cfg: CollectConfig) -> None:
+    """Before any work: OUT and the copy beside it must not exist (the run deletes the copy, so
+    a folder of that name that it did not make is refused, never deleted)."""
+    check_outputs([cfg.out, with_actions_path(cfg)], [])
+
+
 def collect(
     cfg: CollectConfig, on_episodes: Callable[[int, int], None] | None = None
 ) -> CollectReport:
@@ -402,8 +414,8 @@ def collect(
         return _collect(cfg, on_episodes)
     from demoforge.pipelines.label import make_action_free
 
-    check_outputs([cfg.out], [])
-    hidden = replace(cfg, out=cfg.out.with_name(f".{cfg.out.name}.with-actions"), action_free=False)
+    check_action_free(cfg)
+    hidden = replace(cfg, out=with_actions_path(cfg), action_free=False)
     command = command_line("collect", cfg)
     report = _collect(hidden, on_episodes, command)
     make_action_free(hidden.out, cfg.out, command=command)

@@ -113,6 +113,18 @@ def test_demo_never_deletes_a_folder_it_did_not_make(tmp_path):
     assert [p.name for p in earlier.iterdir()] == [OWNER_FILE]
 
 
+def test_collect_action_free_never_deletes_a_folder_named_like_its_copy(tmp_path):
+    """``collect --action-free`` collects into ``.OUT.with-actions`` and deletes it at the end:
+    a folder of that name that the run did not make is refused, and kept, before any work."""
+    theirs = tmp_path / ".data.with-actions"
+    theirs.mkdir()
+    (theirs / "keep.txt").write_text("mine")
+    result = demoforge("collect", "--out", tmp_path / "data", "--action-free", "--episodes", 1)
+    assert_refused(result, str(theirs), "already exists")
+    assert (theirs / "keep.txt").read_text() == "mine"
+    assert not (tmp_path / "data").exists()
+
+
 def test_augment_refuses_its_own_partial_folder_as_input(ds, tmp_path):
     source = tmp_path / "in.partial"
     ds.rename(source)

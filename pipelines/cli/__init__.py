@@ -201,10 +201,13 @@ def collect(cfg: CollectConfig) -> None:
     A LeRobot v3.0 dataset with RoboCasa-style extras/ (saved MuJoCo states, model XML, episode
     metadata) and a data card. Runs as shards of seeds; --resume continues an interrupted run
     of the same options."""
+    from demoforge.pipelines.collect import check_action_free
     from demoforge.pipelines.collect import collect as run_collect
     from demoforge.pipelines.machinery.guard import check_config
 
     check_config(cfg)
+    if cfg.action_free:
+        check_action_free(cfg)
     report = run_with_progress(
         "collect", cfg.episodes, lambda tick: run_collect(cfg, on_episodes=tick)
     )
