@@ -401,3 +401,14 @@ def reset_to_state(env, model_xml: str, state: np.ndarray) -> dict:
             controller.update(force=True)
             controller.reset_goal()
     return observe(env)
+
+
+def arm_delta_frame(env) -> tuple[np.ndarray, np.ndarray]:
+    """How the first robot's OSC delta controller reads an arm action: ``scale`` (6,), the
+    position (m) and rotation (rad) one unit of action asks for, and ``base`` (3, 3), the
+    rotation from the controller's reference frame (the robot base) to the world."""
+    controller = env.robots[0].composite_controller.part_controllers["right"]
+    span = np.asarray(controller.output_max) - np.asarray(controller.output_min)
+    scale = np.broadcast_to(span / (controller.input_max - controller.input_min), (6,))
+    base = controller.origin_ori
+    return scale.astype(np.float64), np.eye(3) if base is None else np.asarray(base)

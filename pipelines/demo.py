@@ -323,6 +323,11 @@ def _follow_figure(score: dict) -> str:
         + (f" ({ratio:.2f}x the true actions)" if ratio is not None else "")
         + f"; labels replayed open-loop {sim['labeled']['successes']}/{n}, true actions "
         f"{sim['true']['successes']}/{n}, zero actions {sim['zero']['successes']}/{n}"
+        + (
+            f"; arm steered to the recorded poses {sim['steer']['successes']}/{n}"
+            if "steer" in sim
+            else ""
+        )
     )
 
 

@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from demoforge.labelers.idm.settings import TrainSettings
+from demoforge.errors import OptionError
+from demoforge.labelers.idm.settings import POOLINGS, TrainSettings
 from demoforge.options import EPISODES, input_path, option, output_path
 
 if TYPE_CHECKING:
@@ -43,6 +44,18 @@ class IDMTrainConfig:
     image_size: int = option(32, "Frames are resized to this square.", minimum=8)
     channels: int = option(32, "Convolution channels.", minimum=1)
     with_state: bool = option(False, "Also feed observation.state of both frames.")
+    pooling: str = option(
+        "mean",
+        "How image features are pooled: mean (UniPi) or keypoints (mean and a spatial softmax, "
+        "which keeps where things are: use it with --motion-span).",
+        choices=lambda: POOLINGS,
+    )
+    motion_span: int = option(
+        0,
+        "Also learn the end-effector motion (from observation.state) between two frames up to "
+        "N apart, either way: what label score --follow steers by (0: none).",
+        minimum=0,
+    )
     settings: TrainSettings = field(default_factory=TrainSettings)
     episodes: list[int] | None = option(  # None: every episode
         None,
@@ -52,6 +65,10 @@ class IDMTrainConfig:
     )
     max_memory: int | None = max_memory_option()  # bytes; default: half of the machine's RAM
     threads: int = option(0, "torch CPU threads (0: torch's default).", minimum=0, execution=True)
+
+    def __post_init__(self) -> None:
+        if self.motion_span and self.with_state:  # a followed video has no state to feed
+            raise OptionError("--motion-span is for frames-only models: drop --with-state")
 
 
 def pick_camera(view: DatasetView, camera: str | None) -> str:
@@ -85,15 +102,28 @@ def episode_frames(view: DatasetView, episode: int, camera: str, size: int) -> n
 
 
 def load_episode(
-    view: DatasetView, episode: int, camera: str, size: int, with_state: bool
+    view: DatasetView, episode: int, camera: str, size: int, with_state: bool, poses: bool = False
 ) -> Episode:
-    """An episode with frames, actions and (when asked) ``observation.state``."""
+    """An episode with frames, actions and (when asked) ``observation.state`` and the
+    end-effector poses (``POSE_NAMES`` columns of the state)."""
     from demoforge.labelers.idm import Episode
+    from demoforge.labelers.idm.model import POSE_NAMES
 
     frames = episode_frames(view, episode, camera, size)
     actions = view.column(episode, "action").astype(np.float32)
-    states = view.column(episode, "observation.state").astype(np.float32) if with_state else None
-    return Episode(episode, frames, actions, states)
+    state = (
+        view.column(episode, "observation.state").astype(np.float32)
+        if with_state or poses
+        else None
+    )
+    columns = [view.names("observation.state").index(n) for n in POSE_NAMES] if poses else None
+    return Episode(
+        episode,
+        frames,
+        actions,
+        state if with_state else None,
+        state[:, columns] if poses else None,
+    )
 
 
 def split_episodes(
@@ -144,6 +174,16 @@ def check_train_memory(cfg: IDMTrainConfig, view: DatasetView, camera: str, epis
     )
 
 
+def check_pose_columns(view: DatasetView) -> None:
+    """--motion-span needs the end-effector pose columns in observation.state."""
+    from demoforge.labelers.idm.model import POSE_NAMES
+
+    names = view.names("observation.state") if "observation.state" in view.features else []
+    missing = [n for n in POSE_NAMES if n not in names]
+    if missing:
+        raise DatasetError(f"{view.root}: --motion-span needs observation.state columns {missing}")
+
+
 @guarded
 def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None = None) -> dict:
     """Train on ``cfg.dataset`` and write the model folder ``cfg.out``; returns the metrics."""
@@ -152,6 +192,8 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
         raise DatasetError(f"{cfg.dataset}: the dataset has no action column to train on")
     if cfg.with_state and "observation.state" not in view.features:
         raise DatasetError(f"{cfg.dataset}: --with-state needs observation.state")
+    if cfg.motion_span:
+        check_pose_columns(view)
     camera = pick_camera(view, cfg.camera)
     train_ids, val_ids = split_episodes(view, cfg.val_episodes, cfg.episodes)
     check_train_memory(cfg, view, camera, train_ids + val_ids)
@@ -164,7 +206,9 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
         torch.set_num_threads(cfg.threads)
     device = resolve_device(cfg.settings.device)
     settings = TrainSettings(**{**asdict(cfg.settings), "device": str(device)})
-    load = lambda e: load_episode(view, e, camera, cfg.image_size, cfg.with_state)  # noqa: E731
+    load = lambda e: load_episode(  # noqa: E731
+        view, e, camera, cfg.image_size, cfg.with_state, bool(cfg.motion_span)
+    )
     train, val = [load(e) for e in train_ids], [load(e) for e in val_ids]
     model_cfg = IDMConfig(
         action_names=view.names("action"),
@@ -173,6 +217,8 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
         frame_gap=cfg.frame_gap,
         channels=cfg.channels,
         state_names=view.names("observation.state") if cfg.with_state else [],
+        motion_span=cfg.motion_span,
+        pooling=cfg.pooling,
     )
     model_cfg, result = train_idm(model_cfg, train, val, settings, on_step)
     metrics = {

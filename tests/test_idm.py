@@ -242,3 +242,94 @@ def test_random_shift_moves_both_frames_of_a_pair_alike():
     assert torch.equal(shifted[:, :3], shifted[:, 3:])  # the same offset for both frames
     assert not torch.equal(shifted, pairs)  # some pair was moved
     assert random_shift(pairs, 0, gen) is pairs
+
+
+def _with_poses(ep: Episode) -> Episode:
+    """The square's centre as the end-effector position (px / 100 as metres, z 0) and a
+    rotation about z that grows with the frame index."""
+    from scipy.spatial.transform import Rotation
+
+    centres = np.stack([np.argwhere(f[..., 0] == 255).mean(axis=0)[::-1] for f in ep.frames])
+    quats = Rotation.from_euler("z", 0.01 * np.arange(len(centres))[:, None]).as_quat()
+    poses = np.concatenate([centres / 100.0, np.zeros((len(centres), 1)), quats], axis=1)
+    return Episode(ep.index, ep.frames, ep.actions, poses=poses.astype(np.float32))
+
+
+def test_motion_targets_learn_how_far_the_square_moved():
+    from demoforge.labelers.idm.infer import predict_motion
+
+    rng = np.random.default_rng(0)
+    train = [_with_poses(_moving_square_episode(i, rng)) for i in range(6)]
+    val = [_with_poses(_moving_square_episode(10 + i, rng)) for i in range(2)]
+    cfg = IDMConfig(
+        action_names=NAMES, camera="synthetic", image_size=16, channels=16, motion_span=4,
+        pooling="keypoints",
+    )  # fmt: skip
+    settings = TrainSettings(steps=300, batch=32, lr=3e-3, warmup_steps=20, val_every=100)
+    cfg, result = train_idm(cfg, train, val, settings)
+    motion = result.metrics["ensemble"]["motion"]
+    assert set(motion) == {"gap_2", "gap_4"}
+    far = motion["gap_4"]
+    assert far["position_error_mean_m"] < 0.3 * far["no_motion_position_error_mean_m"]
+    models = [load_state(cfg, s) for s in result.state_dicts]
+    first, second = val[0].frames[:-4], val[0].frames[4:]
+    read, actions = predict_motion(models, cfg, first, second)
+    assert read.shape == (len(first), 6) and actions.shape == (len(first), len(NAMES))
+    back, _ = predict_motion(models, cfg, second, first)  # the other way: the opposite motion
+    assert np.abs(read[:, :2] + back[:, :2]).mean() < 0.5 * np.abs(read[:, :2]).mean()
+    # the action head is as before: label_video returns actions only
+    assert label_video(models, cfg, val[0].frames)[0].shape == (len(val[0].frames), 3)
+
+
+def load_state(cfg: IDMConfig, state: dict) -> InverseDynamicsModel:
+    from demoforge.labelers.idm.train import load_state
+
+    return load_state(cfg, state)
+
+
+def test_motion_pairs_span_both_ways_within_one_episode():
+    from demoforge.labelers.idm.train import motion_pairs
+
+    rng = np.random.default_rng(0)
+    ep = _with_poses(_moving_square_episode(0, rng, steps=5))
+    a, b, motion = motion_pairs(ep, 2)
+    assert sorted(set((b - a).tolist())) == [-2, -1, 1, 2] and len(a) == 2 * (4 + 3)
+    assert ((a >= 0) & (a < 5) & (b >= 0) & (b < 5)).all()
+    np.testing.assert_allclose(motion[:, :3], ep.poses[b, :3] - ep.poses[a, :3], atol=1e-6)
+    np.testing.assert_allclose(motion[:, 5], 0.01 * (b - a), atol=1e-6)  # the z rotation
+
+
+def test_spatial_softmax_finds_the_brightest_pixel():
+    from demoforge.labelers.idm.model import spatial_softmax
+
+    features = torch.zeros(1, 2, 5, 7)
+    features[0, 0, 0, 6] = 50.0  # top right
+    features[0, 1, 4, 0] = 50.0  # bottom left
+    np.testing.assert_allclose(spatial_softmax(features)[0], [1, -1, -1, 1], atol=1e-6)
+
+
+def test_relative_motion_moves_one_pose_onto_the_other():
+    from scipy.spatial.transform import Rotation
+
+    from demoforge.labelers.idm.pose import motion_errors, moved_pose, relative_motion
+
+    first = np.array([[0.1, 0.2, 0.9, *Rotation.from_euler("x", 3.0).as_quat()]])
+    second = np.array([[0.12, 0.2, 0.85, *Rotation.from_euler("xz", [3.0, 0.2]).as_quat()]])
+    motion = relative_motion(first, second)
+    np.testing.assert_allclose(motion[0, :3], [0.02, 0, -0.05], atol=1e-12)
+    reached = moved_pose(first[0], motion[0])
+    np.testing.assert_allclose(reached[:3], second[0, :3], atol=1e-12)
+    turn = Rotation.from_quat(reached[3:]) * Rotation.from_quat(second[0, 3:]).inv()
+    assert turn.magnitude() < 1e-9
+    errors = motion_errors(motion + [0.03, 0, 0, 0, 0, 0], motion)
+    assert errors["position_error_mean_m"] == pytest.approx(0.03)
+    assert errors["rotation_error_mean_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert errors["no_motion_position_error_mean_m"] == pytest.approx(np.hypot(0.02, 0.05))
+
+
+def test_a_motion_config_round_trips_and_refuses_bad_values():
+    cfg = _cfg(motion_span=10, pooling="keypoints")
+    assert IDMConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    for bad in ({"motion_span": -1}, {"pooling": "max"}):
+        with pytest.raises(ValueError, match="motion_span|pooling"):
+            IDMConfig.from_dict({**cfg.to_dict(), **bad})

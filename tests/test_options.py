@@ -30,10 +30,11 @@ from demoforge.pipelines.cli.derive import COMMANDS, parse_command_line
 from demoforge.pipelines.machinery.memory import MEMORY
 
 # option values that the configs refuse together (the cabinet has no latch and no Door texture;
-# view shows in one place at a time)
+# view shows in one place at a time; a followed video has no state for the IDM)
 COMPATIBLE = {
     ("collect", "cabinet"): {"use_latch": False, "visual_shift": "light"},
     ("view", None): {"spawn": False, "serve": None, "web": False},
+    ("idm train", None): {"with_state": False},
 }
 # execution options: a valid value away from the default (with what it needs)
 EXECUTION = {

@@ -70,7 +70,7 @@ def predict_windows(
             if states is None
             else torch.cat([states[start:stop], states[start + k : stop + k]], 1)
         )
-        outs.append(model(pair, s))
+        outs.append(model(pair, s)[:, : k * cfg.action_dim])
     return torch.cat(outs).reshape(-1, k, cfg.action_dim)
 
 
@@ -117,3 +117,35 @@ def label_video(
     mean = snap_discrete(np.concatenate([mean, mean[-1:]]), cfg).astype(np.float32)
     std = np.concatenate([std, std[-1:]]).astype(np.float32)
     return mean, std
+
+
+@torch.no_grad()
+def predict_motion(
+    models: list[InverseDynamicsModel],
+    cfg: IDMConfig,
+    first: np.ndarray,
+    second: np.ndarray,
+    device: torch.device | str = "cpu",
+) -> tuple[np.ndarray, np.ndarray]:
+    """A motion IDM's reading of pairs of frames (``cfg.motion_span`` > 0, frames only).
+
+    first, second: (B, H, W, 3) uint8 RGB (any size), pair i = (first[i], second[i]).
+    Returns ``(motion, actions)``: (B, 6) float64, the members' mean end-effector motion from
+    each first frame to its second (position change m, rotation vector rad, world frame; see
+    ``labelers.idm.pose.relative_motion``), and (B, A) float64, the mean of their first
+    predicted actions (discrete dimensions snapped).
+    """
+    if not cfg.motion_dim or cfg.state_dim:
+        raise InputError("predict_motion needs a frames-only IDM trained with motion targets")
+    device = torch.device(device)
+    a = frames_to_tensor(resize_frames(first, cfg.image_size), device)
+    b = frames_to_tensor(resize_frames(second, cfg.image_size), device)
+    norm, width = cfg.normalisation, cfg.frame_gap * cfg.action_dim
+    outs = []
+    for model in models:
+        model.eval()
+        outs.append(model(torch.cat([a, b], dim=1)).cpu().numpy().astype(np.float64))
+    out = np.mean(outs, axis=0)
+    motion = out[:, width:] * np.asarray(norm.motion_std) + np.asarray(norm.motion_mean)
+    actions = out[:, : cfg.action_dim] * np.asarray(norm.action_std) + np.asarray(norm.action_mean)
+    return motion, snap_discrete(actions, cfg)

@@ -4,6 +4,10 @@ Two RGB frames (o_t, o_{t+k}) stacked on the channel axis, a 3x3 convolution, th
 blocks of 3x3 convolutions, mean-pooling over every pixel, and an MLP with one hidden layer of
 128 units. With a frame gap ``k`` the model predicts the ``k`` actions a_t .. a_{t+k-1} taken
 between its two frames (``k * action_dim`` outputs; exactly ``action_dim`` for ``k = 1``).
+A model trained with motion targets (``motion_span`` > 0) also predicts the end-effector motion
+from its first frame to its second (``MOTION_DIM`` more outputs), learned on pairs of frames up
+to ``motion_span`` apart in either order, so that it must read the motion and not the phase of
+the task: ``label score --follow`` steers the live robot by it toward the video.
 """
 
 from __future__ import annotations
@@ -15,30 +19,43 @@ import torch
 from torch import nn
 
 from demoforge.errors import InputError, OptionError
+from demoforge.labelers.idm.settings import POOLINGS
 
 CONFIG_VERSION = 1
+# observation.state's end-effector pose (m, quaternion x y z w), whose motion a model learns
+POSE_NAMES = [f"eef_pos_{a}" for a in "xyz"] + [f"eef_quat_{a}" for a in "xyzw"]
+MOTION_DIM = 6  # position change (m) then rotation vector (rad), world frame
 
 
 @dataclass
 class Normalisation:
-    """Per-dimension mean and std of the training set: actions (A,), states (S,) or empty."""
+    """Per-dimension mean and std of the training set: actions (A,), states (S,) and
+    end-effector motions (6,), the last two empty when unused."""
 
     action_mean: list[float]
     action_std: list[float]
     state_mean: list[float] = field(default_factory=list)
     state_std: list[float] = field(default_factory=list)
+    motion_mean: list[float] = field(default_factory=list)
+    motion_std: list[float] = field(default_factory=list)
 
     @classmethod
-    def from_arrays(cls, actions: np.ndarray, states: np.ndarray | None = None) -> Normalisation:
-        """actions: (N, A), states: (N, S) or None, float; std floored at 1e-6."""
+    def from_arrays(
+        cls,
+        actions: np.ndarray,
+        states: np.ndarray | None = None,
+        motions: np.ndarray | None = None,
+    ) -> Normalisation:
+        """actions: (N, A), states: (N, S) or None, motions: (M, 6) or None, float; std
+        floored at 1e-6."""
 
-        def stats(x: np.ndarray) -> tuple[list[float], list[float]]:
+        def stats(x: np.ndarray | None) -> tuple[list[float], list[float]]:
+            if x is None:
+                return [], []
             x = np.asarray(x, dtype=np.float64)
             return x.mean(axis=0).tolist(), np.maximum(x.std(axis=0), 1e-6).tolist()
 
-        a_mean, a_std = stats(actions)
-        s_mean, s_std = stats(states) if states is not None else ([], [])
-        return cls(a_mean, a_std, s_mean, s_std)
+        return cls(*stats(actions), *stats(states), *stats(motions))
 
 
 MIN_IMAGE_SIZE = 8  # idm train --image-size's minimum
@@ -50,6 +67,11 @@ class IDMConfig:
 
     image_size: frames are resized to (image_size, image_size) RGB before the model.
     frame_gap: k, the model sees (o_t, o_{t+k}). state_names: empty = frames only.
+    motion_span: 0, or the largest frame gap of the pairs whose end-effector motion the model
+    also learns (see the module docstring).
+    pooling: ``mean`` (UniPi: every pixel's features averaged, which keeps what is seen but not
+    where) or ``keypoints`` (also a spatial softmax per channel, as robomimic's visual encoders:
+    the expected image x, y of each feature, which is where things are).
     """
 
     action_names: list[str]
@@ -60,6 +82,8 @@ class IDMConfig:
     hidden: int = 128
     residual_blocks: int = 3
     state_names: list[str] = field(default_factory=list)
+    motion_span: int = 0
+    pooling: str = "mean"
     normalisation: Normalisation | None = None
     ensemble: int = 1
     # action name -> the (at most 2) values it takes in training, e.g. a gripper's -1 / +1:
@@ -74,6 +98,10 @@ class IDMConfig:
     @property
     def state_dim(self) -> int:
         return len(self.state_names)
+
+    @property
+    def motion_dim(self) -> int:
+        return MOTION_DIM if self.motion_span else 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,12 +118,15 @@ class IDMConfig:
         if cfg.version != CONFIG_VERSION:
             raise InputError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
         cfg.check_sizes()
+        if cfg.pooling not in POOLINGS:
+            raise InputError(f"pooling {cfg.pooling!r}: must be one of {list(POOLINGS)}")
         return cfg
 
     def check_sizes(self) -> None:
         """The sizes ``idm train`` accepts (a hand-edited config.json may hold others)."""
         lows = {"image_size": MIN_IMAGE_SIZE, "frame_gap": 1, "channels": 1, "hidden": 1}
-        for name, low in (lows | {"ensemble": 1, "residual_blocks": 0}).items():
+        lows |= {"ensemble": 1, "residual_blocks": 0, "motion_span": 0}
+        for name, low in lows.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InputError(f"{name} {value!r}: must be an integer >= {low} (as idm train)")
@@ -136,9 +167,23 @@ class ResidualBlock(nn.Module):
         return self.act(x + self.conv2(self.act(self.conv1(x))))
 
 
+def spatial_softmax(features: torch.Tensor) -> torch.Tensor:
+    """features: (B, C, H, W). Returns (B, 2C): per channel, the expected x then y (in
+    [-1, 1], left/top to right/bottom) under the softmax of that channel over its pixels."""
+    b, c, h, w = features.shape
+    weights = torch.softmax(features.reshape(b, c, h * w), dim=-1).reshape(b, c, h, w)
+    xs = torch.linspace(-1.0, 1.0, w, device=features.device, dtype=features.dtype)
+    ys = torch.linspace(-1.0, 1.0, h, device=features.device, dtype=features.dtype)
+    x = (weights.sum(dim=2) * xs).sum(dim=-1)
+    y = (weights.sum(dim=3) * ys).sum(dim=-1)
+    return torch.cat([x, y], dim=1)
+
+
 class InverseDynamicsModel(nn.Module):
     """UniPi IDM. Input frames (B, 6, H, W) float in [0, 1] (o_t RGB then o_{t+k} RGB),
-    optional states (B, 2*S) normalised; output (B, k*A) normalised actions."""
+    optional states (B, 2*S) normalised; output (B, k*A + M) normalised actions, then (with
+    motion targets, M = 6) the normalised end-effector motion from the first frame to the
+    second."""
 
     def __init__(self, cfg: IDMConfig):
         super().__init__()
@@ -146,15 +191,19 @@ class InverseDynamicsModel(nn.Module):
         self.blocks = nn.Sequential(
             *[ResidualBlock(cfg.channels) for _ in range(cfg.residual_blocks)]
         )
+        self.keypoints = cfg.pooling == "keypoints"
+        pooled = cfg.channels * (3 if self.keypoints else 1)
         self.head = nn.Sequential(
-            nn.Linear(cfg.channels + 2 * cfg.state_dim, cfg.hidden),
+            nn.Linear(pooled + 2 * cfg.state_dim, cfg.hidden),
             nn.ReLU(),
-            nn.Linear(cfg.hidden, cfg.frame_gap * cfg.action_dim),
+            nn.Linear(cfg.hidden, cfg.frame_gap * cfg.action_dim + cfg.motion_dim),
         )
 
     def forward(self, frames: torch.Tensor, states: torch.Tensor | None = None) -> torch.Tensor:
         x = self.blocks(torch.relu(self.stem(frames - 0.5)))
         pooled = x.mean(dim=(2, 3))
+        if self.keypoints:
+            pooled = torch.cat([pooled, spatial_softmax(x)], dim=1)
         if states is not None:
             pooled = torch.cat([pooled, states], dim=1)
         return self.head(pooled)

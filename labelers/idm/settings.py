@@ -10,6 +10,7 @@ from demoforge.errors import OptionError
 from demoforge.options import option
 
 DEVICES = ("auto", "cpu", "cuda")
+POOLINGS = ("mean", "keypoints")  # the IDM's image pooling (labelers.idm.model)
 
 
 @dataclass

@@ -31,13 +31,15 @@ class Episode:
     """One episode for training or validation.
 
     frames: (T, H, W, 3) uint8 RGB; actions: (T, A) float32 in action units, row t the
-    action taken at frame t; states: (T, S) float32 or None.
+    action taken at frame t; states: (T, S) float32 or None; poses: (T, 7) float32 end-effector
+    poses (``POSE_NAMES``: position m, quaternion x y z w) or None.
     """
 
     index: int
     frames: np.ndarray
     actions: np.ndarray
     states: np.ndarray | None = None
+    poses: np.ndarray | None = None
 
 
 @dataclass
@@ -49,12 +51,27 @@ class TrainResult:
     log: list[dict] = field(default_factory=list)
 
 
+def motion_pairs(ep: Episode, span: int, gaps: tuple[int, ...] | None = None) -> tuple:
+    """Every pair of frames (a, b) of ``ep`` with 1 <= |b - a| <= ``span`` (or, given
+    ``gaps``, with b - a in ``gaps``) and the end-effector motion between them. Returns
+    ``(a, b, motion)``: (P,) int64 frame indices and (P, 6) float64 (``relative_motion``)."""
+    from demoforge.labelers.idm.pose import relative_motion
+
+    n = len(ep.frames)
+    offsets = gaps or [g for g in range(-span, span + 1) if g]
+    a = np.concatenate([np.arange(max(0, -g), min(n, n - g)) for g in offsets])
+    b = np.concatenate([np.arange(max(0, -g), min(n, n - g)) + g for g in offsets])
+    return a, b, relative_motion(ep.poses[a], ep.poses[b])
+
+
 class _Windows:
-    """Every training window (o_t, o_{t+k}) of every episode, as tensors on one device."""
+    """Every training window (o_t, o_{t+k}) of every episode, as tensors on one device, and
+    with motion targets every pair of ``motion_pairs``."""
 
     def __init__(self, episodes: list[Episode], cfg: IDMConfig, device: torch.device):
         k, norm = cfg.frame_gap, cfg.normalisation
         frames, first, targets, states = [], [], [], []
+        pairs_a, pairs_b, motions = [], [], []
         offset = 0
         for ep in episodes:
             n = len(ep.frames)
@@ -62,6 +79,11 @@ class _Windows:
             first.append(np.arange(n - k) + offset)
             acts = (ep.actions - np.asarray(norm.action_mean)) / np.asarray(norm.action_std)
             targets.append(np.stack([acts[t : t + k].reshape(-1) for t in range(n - k)]))
+            if cfg.motion_span:
+                a, b, motion = motion_pairs(ep, cfg.motion_span)
+                pairs_a.append(a + offset)
+                pairs_b.append(b + offset)
+                motions.append((motion - norm.motion_mean) / np.asarray(norm.motion_std))
             if cfg.state_dim:
                 st = (ep.states - np.asarray(norm.state_mean)) / np.asarray(norm.state_std)
                 states.append(torch.as_tensor(st, dtype=torch.float32, device=device))
@@ -71,6 +93,11 @@ class _Windows:
         self.targets = torch.as_tensor(np.concatenate(targets), dtype=torch.float32, device=device)
         self.states = torch.cat(states) if states else None
         self.k = k
+        if motions:
+            self.pairs = torch.as_tensor(
+                np.stack([np.concatenate(pairs_a), np.concatenate(pairs_b)])
+            )
+            self.motions = torch.as_tensor(np.concatenate(motions), dtype=torch.float32)
 
     def __len__(self) -> int:
         return len(self.first)
@@ -80,6 +107,14 @@ class _Windows:
         pair = torch.cat([self.frames[a], self.frames[b]], dim=1)
         states = None if self.states is None else torch.cat([self.states[a], self.states[b]], 1)
         return pair, states, self.targets[rows]
+
+    def motion_batch(self, size: int, generator: torch.Generator) -> tuple:
+        """``size`` random motion pairs (B, 6, H, W) and their normalised motions (B, 6)."""
+        rows = torch.randint(self.motions.shape[0], (size,), generator=generator)
+        a, b = self.pairs[0, rows], self.pairs[1, rows]
+        device = self.frames.device
+        pair = torch.cat([self.frames[a.to(device)], self.frames[b.to(device)]], dim=1)
+        return pair, self.motions[rows].to(device)
 
 
 def random_shift(pairs: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
@@ -110,7 +145,32 @@ def validate(
         mean, _ = label_video(models, cfg, ep.frames, ep.states, device)
         predicted.append(mean[:-1])
         true.append(ep.actions[:-1])
-    return action_metrics(np.concatenate(predicted), np.concatenate(true), cfg.action_names)
+    metrics = action_metrics(np.concatenate(predicted), np.concatenate(true), cfg.action_names)
+    if cfg.motion_span:
+        metrics["motion"] = {
+            f"gap_{gap}": validate_motion(models, cfg, episodes, gap, device)
+            for gap in sorted({min(2, cfg.motion_span), cfg.motion_span})
+        }
+    return metrics
+
+
+def validate_motion(
+    models: list[InverseDynamicsModel],
+    cfg: IDMConfig,
+    episodes: list[Episode],
+    gap: int,
+    device: torch.device,
+) -> dict[str, float]:
+    """``motion_errors`` of the motion read between every pair of frames ``gap`` apart."""
+    from demoforge.labelers.idm.infer import predict_motion
+    from demoforge.labelers.idm.pose import motion_errors
+
+    predicted, true = [], []
+    for ep in episodes:
+        a, b, motion = motion_pairs(ep, cfg.motion_span, gaps=(gap,))
+        predicted.append(predict_motion(models, cfg, ep.frames[a], ep.frames[b], device)[0])
+        true.append(motion)
+    return motion_errors(np.concatenate(predicted), np.concatenate(true))
 
 
 def _check_episodes(episodes: list[Episode], cfg: IDMConfig, what: str) -> None:
@@ -133,15 +193,20 @@ def _check_episodes(episodes: list[Episode], cfg: IDMConfig, what: str) -> None:
             )
         if cfg.state_dim and (ep.states is None or ep.states.shape[1] != cfg.state_dim):
             raise InputError(f"{what} episode {ep.index}: needs {cfg.state_dim}-d states")
+        if cfg.motion_span and (ep.poses is None or ep.poses.shape != (len(ep.frames), 7)):
+            raise InputError(f"{what} episode {ep.index}: needs an end-effector pose per frame")
 
 
 def fit_normalisation(cfg: IDMConfig, train: list[Episode]) -> IDMConfig:
-    """``cfg`` with the training set's action (and state) mean and std."""
+    """``cfg`` with the training set's action (and state, motion) mean and std."""
     actions = np.concatenate([ep.actions for ep in train])
     states = np.concatenate([ep.states for ep in train]) if cfg.state_dim else None
+    motions = None
+    if cfg.motion_span:
+        motions = np.concatenate([motion_pairs(ep, cfg.motion_span)[2] for ep in train])
     return dataclasses.replace(
         cfg,
-        normalisation=Normalisation.from_arrays(actions, states),
+        normalisation=Normalisation.from_arrays(actions, states, motions),
         discrete_actions=discrete_action_values(actions, cfg.action_names),
     )
 
@@ -165,10 +230,7 @@ def train_member(
     best_state, best, log = None, None, []
     start = time.perf_counter()
     for step in range(1, settings.steps + 1):
-        rows = torch.randint(len(windows), (settings.batch,), generator=gen).to(device)
-        frames, states, target = windows.batch(rows)
-        frames = random_shift(frames, settings.shift, gen)
-        loss = torch.nn.functional.mse_loss(model(frames, states), target)
+        loss = _batch_loss(model, cfg, windows, settings, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
@@ -188,12 +250,38 @@ def train_member(
                 val_r2=metrics["r2"],
                 time_s=time.perf_counter() - start,
             )
+            for gap, errors in metrics.get("motion", {}).items():
+                row[f"val_motion_error_m/{gap}"] = errors["position_error_mean_m"]
             if best is None or metrics["mse_mean"] < best["mse_mean"]:
                 best, best_state = {**metrics, "step": step}, copy.deepcopy(model.state_dict())
             log.append(row)
         if on_step:
             on_step(row)
     return {k: v.cpu() for k, v in best_state.items()}, best, log
+
+
+def _batch_loss(
+    model: InverseDynamicsModel,
+    cfg: IDMConfig,
+    windows: _Windows,
+    settings: TrainSettings,
+    gen: torch.Generator,
+) -> torch.Tensor:
+    """MSE of one random batch: actions of windows (o_t, o_{t+k}); with motion targets, half
+    the batch is motion pairs instead, and the loss is the mean of the two MSEs."""
+    device = windows.frames.device
+    motion = settings.batch // 2 if cfg.motion_span else 0
+    rows = torch.randint(len(windows), (settings.batch - motion,), generator=gen).to(device)
+    frames, states, target = windows.batch(rows)
+    width = cfg.frame_gap * cfg.action_dim
+    if not motion:
+        out = model(random_shift(frames, settings.shift, gen), states)
+        return torch.nn.functional.mse_loss(out[:, :width], target)
+    pairs, motions = windows.motion_batch(motion, gen)
+    out = model(random_shift(torch.cat([frames, pairs]), settings.shift, gen))
+    n = len(rows)
+    action_loss = torch.nn.functional.mse_loss(out[:n, :width], target)
+    return (action_loss + torch.nn.functional.mse_loss(out[n:, width:], motions)) / 2
 
 
 def train_idm(

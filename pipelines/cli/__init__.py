@@ -544,7 +544,13 @@ def idm_train_cmd(cfg: IDMTrainConfig) -> None:
     r2 = ", ".join(f"{k} {v:.2f}" for k, v in ens["r2"].items() if v is not None)
     console.print(
         f"wrote {cfg.out}: validation R² {r2}; MSE {ens['mse_mean']:.3g} (constant mean "
-        f"{const['mse_mean']:.3g}); gripper accuracy {ens['gripper_accuracy']:.1%}",
+        f"{const['mse_mean']:.3g}); gripper accuracy {ens['gripper_accuracy']:.1%}"
+        + "".join(
+            f"; motion {gap.removeprefix('gap_')} frames apart read to "
+            f"{m['position_error_mean_m'] * 100:.1f} cm, {m['rotation_error_mean_deg']:.1f} deg "
+            f"(no motion: {m['no_motion_position_error_mean_m'] * 100:.1f} cm)"
+            for gap, m in ens.get("motion", {}).items()
+        ),
         markup=False,
     )
 

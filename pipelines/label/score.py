@@ -84,7 +84,8 @@ class ScoreConfig:
     follow: bool = option(
         False,
         "With --sim: also execute each video with the IDM closed-loop (UniPi): at every step it "
-        "sees the live frame and the video's next frame.",
+        "sees the live frame and the video's next frame. Beside it: the arm steered to the "
+        "recorded end-effector poses, the bound of a motion IDM (idm train --motion-span).",
     )
     follow_idm: Path | None = input_path(  # given: follow each video with it (implies follow)
         None, "IDM for --follow (default: the one the card says labeled LABELED).", flag="idm"
@@ -178,10 +179,17 @@ def _sim_scores(
     view: DatasetView, pairs: dict, gt: dict, workers: int, follow_idm: Path | None = None
 ) -> dict[int, dict]:
     """Per episode with saved states: labeled, true and zero actions executed open-loop from
-    the initial state (and, with ``follow_idm``, the video followed by that IDM closed-loop);
-    success and mean / final eef distance (m) to the original episode."""
+    the initial state (and, with ``follow_idm``, the video followed by that IDM closed-loop
+    and, where the dataset records eef poses, the arm steered to them: ``steer``, the bound of
+    a pose IDM's following); success and mean / final eef distance (m) to the original
+    episode."""
     from demoforge.extractors.scene import read_model_xml
-    from demoforge.pipelines.label.follow import follow_episode, follow_jobs
+    from demoforge.pipelines.label.follow import (
+        follow_episode,
+        follow_jobs,
+        steer_episode,
+        steer_jobs,
+    )
 
     if not view.extras_dir.is_dir():
         raise LabelError(f"{view.extras_dir}: --sim needs extras/ with the saved initial states")
@@ -207,6 +215,11 @@ def _sim_scores(
             view, follow_episode, jobs, [(e, "follow") for e in pairs], workers
         )
         kinds.append("follow")
+        steer = steer_jobs(view, list(pairs), gt, env_cfg)
+        if steer is not None:
+            keys = [(e, "steer") for e in pairs]
+            results |= _run_sim_jobs(view, steer_episode, steer, keys, workers)
+            kinds.append("steer")
     return _sim_rows(view, pairs, results, kinds)
 
 
@@ -261,7 +274,7 @@ def _sim_summary(sim: dict[int, dict]) -> dict:
     summary = {"episodes": n}
     kinds = [
         k
-        for k in ("labeled", "true", "zero", "follow")
+        for k in ("labeled", "true", "zero", "follow", "steer")
         if f"sim_success/{k}" in next(iter(sim.values()))
     ]
     for kind in kinds:
@@ -279,7 +292,7 @@ def _sim_summary(sim: dict[int, dict]) -> dict:
             ),
         }
     true_rate = summary["true"]["success_rate"]
-    for kind in ("labeled", "follow"):
+    for kind in ("labeled", "follow", "steer"):
         if kind in summary:
             rate = summary[kind]["success_rate"]
             summary[f"{kind}_over_true"] = rate / true_rate if true_rate else None
