@@ -76,8 +76,13 @@ def _random_stats_input(rng: np.random.Generator) -> tuple[dict, dict]:
         "column": rng.integers(0, 9, size=(57, 1)),
         "one_frame": rng.normal(size=(1, 3)).astype(np.float32),
         "index": np.arange(57, dtype=np.int64),
+        "constant": np.full((30, 2), 0.7, dtype=np.float32),
+        "two_frames": rng.normal(size=(2, 4)),
+        "long": rng.normal(size=(70_000, 2)).astype(np.float32),  # past np.histogram's block
+        "with_nan": np.where(rng.random((30, 2)) < 0.1, np.nan, 1.0).astype(np.float32),
+        "ties": np.repeat(rng.integers(-3, 3, size=(20, 3)), 5, axis=0).astype(np.float32),
     }
-    dtypes = {"wide": "float64", "column": "int64", "index": "int64"}
+    dtypes = {"wide": "float64", "column": "int64", "index": "int64", "two_frames": "float64"}
     return data, {k: {"dtype": dtypes.get(k, "float32")} for k in data}
 
 
@@ -86,6 +91,7 @@ def test_the_light_stats_are_lerobots():
     from lerobot.datasets import compute_stats as real
 
     assert light is not real and light.__name__ != real.__name__
+    assert light.RunningQuantileStats.__name__ == "ExactQuantileStats"  # the faster counting
     rng = np.random.default_rng(0)
     episodes = [_random_stats_input(rng) for _ in range(3)]
     ours = [light.compute_episode_stats(d, f) for d, f in episodes]
@@ -104,3 +110,21 @@ def test_the_light_stats_are_lerobots():
 
 def _lists(stats: dict) -> dict:
     return {k: {s: np.asarray(v).tolist() for s, v in vs.items()} for k, vs in stats.items()}
+
+
+def test_the_faster_quantile_stats_equal_lerobots_over_several_updates():
+    """After a second update the copy holds lerobot's histogram and goes on as lerobot does
+    (rescaling it when the range grows)."""
+    light = light_compute_stats()
+    from lerobot.datasets.compute_stats import RunningQuantileStats
+
+    rng = np.random.default_rng(1)
+    batches = [rng.normal(size=(40, 3)), 3 * rng.normal(size=(25, 3)), rng.normal(size=(9, 3))]
+    ours, theirs = light.RunningQuantileStats(), RunningQuantileStats()
+    for batch in batches:
+        ours.update(batch)
+        theirs.update(batch)
+    a, b = ours.get_statistics(), theirs.get_statistics()
+    assert set(a) == set(b)
+    for stat in a:
+        np.testing.assert_array_equal(a[stat], b[stat], err_msg=stat)

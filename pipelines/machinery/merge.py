@@ -3,6 +3,7 @@ putting back what shards do not carry: the source's videos (unchanged) and ``ext
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 from pathlib import Path
@@ -155,6 +156,7 @@ def _offset_episodes(
 ) -> pa.Table:
     """A shard's episode rows renumbered for the merged dataset (see ``merge_frame_shards``)."""
     rows = meta.to_pylist()
+    task_stats = functools.cache(_task_stats)  # most episodes share their task list
     for row in rows:
         row["episode_index"] += state["episodes"]
         row["dataset_from_index"] += state["frames"]
@@ -175,20 +177,19 @@ def _offset_episodes(
                 column = f"stats/{name}/{stat}"
                 if column in row:
                     row[column] = (np.asarray(row[column]) + offset).tolist()
-        task_ids = np.array([tasks.index(t) for t in row["tasks"]], dtype=np.float64)
-        for stat in ("min", "max", "mean", "std", "q01", "q10", "q50", "q90", "q99"):
-            column = f"stats/task_index/{stat}"
-            if column in row:
-                row[column] = [float(_task_stat(task_ids, stat))]
+        for stat, value in task_stats(tuple(tasks.index(t) for t in row["tasks"])).items():
+            if f"stats/task_index/{stat}" in row:
+                row[f"stats/task_index/{stat}"] = [value]
     return pa.Table.from_pylist(rows, schema=meta.schema)
 
 
-def _task_stat(ids: np.ndarray, stat: str) -> float:
-    if stat == "std":
-        return ids.std()
-    if stat.startswith("q"):
-        return np.quantile(ids, int(stat[1:]) / 100)
-    return getattr(ids, stat)()
+def _task_stats(task_ids: tuple[int, ...]) -> dict[str, float]:
+    """An episode's task_index stats (min, max, mean, std, q01..q99) from its merged task
+    indices."""
+    ids = np.array(task_ids, dtype=np.float64)
+    stats = {"min": ids.min(), "max": ids.max(), "mean": ids.mean(), "std": ids.std()}
+    stats |= {f"q{q:02d}": np.quantile(ids, q / 100) for q in (1, 10, 50, 90, 99)}
+    return {k: float(v) for k, v in stats.items()}
 
 
 def _write_merged_meta(
