@@ -138,3 +138,26 @@ def test_corrupt_parquet_names_file_and_episode(scratch):
 def test_not_a_dataset(tmp_path):
     with pytest.raises(DatasetError, match="meta/info.json is missing"):
         open_dataset(tmp_path)
+
+
+@pytest.mark.parametrize("statistics", [True, False])
+def test_row_groups_of_episodes_hold_what_a_filter_reads(tmp_path, statistics):
+    import pyarrow as pa
+
+    from demoforge.pipelines.machinery.dataset_io import read_row_groups_of
+
+    episode = np.repeat(np.arange(9), [3, 1, 4, 2, 5, 1, 2, 3, 4])
+    table = pa.table({"index": np.arange(len(episode)), "episode_index": episode})
+    path = tmp_path / "data.parquet"
+    # row groups of 5 rows: some hold several episodes, some episodes span two groups
+    pq.write_table(table, path, row_group_size=5, write_statistics=statistics)
+    for wanted in ([0], [2], [4, 7], [8], [1, 5, 6], [9]):
+        got = read_row_groups_of(path, wanted)
+        expected = pq.read_table(path, filters=[("episode_index", "in", wanted)])
+        mask = np.isin(got["episode_index"].to_numpy(), wanted)
+        assert got.filter(pa.array(mask)).equals(expected)
+        if statistics:  # only the groups that hold one of the episodes were read
+            groups = {int(i) // 5 for i in np.flatnonzero(np.isin(episode, wanted))}
+            assert got.num_rows == sum(min(5, len(episode) - 5 * g) for g in groups)
+        else:
+            assert got.num_rows == len(episode)

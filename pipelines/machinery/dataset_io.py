@@ -288,7 +288,7 @@ class DatasetView:
             if not path.exists():
                 raise DatasetError(f"{path}: episodes {indices}: data file is missing")
             try:
-                table = pq.read_table(path, filters=[("episode_index", "in", indices)])
+                table = read_row_groups_of(path, indices)
             except (pa.ArrowException, OSError) as exc:
                 raise DatasetError(
                     f"{path}: episodes {indices}: cannot read parquet: {exc}"
@@ -425,6 +425,32 @@ def files_digest(paths: Iterable[Path]) -> str:
             elif not f.exists():
                 digest.update(f"{f}:missing".encode())
     return digest.hexdigest()[:16]
+
+
+def read_row_groups_of(path: Path, episodes: list[int]) -> pa.Table:
+    """The row groups of the parquet file at ``path`` that may hold rows of ``episodes``,
+    judged by each group's ``episode_index`` min/max statistics (a group without them is
+    read). A superset of those episodes' rows: callers select by ``episode_index``. A
+    dataset filter would do the same, at several times the cost per call."""
+    file = pq.ParquetFile(path)
+    meta = file.metadata
+    leaf = next(
+        (i for i in range(meta.num_columns) if meta.schema.column(i).path == "episode_index"),
+        None,
+    )
+    if leaf is None:
+        raise DatasetError(f"{path}: episodes {episodes}: no episode_index column")
+    wanted = np.sort(np.asarray(episodes, dtype=np.int64))
+    groups = []
+    for g in range(meta.num_row_groups):
+        stats = meta.row_group(g).column(leaf).statistics
+        if stats is None or not stats.has_min_max:
+            groups.append(g)
+            continue
+        first = np.searchsorted(wanted, stats.min, side="left")
+        if first < len(wanted) and wanted[first] <= stats.max:
+            groups.append(g)
+    return file.read_row_groups(groups)
 
 
 def stats_from_episode_rows(episodes: pa.Table) -> list[dict[str, dict[str, np.ndarray]]]:
