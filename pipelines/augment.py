@@ -139,11 +139,12 @@ class AugmentReport:
 
 @dataclass(frozen=True)
 class AugmentJob:
-    """What a worker needs to run a shard (picklable): the config and the source's info.json
-    in v3.0 form (``v3_info``)."""
+    """What a worker needs to run a shard (picklable): the config, the source's info.json in
+    v3.0 form (``v3_info``) and where each shard starts in the output (``shard_starts``)."""
 
     cfg: AugmentConfig
     info: dict = field(default_factory=dict)
+    starts: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     @property
     def source(self) -> Path:
@@ -243,7 +244,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     state_names = view.feature_names("observation.state")
     source_stats = view.episodes_stats(shard.items)
     tables, episodes, stats, records, docs = [], [], [], [], {}
-    start = 0
+    first_episode, start = job.starts.get(shard.index, (0, 0))
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
         result = source.episode(view, episode, frames)
         columns = new_columns(
@@ -254,7 +255,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
             features,
             state_names.names if state_names else None,
         )
-        table = _episode_table(frames, features, columns, local, start)
+        table = _episode_table(frames, features, columns, first_episode + local, start)
         features.update({k: c.spec for k, c in columns.items()})
         changed = {*columns, "episode_index", "index"}
         stats.append(_episode_stats(table, features, source_stats.get(episode, {}), changed))
@@ -265,7 +266,8 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
         start += len(table)
     frames_table = pa.concat_tables(tables, promote_options="permissive")
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
-    write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats)
+    first = (first_episode, job.starts.get(shard.index, (0, 0))[1])
+    write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats, first)
     return {"records": records, "docs": docs, "named": named}
 
 
@@ -273,7 +275,7 @@ def _episode_table(
     frames: pa.Table, features: dict, columns: dict[str, FeatureColumn], local: int, start: int
 ) -> pa.Table:
     """One episode's rows with the new columns, ``episode_index`` = ``local`` and ``index``
-    from ``start`` (shard-local numbering; the merge offsets both)."""
+    from ``start``: numbered as in the output, so that the merge takes the file unchanged."""
     table = frames.select([k for k in frames.column_names if k in features])
     renumbered = {
         "episode_index": np.full(len(table), local, np.int64),
@@ -298,6 +300,17 @@ def _episode_stats(table: pa.Table, features: dict, source: dict, changed: set[s
     stats = compute_episode_stats({k: _numpy(table[k]) for k in todo}, features)
     stats.update({k: source[k] for k in numeric if k not in todo})
     return stats
+
+
+def shard_starts(shards: list[Shard], view: DatasetView) -> dict[int, tuple[int, int]]:
+    """Each shard's first (episode_index, index) in the output: episodes are renumbered from 0
+    in plan order and keep every frame."""
+    starts, episode, frame = {}, 0, 0
+    for shard in shards:
+        starts[shard.index] = (episode, frame)
+        episode += len(shard.items)
+        frame += sum(view.episode(e).length for e in shard.items)
+    return starts
 
 
 def augment_shard_input(job: AugmentJob, shard: Shard) -> str:
@@ -351,7 +364,7 @@ def augment(cfg: AugmentConfig, on_episodes: Callable[[int], None] | None = None
     episodes = selected_episodes(view, cfg.episodes, source.needs_extras)
     shard_size = cfg.shard_size or default_shard_size(len(episodes))
     shards = plan_shards(episodes, shard_size)
-    job = AugmentJob(cfg, v3_info(view))
+    job = AugmentJob(cfg, v3_info(view), shard_starts(shards, view))
     fingerprint = fingerprint_of(cfg, source, view, episodes, shard_size)
     resumed = [0]
 

@@ -91,3 +91,70 @@ def test_lerobot_reads_the_same_items_from_both(merged_both_ways):
                 assert torch.equal(a[key], value), (i, key)
             else:
                 assert a[key] == value, (i, key)
+
+
+def _shard(root, first: tuple[int, int], episodes: int, length: int = 4):
+    """A two-column shard dataset of ``episodes`` episodes numbered from ``first``."""
+    from demoforge.pipelines.machinery.dataset_io import write_frames_dataset
+
+    e0, f0 = first
+    n = episodes * length
+    frames = pa.table(
+        {
+            "value": pa.array(np.arange(n, dtype=np.float32) + 100 * episodes),
+            "frame_index": pa.array(np.tile(np.arange(length), episodes)),
+            "episode_index": pa.array(np.repeat(np.arange(e0, e0 + episodes), length)),
+            "index": pa.array(np.arange(f0, f0 + n)),
+            "task_index": pa.array(np.zeros(n, dtype=np.int64)),
+        }
+    )
+    scalar = {"dtype": "float32", "shape": [1], "names": None}
+    features = {k: {**scalar, "dtype": "int64"} for k in frames.column_names[1:]}
+    info = {"codebase_version": "v3.0", "fps": 10, "chunks_size": 1000,
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "features": {"value": scalar, **features}}  # fmt: skip
+    column = {k: frames[k].to_numpy().astype(np.float64)[:, None] for k in frames.column_names}
+    stats = [
+        {
+            k: {
+                "min": v[i : i + length].min(0),
+                "max": v[i : i + length].max(0),
+                "mean": v[i : i + length].mean(0),
+                "std": v[i : i + length].std(0),
+                "count": np.array([length]),
+            }
+            for k, v in column.items()
+        }  # fmt: skip
+        for i in range(0, n, length)
+    ]
+    episode_rows = [{"tasks": ["open the door"], "length": length}] * episodes
+    write_frames_dataset(root, info, {0: "open the door"}, frames, episode_rows, stats, first)
+    return root
+
+
+def test_shards_numbered_in_place_merge_as_shards_numbered_from_zero(tmp_path):
+    from demoforge.pipelines.machinery.dataset_io import DatasetError
+
+    from_zero = [_shard(tmp_path / "z0", (0, 0), 3), _shard(tmp_path / "z1", (0, 0), 2)]
+    in_place = [_shard(tmp_path / "p0", (0, 0), 3), _shard(tmp_path / "p1", (3, 12), 2)]
+    shard_bytes = data_files(in_place[1])[0].read_bytes()
+    merge_frame_shards(from_zero, tmp_path / "a")
+    merge_frame_shards(in_place, tmp_path / "b")
+    a, b = _frames(tmp_path / "a"), _frames(tmp_path / "b")
+    assert a.equals(b) and b["index"].to_pylist() == list(range(20))
+    ep_a, ep_b = (
+        pa.concat_tables([pq.read_table(p) for p in episode_meta_files(tmp_path / r)])
+        for r in ("a", "b")
+    )
+    assert ep_a.equals(ep_b)
+    assert data_files(tmp_path / "b")[1].read_bytes() == shard_bytes  # taken unchanged
+    # a shard whose rows are not numbered as its episode metadata says is refused
+    bad = _shard(tmp_path / "bad", (3, 12), 2)
+    path = data_files(bad)[0]
+    table = pq.read_table(path)
+    index = table["index"].to_numpy().copy()
+    index[5] += 1
+    pq.write_table(table.set_column(3, "index", pa.array(index)), path)
+    first = _shard(tmp_path / "q0", (0, 0), 3)
+    with pytest.raises(DatasetError, match=rf"{path.name}: its rows' episode_index and index"):
+        merge_frame_shards([first, bad], tmp_path / "c")

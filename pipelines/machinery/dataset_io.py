@@ -574,13 +574,15 @@ def write_frames_dataset(
     frames: pa.Table,
     episodes: list[dict],
     episode_stats: list[dict],
+    first: tuple[int, int] = (0, 0),
 ) -> None:
     """A small v3.0 dataset without videos (a shard), laid out as lerobot's writers lay it
     out, without importing lerobot (a shard worker's start-up; see
     ``pipelines.machinery.lerobot_stats``).
 
     info: v3.0 info.json whose features match ``frames``' columns (no video features).
-    frames: every frame row, ``episode_index`` 0..len(episodes)-1 and ``index`` 0..N-1.
+    frames: every frame row, ``episode_index`` E..E+len(episodes)-1 and ``index`` F..F+N-1,
+        where ``first`` = (E, F): a shard numbered where it goes in a merged output.
     episodes: per episode ``{"tasks": [str], "length": int}``, in order.
     episode_stats: per episode ``{key: {stat: array}}`` from lerobot's ``compute_episode_stats``.
     """
@@ -599,9 +601,10 @@ def write_frames_dataset(
         {"task_index": list(tasks)}, index=pd.Index(list(tasks.values()), name="task")
     )
     tasks_frame.to_parquet(root / TASKS_PATH)
-    rows, start = [], 0
+    rows, start = [], first[1]
     for index, (episode, stats) in enumerate(zip(episodes, episode_stats, strict=True)):
-        row = {"episode_index": index, "tasks": episode["tasks"], "length": episode["length"]}
+        row = {"episode_index": first[0] + index}
+        row.update(tasks=episode["tasks"], length=episode["length"])
         row.update({"data/chunk_index": 0, "data/file_index": 0})
         row.update(dataset_from_index=start, dataset_to_index=start + episode["length"])
         row.update(_flat_stats(stats))

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from demoforge.pipelines.machinery.dataset_io import (
@@ -19,6 +21,7 @@ from demoforge.pipelines.machinery.dataset_io import (
     STATS_PATH,
     TASKS_PATH,
     VIDEOS_DIR,
+    DatasetError,
     DatasetView,
     data_files,
     episode_meta_files,
@@ -77,17 +80,23 @@ class FrameShardMerger:
         self.tasks += [t for t in dict.fromkeys(own_tasks) if t not in self.tasks]
         task_map = _task_map(own_tasks, self.tasks)
         meta = pa.concat_tables([pq.read_table(p) for p in episode_meta_files(root)])
+        shift = _shift(meta, state)
+        in_place = shift == (0, 0) and np.array_equal(task_map, np.arange(len(task_map)))
         data_map = {}
         for path in data_files(root):
-            table = _offset_columns(pq.read_table(path), state, task_map)
             chunk, file = divmod(state["data_file"], info.get("chunks_size", 1000))
             target = self.out / info["data_path"].format(chunk_index=chunk, file_index=file)
             target.parent.mkdir(parents=True, exist_ok=True)
-            write_table_by_episode(table, target)
+            if in_place:
+                _link_numbered(path, target, meta)
+            else:
+                write_table_by_episode(
+                    _offset_columns(pq.read_table(path), shift, task_map), target
+                )
             data_map[_chunk_file(path)] = (chunk, file)
             state["data_file"] += 1
         video_map = _move_videos(root, info, self.out, state)
-        episodes = _offset_episodes(meta, state, task_map, self.tasks, data_map, video_map)
+        episodes = _offset_episodes(meta, shift, task_map, self.tasks, data_map, video_map)
         self.episodes_tables.append(episodes)
         self.shard_stats.append(aggregate_stats(stats_from_episode_rows(episodes)))
         state["episodes"] += info["total_episodes"]
@@ -112,11 +121,49 @@ def _task_map(shard_tasks: list[str], tasks: list[str]) -> np.ndarray:
     return np.array([tasks.index(t) for t in shard_tasks], dtype=np.int64)
 
 
-def _offset_columns(table: pa.Table, state: dict, task_map: np.ndarray) -> pa.Table:
-    """Data rows renumbered: episode_index and index offset, task_index remapped."""
+def _shift(meta: pa.Table, state: dict) -> tuple[int, int]:
+    """What to add to a shard's (episode_index, index) numbering to continue the merged one.
+    Shards number from 0, or from where the plan puts them in the output (see
+    ``_link_numbered``)."""
+    if meta.num_rows == 0:
+        return 0, 0
+    first_episode = int(pc.min(meta["episode_index"]).as_py())
+    first_frame = int(pc.min(meta["dataset_from_index"]).as_py())
+    return state["episodes"] - first_episode, state["frames"] - first_frame
+
+
+def _link_numbered(path: Path, target: Path, meta: pa.Table) -> None:
+    """Put a shard's data file that is numbered as the output numbers it at ``target``
+    unchanged: a hard link (the shard keeps its file for a resume), else a copy. Its
+    ``index`` and ``episode_index`` columns are checked against the shard's episode rows
+    first; a file that disagrees is an error naming it."""
+    chunk, file = _chunk_file(path)
+    in_file = pc.and_(
+        pc.equal(meta["data/chunk_index"], chunk), pc.equal(meta["data/file_index"], file)
+    )
+    episodes = meta.filter(in_file)
+    starts, stops = (episodes[c].to_numpy() for c in ("dataset_from_index", "dataset_to_index"))
+    ranges = [np.arange(a, b) for a, b in zip(starts, stops, strict=True)]
+    expected_index = np.concatenate(ranges or [np.empty(0, np.int64)])
+    expected_episode = np.repeat(episodes["episode_index"].to_numpy(), stops - starts)
+    columns = pq.ParquetFile(path).read(columns=["episode_index", "index"])
+    index, episode = columns["index"].to_numpy(), columns["episode_index"].to_numpy()
+    if not (np.array_equal(index, expected_index) and np.array_equal(episode, expected_episode)):
+        raise DatasetError(
+            f"{path}: its rows' episode_index and index are not those of the shard's episode "
+            "metadata (meta/episodes/)"
+        )
+    try:
+        os.link(path, target)
+    except OSError:  # another filesystem, or one without hard links
+        shutil.copyfile(path, target)
+
+
+def _offset_columns(table: pa.Table, shift: tuple[int, int], task_map: np.ndarray) -> pa.Table:
+    """Data rows renumbered: episode_index and index shifted, task_index remapped."""
     updates = {
-        "episode_index": table["episode_index"].to_numpy() + state["episodes"],
-        "index": table["index"].to_numpy() + state["frames"],
+        "episode_index": table["episode_index"].to_numpy() + shift[0],
+        "index": table["index"].to_numpy() + shift[1],
         "task_index": task_map[table["task_index"].to_numpy()],
     }
     for name, values in updates.items():
@@ -148,19 +195,20 @@ def _move_videos(root: Path, info: dict, out: Path, state: dict) -> dict:
 
 def _offset_episodes(
     meta: pa.Table,
-    state: dict,
+    shift: tuple[int, int],
     task_map: np.ndarray,
     tasks: list[str],
     data_map: dict,
     video_map: dict,
 ) -> pa.Table:
-    """A shard's episode rows renumbered for the merged dataset (see ``merge_frame_shards``)."""
+    """A shard's episode rows renumbered for the merged dataset (see ``merge_frame_shards``);
+    ``shift``: what its (episode_index, index) numbering is shifted by."""
     rows = meta.to_pylist()
     task_stats = functools.cache(_task_stats)  # most episodes share their task list
     for row in rows:
-        row["episode_index"] += state["episodes"]
-        row["dataset_from_index"] += state["frames"]
-        row["dataset_to_index"] += state["frames"]
+        row["episode_index"] += shift[0]
+        row["dataset_from_index"] += shift[1]
+        row["dataset_to_index"] += shift[1]
         row["data/chunk_index"], row["data/file_index"] = data_map[
             (row["data/chunk_index"], row["data/file_index"])
         ]
@@ -172,7 +220,7 @@ def _offset_episodes(
             ):
                 new = video_map[(key, chunk, file)]
                 row[f"videos/{key}/chunk_index"], row[f"videos/{key}/file_index"] = new
-        for name, offset in (("episode_index", state["episodes"]), ("index", state["frames"])):
+        for name, offset in (("episode_index", shift[0]), ("index", shift[1])):
             for stat in ("min", "max", "mean", "q01", "q10", "q50", "q90", "q99"):
                 column = f"stats/{name}/{stat}"
                 if column in row:
