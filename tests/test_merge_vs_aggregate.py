@@ -158,3 +158,23 @@ def test_shards_numbered_in_place_merge_as_shards_numbered_from_zero(tmp_path):
     first = _shard(tmp_path / "q0", (0, 0), 3)
     with pytest.raises(DatasetError, match=rf"{path.name}: its rows' episode_index and index"):
         merge_frame_shards([first, bad], tmp_path / "c")
+
+
+def test_a_shard_file_linked_from_outside_is_copied_not_linked(tmp_path):
+    import os
+
+    first = _shard(tmp_path / "s0", (0, 0), 3)
+    second = _shard(tmp_path / "s1", (3, 12), 2)
+    outside = tmp_path / "users_file.parquet"
+    os.link(data_files(second)[0], outside)  # the shard file now has a second name outside
+    symlinked = _shard(tmp_path / "s2", (5, 20), 1)
+    data = data_files(symlinked)[0]
+    elsewhere = tmp_path / "elsewhere.parquet"
+    data.rename(elsewhere)
+    data.symlink_to(elsewhere)
+    merge_frame_shards([first, second, symlinked], tmp_path / "out")
+    merged = data_files(tmp_path / "out")
+    assert merged[0].stat().st_nlink == 2  # linked: the shard's own file
+    assert not merged[1].samefile(outside) and merged[1].read_bytes() == outside.read_bytes()
+    assert not merged[2].is_symlink() and not merged[2].samefile(elsewhere)
+    assert merged[2].read_bytes() == elsewhere.read_bytes()

@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 from pathlib import Path
+from stat import S_ISREG
 
 import numpy as np
 import pyarrow as pa
@@ -134,7 +135,8 @@ def _shift(meta: pa.Table, state: dict) -> tuple[int, int]:
 
 def _link_numbered(path: Path, target: Path, meta: pa.Table) -> None:
     """Put a shard's data file that is numbered as the output numbers it at ``target``
-    unchanged: a hard link (the shard keeps its file for a resume), else a copy. Its
+    unchanged: a hard link (the shard keeps its file for a resume), else a copy (a symlink,
+    a file with other links, another filesystem). Its
     ``index`` and ``episode_index`` columns are checked against the shard's episode rows
     first; a file that disagrees is an error naming it."""
     chunk, file = _chunk_file(path)
@@ -153,6 +155,12 @@ def _link_numbered(path: Path, target: Path, meta: pa.Table) -> None:
             f"{path}: its rows' episode_index and index are not those of the shard's episode "
             "metadata (meta/episodes/)"
         )
+    status = os.lstat(path)
+    if not S_ISREG(status.st_mode) or status.st_nlink != 1:
+        # a symlink, or a file linked from elsewhere: the output gets its own copy, so that
+        # it shares no inode with anything outside the run
+        shutil.copyfile(path, target)
+        return
     try:
         os.link(path, target)
     except OSError:  # another filesystem, or one without hard links
