@@ -20,10 +20,12 @@ over its states. Worker start-up (a fresh interpreter importing what a shard wor
 is printed against importing lerobot's stats module, which workers imported before.
 
     python benchmarks/scale.py [--frames 100000] [--variants shared,distinct]
-        [--runs local-1,local-2,ray-2] [--source DIR] [--compare-with CHECKOUT]
+        [--runs local-1,local-2,ray-2] [--source DIR] [--compare-with CHECKOUT] [--repeat N]
 
 ``--compare-with /path/to/other/checkout`` adds rows (``--compare-runs``, default local-1)
-run by that checkout's code on the same input, in the same run.
+run by that checkout's code on the same input, in the same run. ``--repeat N`` runs every row
+N times, interleaved, and prints the median: on a shared 2-core machine single runs of the
+same code move by ±20%.
 """
 
 from __future__ import annotations
@@ -236,30 +238,44 @@ def print_limit(name: str, root: Path, tmp: Path) -> float:
     return limit_s
 
 
-def print_row(label: str, frames: int, r: dict, base_fps: float, limit_s: float) -> None:
+def print_row(label: str, frames: int, rs: list[dict], base_fps: float, limit_s: float) -> None:
+    """One row: the median of ``rs`` (repeats of one run; the upper one of an even count),
+    with every repeat's seconds."""
+    r = sorted(rs, key=lambda x: x["seconds"])[len(rs) // 2]
     fps = frames / r["seconds"]
+    repeats = f"  runs {', '.join(f'{x["seconds"]:.1f}' for x in rs)} s" if len(rs) > 1 else ""
     print(
         f"  {label:16s} {r['seconds']:7.1f} s {fps:8.0f} frames/s  scaling {fps / base_fps:4.2f}x  "
         f"peak driver RSS {r['peak_rss_mb']:6.0f} MB  limit/time {limit_s / r['seconds']:4.2f}x  "
-        f"CPU {r['cpu_s']:6.1f} s (driver + local workers; Ray's are not its children)"
+        f"CPU {r['cpu_s']:6.1f} s (driver + local workers; Ray's are not its children){repeats}"
     )
 
 
 def bench_variant(
-    name: str, root: Path, tmp: Path, runs: list[str], compare: Path | None, compare_runs: list[str]
+    name: str,
+    root: Path,
+    tmp: Path,
+    runs: list[str],
+    compare: Path | None,
+    compare_runs: list[str],
+    repeat: int = 1,
 ) -> None:
+    """Every run (and compare run) ``repeat`` times, interleaved round by round, so that a
+    drift in the machine's load falls on all of them alike; rows give the median."""
     limit_s = print_limit(name, root, tmp)
     frames = open_dataset(root).info["total_frames"]
+    plan = [(run, run, ROOT) for run in runs]
+    plan += [(f"{run} {compare.name}", run, compare) for run in compare_runs if compare]
+    results: dict[str, list[dict]] = {label: [] for label, _, _ in plan}
+    for _ in range(repeat):
+        for label, run, checkout in plan:
+            kind, workers = run.rsplit("-", 1)
+            out = tmp / f"out-{name}-{len(results[label])}"
+            results[label].append(run_driver(kind, int(workers), root, out, checkout))
     base_fps = None
-    for run in runs:
-        kind, workers = run.rsplit("-", 1)
-        r = run_driver(kind, int(workers), root, tmp / f"out-{name}-{run}")
-        base_fps = base_fps or frames / r["seconds"]
-        print_row(run, frames, r, base_fps, limit_s)
-    for run in compare_runs if compare is not None else []:
-        kind, workers = run.rsplit("-", 1)
-        r = run_driver(kind, int(workers), root, tmp / f"out-{name}-compare", compare)
-        print_row(f"{run} {compare.name}", frames, r, base_fps, limit_s)
+    for label, rs in results.items():
+        base_fps = base_fps or frames / sorted(r["seconds"] for r in rs)[len(rs) // 2]
+        print_row(label, frames, rs, base_fps, limit_s)
 
 
 def main() -> None:
@@ -271,6 +287,7 @@ def main() -> None:
     parser.add_argument("--runs", default="local-1,local-2,ray-2")
     parser.add_argument("--compare-with", type=Path, help="another checkout: rows by its code")
     parser.add_argument("--compare-runs", default="local-1", help="the runs of --compare-with")
+    parser.add_argument("--repeat", type=int, default=1, help="runs of each row (median shown)")
     args = parser.parse_args()
     print(f"cores: {os.cpu_count()}; load average at start: {os.getloadavg()}")
     print_worker_start()
@@ -283,7 +300,9 @@ def main() -> None:
         print(f"inputs built in {time.perf_counter() - start:.0f} s")
         for name, root in inputs.items():
             compare_runs = args.compare_runs.split(",")
-            bench_variant(name, root, tmp, args.runs.split(","), args.compare_with, compare_runs)
+            bench_variant(
+                name, root, tmp, args.runs.split(","), args.compare_with, compare_runs, args.repeat
+            )
     print(f"load average at end: {os.getloadavg()}")
 
 
