@@ -244,7 +244,8 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     state_names = view.feature_names("observation.state")
     source_stats = view.episodes_stats(shard.items)
     tables, episodes, stats, records, docs = [], [], [], [], {}
-    first_episode, start = job.starts.get(shard.index, (0, 0))
+    first = job.starts.get(shard.index, (0, 0))  # (episode_index, index) in the output
+    first_episode, start = first
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
         result = source.episode(view, episode, frames)
         columns = new_columns(
@@ -266,7 +267,6 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
         start += len(table)
     frames_table = pa.concat_tables(tables, promote_options="permissive")
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
-    first = (first_episode, job.starts.get(shard.index, (0, 0))[1])
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats, first)
     return {"records": records, "docs": docs, "named": named}
 

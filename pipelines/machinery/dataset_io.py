@@ -603,8 +603,11 @@ def write_frames_dataset(
     tasks_frame.to_parquet(root / TASKS_PATH)
     rows, start = [], first[1]
     for index, (episode, stats) in enumerate(zip(episodes, episode_stats, strict=True)):
-        row = {"episode_index": first[0] + index}
-        row.update(tasks=episode["tasks"], length=episode["length"])
+        row = {
+            "episode_index": first[0] + index,
+            "tasks": episode["tasks"],
+            "length": episode["length"],
+        }
         row.update({"data/chunk_index": 0, "data/file_index": 0})
         row.update(dataset_from_index=start, dataset_to_index=start + episode["length"])
         row.update(_flat_stats(stats))

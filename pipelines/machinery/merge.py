@@ -136,9 +136,9 @@ def _shift(meta: pa.Table, state: dict) -> tuple[int, int]:
 def _link_numbered(path: Path, target: Path, meta: pa.Table) -> None:
     """Put a shard's data file that is numbered as the output numbers it at ``target``
     unchanged: a hard link (the shard keeps its file for a resume), else a copy (a symlink,
-    a file with other links, another filesystem). Its
-    ``index`` and ``episode_index`` columns are checked against the shard's episode rows
-    first; a file that disagrees is an error naming it."""
+    a file with other links, another filesystem). Its ``index`` and ``episode_index`` columns
+    are checked against the shard's episode rows first; a file that disagrees is an error
+    naming it."""
     chunk, file = _chunk_file(path)
     in_file = pc.and_(
         pc.equal(meta["data/chunk_index"], chunk), pc.equal(meta["data/file_index"], file)
@@ -229,6 +229,8 @@ def _offset_episodes(
                 new = video_map[(key, chunk, file)]
                 row[f"videos/{key}/chunk_index"], row[f"videos/{key}/file_index"] = new
         for name, offset in (("episode_index", shift[0]), ("index", shift[1])):
+            if offset == 0:  # shards numbered in place (augment's): nothing to add
+                continue
             for stat in ("min", "max", "mean", "q01", "q10", "q50", "q90", "q99"):
                 column = f"stats/{name}/{stat}"
                 if column in row:
