@@ -1,7 +1,8 @@
 """Per-episode stats as augment's shard workers compute them: lerobot's own
-``compute_episode_stats`` against the light copy with ``ExactQuantileStats``
-(``pipelines.machinery.lerobot_stats``), on the same episodes in the same run. The results must
-be identical; the ratio is the speed-up.
+``compute_episode_stats`` against the light copy with ``ExactQuantileStats`` and against
+``compute_episodes_stats`` (every episode of a shard at once, what workers call;
+``pipelines.machinery.lerobot_stats``), on the same episodes in the same run. The results must
+be identical; the ratios are the speed-ups.
 
     python benchmarks/episode_stats.py [--episodes 500] [--frames 62]
 """
@@ -18,7 +19,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.results import write_result  # noqa: E402
-from demoforge.pipelines.machinery.lerobot_stats import light_compute_stats  # noqa: E402
+from demoforge.pipelines.machinery.lerobot_stats import (  # noqa: E402
+    compute_episodes_stats,
+    light_compute_stats,
+)
 
 # the columns augment recomputes per episode of the demo's handle features
 COLUMNS = {
@@ -62,15 +66,24 @@ def main() -> None:
     inputs = episodes(args.episodes, args.frames)
     base_s, theirs = timed(lerobot_stats, inputs)
     ours_s, ours = timed(light_compute_stats(), inputs)
-    for a, b in zip(ours, theirs, strict=True):
-        for key in a:
-            for stat in a[key]:
-                np.testing.assert_array_equal(a[key][stat], b[key][stat])
+    laid = {k: np.concatenate([d[k] for d, _ in inputs]) for k in COLUMNS}
+    start = time.perf_counter()
+    at_once = compute_episodes_stats(laid, [args.frames] * args.episodes, inputs[0][1])
+    once_s = time.perf_counter() - start
+    for results in (ours, at_once):
+        for a, b in zip(results, theirs, strict=True):
+            for key in b:
+                for stat in b[key]:
+                    np.testing.assert_array_equal(a[key][stat], b[key][stat])
+    per = 1e3 / args.episodes
     lines = [
         f"{args.episodes} episodes x {args.frames} frames, {len(COLUMNS)} columns",
-        f"lerobot compute_episode_stats: {base_s:.2f} s ({base_s / args.episodes * 1e3:.2f} ms/episode)",
-        f"ExactQuantileStats copy:       {ours_s:.2f} s ({ours_s / args.episodes * 1e3:.2f} ms/episode)",
-        f"speed-up {base_s / ours_s:.2f}x; every stat identical",
+        f"lerobot compute_episode_stats: {base_s:.2f} s ({base_s * per:.2f} ms/episode)",
+        f"ExactQuantileStats copy:       {ours_s:.2f} s ({ours_s * per:.2f} ms/episode), "
+        f"{base_s / ours_s:.2f}x",
+        f"compute_episodes_stats:        {once_s:.2f} s ({once_s * per:.2f} ms/episode), "
+        f"{base_s / once_s:.2f}x",
+        "every stat identical",
     ]
     print("\n".join(lines))
     write_result("episode_stats", lines)

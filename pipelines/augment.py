@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from demoforge.cache import BoundedCache
@@ -47,7 +48,7 @@ from demoforge.pipelines.machinery.dataset_io import (
 )
 from demoforge.pipelines.machinery.extras import episode_dir
 from demoforge.pipelines.machinery.guard import guarded
-from demoforge.pipelines.machinery.lerobot_stats import compute_episode_stats
+from demoforge.pipelines.machinery.lerobot_stats import compute_episodes_stats
 from demoforge.pipelines.machinery.merge import (
     FrameShardMerger,
     add_source_videos,
@@ -161,9 +162,14 @@ def _view(root: Path) -> DatasetView:
 def _numpy(column: pa.ChunkedArray) -> np.ndarray:
     """A data column as (T, d) (fixed-size lists) or (T, 1) (scalars)."""
     array = column.combine_chunks()
-    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+    if not (pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type)):
+        return array.to_numpy(zero_copy_only=False).reshape(-1, 1)
+    lengths = pc.list_value_length(array)
+    if array.null_count or pc.min(lengths).as_py() != pc.max(lengths).as_py():
         return np.asarray(array.to_pylist())
-    return array.to_numpy(zero_copy_only=False).reshape(-1, 1)
+    values = pc.list_flatten(array).to_numpy(zero_copy_only=False)
+    kind = {"f": np.float64, "i": np.int64, "u": np.int64}.get(values.dtype.kind, values.dtype)
+    return values.astype(kind).reshape(len(array), -1)  # the dtypes np.asarray(to_pylist()) gives
 
 
 def _arrow(values: np.ndarray, dtype: str = "float32") -> pa.Array:
@@ -243,7 +249,8 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
     state_names = view.feature_names("observation.state")
     source_stats = view.episodes_stats(shard.items)
-    tables, episodes, stats, records, docs = [], [], [], [], {}
+    tables, episodes, records, docs = [], [], [], {}
+    changed = {"episode_index", "index"}
     first = job.starts.get(shard.index, (0, 0))  # (episode_index, index) in the output
     first_episode, start = first
     for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
@@ -258,14 +265,16 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
         )
         table = _episode_table(frames, features, columns, first_episode + local, start)
         features.update({k: c.spec for k, c in columns.items()})
-        changed = {*columns, "episode_index", "index"}
-        stats.append(_episode_stats(table, features, source_stats.get(episode, {}), changed))
+        changed.update(columns)
         episodes.append({"tasks": view.episode(episode).tasks, "length": len(table)})
         records.append({"episode_index": episode, "frames": len(table), **result.record})
         docs.update({k: asdict(c.doc) for k, c in columns.items()})
         tables.append(table)
         start += len(table)
     frames_table = pa.concat_tables(tables, promote_options="permissive")
+    sources = [source_stats.get(e, {}) for e in sorted(shard.items)]
+    lengths = [e["length"] for e in episodes]
+    stats = _episodes_stats(frames_table, lengths, features, sources, changed)
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats, first)
     return {"records": records, "docs": docs, "named": named}
@@ -292,14 +301,22 @@ def _episode_table(
     return table
 
 
-def _episode_stats(table: pa.Table, features: dict, source: dict, changed: set[str]) -> dict:
-    """lerobot's per-episode stats: recomputed (``compute_episode_stats``) for ``changed``
-    columns and for any the source has no stats of, copied from the source otherwise."""
-    numeric = [k for k in table.column_names if features[k]["dtype"] not in ("string", "language")]
-    todo = [k for k in numeric if k in changed or k not in source]
-    stats = compute_episode_stats({k: _numpy(table[k]) for k in todo}, features)
-    stats.update({k: source[k] for k in numeric if k not in todo})
-    return stats
+def _episodes_stats(
+    frames: pa.Table, lengths: list[int], features: dict, sources: list[dict], changed: set[str]
+) -> list[dict]:
+    """lerobot's per-episode stats of a shard's episodes (``frames``: ``lengths`` frames of
+    each, one after another; ``sources``: the source's stats of each): recomputed
+    (``compute_episodes_stats``) for ``changed`` columns and for any an episode's source stats
+    lack, copied otherwise."""
+    numeric = [k for k in frames.column_names if features[k]["dtype"] not in ("string", "language")]
+    todo = [k for k in numeric if k in changed or any(k not in s for s in sources)]
+    computed = compute_episodes_stats({k: _numpy(frames[k]) for k in todo}, lengths, features)
+    out = []
+    for own, source in zip(computed, sources, strict=True):
+        stats = {k: own[k] for k in todo if k in changed or k not in source}
+        stats.update({k: source[k] for k in numeric if k not in stats})
+        out.append(stats)
+    return out
 
 
 def shard_starts(shards: list[Shard], view: DatasetView) -> dict[int, tuple[int, int]]:
@@ -410,7 +427,7 @@ class AugmentMerge:
     merged_episodes: int = 0
 
     def add(self, shard: Shard, shard_dir: Path, _summary: dict, tmp: Path) -> None:
-        self.frames = self.frames or FrameShardMerger(tmp)
+        self.frames = self.frames or FrameShardMerger(tmp, shard_stats=True)
         self.frames.add(shard_dir)
         copy_extras(self.view, tmp, list(shard.items), first=self.merged_episodes)
         self.merged_episodes += len(shard.items)

@@ -13,7 +13,12 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from demoforge.pipelines.machinery.dataset_io import data_files, episode_meta_files, load_lerobot
+from demoforge.pipelines.machinery.dataset_io import (
+    data_files,
+    episode_meta_files,
+    load_lerobot,
+    read_stats,
+)
 from demoforge.pipelines.machinery.merge import merge_frame_shards
 
 RENUMBERED = ("episode_index", "index")
@@ -113,7 +118,7 @@ def _shard(root, first: tuple[int, int], episodes: int, length: int = 4):
     info = {"codebase_version": "v3.0", "fps": 10, "chunks_size": 1000,
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
             "features": {"value": scalar, **features}}  # fmt: skip
-    column = {k: frames[k].to_numpy().astype(np.float64)[:, None] for k in frames.column_names}
+    column = {k: frames[k].to_numpy()[:, None] for k in frames.column_names}  # value: float32
     stats = [
         {
             k: {
@@ -139,7 +144,7 @@ def test_shards_numbered_in_place_merge_as_shards_numbered_from_zero(tmp_path):
     in_place = [_shard(tmp_path / "p0", (0, 0), 3), _shard(tmp_path / "p1", (3, 12), 2)]
     shard_bytes = data_files(in_place[1])[0].read_bytes()
     merge_frame_shards(from_zero, tmp_path / "a")
-    merge_frame_shards(in_place, tmp_path / "b")
+    merge_frame_shards(in_place, tmp_path / "b", shard_stats=True)
     a, b = _frames(tmp_path / "a"), _frames(tmp_path / "b")
     assert a.equals(b) and b["index"].to_pylist() == list(range(20))
     ep_a, ep_b = (
@@ -147,6 +152,8 @@ def test_shards_numbered_in_place_merge_as_shards_numbered_from_zero(tmp_path):
         for r in ("a", "b")
     )
     assert ep_a.equals(ep_b)
+    # the in-place shards' stats.json, taken as they are, equal stats aggregated again
+    assert read_stats(tmp_path / "a") == read_stats(tmp_path / "b")
     assert data_files(tmp_path / "b")[1].read_bytes() == shard_bytes  # taken unchanged
     # a shard whose rows are not numbered as its episode metadata says is refused
     bad = _shard(tmp_path / "bad", (3, 12), 2)

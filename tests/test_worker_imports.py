@@ -80,6 +80,7 @@ def _random_stats_input(rng: np.random.Generator) -> tuple[dict, dict]:
         "two_frames": rng.normal(size=(2, 4)),
         "long": rng.normal(size=(70_000, 2)).astype(np.float32),  # past np.histogram's block
         "with_nan": np.where(rng.random((30, 2)) < 0.1, np.nan, 1.0).astype(np.float32),
+        "with_inf": np.where(rng.random((30, 2)) < 0.1, np.inf, rng.normal(size=(30, 2))),
         "ties": np.repeat(rng.integers(-3, 3, size=(20, 3)), 5, axis=0).astype(np.float32),
     }
     dtypes = {"wide": "float64", "column": "int64", "index": "int64", "two_frames": "float64"}
@@ -128,3 +129,46 @@ def test_the_faster_quantile_stats_equal_lerobots_over_several_updates():
     assert set(a) == set(b)
     for stat in a:
         np.testing.assert_array_equal(a[stat], b[stat], err_msg=stat)
+
+
+def test_the_stats_of_episodes_laid_end_to_end_are_lerobots_per_episode():
+    """``compute_episodes_stats`` (all of a shard's episodes at once) gives, episode by episode,
+    the numbers of lerobot's ``compute_episode_stats``: flat, partly constant, plateaued
+    float32, tied, integer, boolean and extreme columns; NaN and one-frame episodes go through
+    lerobot's own code."""
+    from lerobot.datasets import compute_stats as real
+
+    from demoforge.pipelines.machinery.lerobot_stats import compute_episodes_stats
+
+    rng = np.random.default_rng(2)
+    for lengths in ([int(n) for n in rng.integers(2, 90, size=30)] + [2, 500], [5, 1, 7]):
+        n = sum(lengths)
+        columns = {
+            "vector": rng.normal(size=(n, 5)).astype(np.float32),
+            "wide": rng.normal(size=(n, 7)) * 1e3,
+            "scalar": rng.normal(size=n).astype(np.float32),
+            "index": np.arange(n, dtype=np.int64) + 10**6,
+            "partly_constant": np.stack([np.full(n, 0.7), rng.normal(size=n)], 1).astype(
+                np.float32
+            ),
+            "zero": np.zeros(n, np.float32),
+            "plateau": (1000.0 + rng.normal(size=(n, 3)) * 1e-4).astype(np.float32),
+            "ties": rng.integers(-3, 3, size=(n, 3)).astype(np.float32),
+            "flag": rng.random((n, 2)) < 0.3,
+            "tiny": rng.normal(size=(n, 2)) * 1e-300,
+            "with_nan": np.where(rng.random((n, 2)) < 0.05, np.nan, 1.0).astype(np.float32),
+        }
+        features = {k: {"dtype": "float32"} for k in columns}
+        ours = compute_episodes_stats(columns, lengths, features)
+        bounds = np.concatenate(([0], np.cumsum(lengths)))
+        for e, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+            episode = {k: v[start:stop] for k, v in columns.items()}
+            theirs = real.compute_episode_stats(episode, features)
+            assert set(ours[e]) == set(theirs)
+            for key, stats in theirs.items():
+                assert set(ours[e][key]) == set(stats)
+                for stat, value in stats.items():
+                    assert ours[e][key][stat].shape == value.shape, (e, key, stat)
+                    np.testing.assert_array_equal(
+                        ours[e][key][stat], value, err_msg=f"episode {e} {key}/{stat}"
+                    )

@@ -558,6 +558,15 @@ def write_table_by_episode(table: pa.Table, path: Path) -> None:
             w.write_table(table.slice(start, stop - start))
 
 
+def stored_stats(stats: dict) -> dict[str, dict[str, np.ndarray]]:
+    """``{KEY: {STAT: array}}`` as ``stats_from_episode_rows`` reads it back from the episode
+    table: each array flattened and through Python numbers (float32 values as float64)."""
+    return {
+        key: {stat: np.asarray(np.asarray(value).reshape(-1).tolist()) for stat, value in v.items()}
+        for key, v in stats.items()
+    }
+
+
 def _flat_stats(stats: dict) -> dict[str, list]:
     """``{"stats/KEY/STAT": list}`` of ``{KEY: {STAT: array}}`` (lerobot's ``flatten_dict``)."""
     return {
@@ -585,6 +594,9 @@ def write_frames_dataset(
         where ``first`` = (E, F): a shard numbered where it goes in a merged output.
     episodes: per episode ``{"tasks": [str], "length": int}``, in order.
     episode_stats: per episode ``{key: {stat: array}}`` from lerobot's ``compute_episode_stats``.
+
+    meta/stats.json aggregates the episode stats as the episode table stores them
+    (``stored_stats``): what a merge would compute from the shard's episode rows.
     """
     import pandas as pd
 
@@ -601,6 +613,7 @@ def write_frames_dataset(
         {"task_index": list(tasks)}, index=pd.Index(list(tasks.values()), name="task")
     )
     tasks_frame.to_parquet(root / TASKS_PATH)
+    episode_stats = [stored_stats(s) for s in episode_stats]
     rows, start = [], first[1]
     for index, (episode, stats) in enumerate(zip(episodes, episode_stats, strict=True)):
         row = {
@@ -621,11 +634,13 @@ def write_frames_dataset(
 
 
 def write_stats(root: Path, stats: dict) -> None:
-    """``meta/stats.json`` of ``{KEY: {STAT: array}}``, as lerobot's ``write_stats`` writes it."""
+    """``meta/stats.json`` of ``{KEY: {STAT: array}}``, as lerobot's ``write_stats`` writes it,
+    keys sorted (lerobot's ``aggregate_stats`` orders them as a set does, differently in every
+    process), so that the same stats give the same file."""
     serial = {k: {s: np.asarray(v).tolist() for s, v in vs.items()} for k, vs in stats.items()}
     path = Path(root) / STATS_PATH
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(serial, indent=4, ensure_ascii=False))
+    path.write_text(json.dumps(serial, indent=4, ensure_ascii=False, sort_keys=True))
 
 
 def read_video_frames(

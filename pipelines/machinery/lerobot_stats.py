@@ -156,3 +156,127 @@ def compute_episode_stats(episode_data: dict, features: dict) -> dict:
 def aggregate_stats(stats_list: list[dict]) -> dict:
     """lerobot's ``aggregate_stats`` over per-episode (or per-shard) stats."""
     return compute_stats().aggregate_stats(stats_list)
+
+
+def compute_episodes_stats(
+    columns: dict[str, np.ndarray], lengths: list[int], features: dict
+) -> list[dict]:
+    """``compute_episode_stats`` of each of several episodes laid end to end, with the same
+    results, computed for all of them at once.
+
+    columns: per feature, (N,) or (N, d) with N = sum(lengths), episode after episode.
+    lengths: (E,) frames per episode. features: info.json's features (for their dtypes).
+    Returns E dicts ``{feature: {stat: array}}`` as ``compute_episode_stats`` returns them.
+    A column with NaN or inf, or an episode of one frame, goes through
+    ``compute_episode_stats`` itself."""
+    bounds = np.concatenate(([0], np.cumsum(lengths, dtype=np.int64)))
+    out: list[dict] = [{} for _ in lengths]
+    for key, values in columns.items():
+        if features[key]["dtype"] in ("string", "language"):
+            continue
+        stats = _column_episodes_stats(values, bounds) if min(lengths, default=0) > 1 else None
+        for e, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+            if stats is None:
+                own = compute_episode_stats({key: values[start:stop]}, {key: features[key]})
+                out[e][key] = own[key]
+            else:
+                out[e][key] = {stat: array[e] for stat, array in stats.items()}
+    return out
+
+
+def _column_episodes_stats(values: np.ndarray, bounds: np.ndarray) -> dict | None:
+    """lerobot's ``get_feature_stats(axis=0)`` of each episode ``values[bounds[e]:bounds[e+1]]``
+    (every episode ≥ 2 frames): ``{stat: (E, d)}`` ((E, 1) for a (N,) column; count (E, 1)),
+    or None where the shortcut cannot promise lerobot's numbers (NaN, inf, a bin step that
+    underflows). Same arithmetic as ``RunningQuantileStats`` after one update: its mean is
+    np.mean of the episode, its bin edges np.linspace(min - 1e-10, max + 1e-10, 5001)."""
+    flat = values.reshape(len(values), -1)
+    flat = flat.astype(np.result_type(flat.dtype, np.float32), copy=False)
+    if not np.isfinite(flat).all():
+        return None
+    starts, lengths = bounds[:-1], np.diff(bounds)
+    segments = list(zip(starts, bounds[1:], strict=True))
+    squares = flat**2
+    mean = np.stack([np.mean(flat[a:b], axis=0) for a, b in segments])
+    mean_of_squares = np.stack([np.mean(squares[a:b], axis=0) for a, b in segments])
+    low = np.minimum.reduceat(flat, starts, axis=0) - 1e-10
+    high = np.maximum.reduceat(flat, starts, axis=0) + 1e-10
+    edges = _LinspaceEdges(low, high, _BINS)
+    if edges.underflows:
+        return None
+    episode = np.repeat(np.arange(len(starts)), lengths)
+    bins = edges.bins_of(flat, episode)
+    if bins is None:
+        return None
+    stats = {
+        "min": np.minimum.reduceat(flat, starts, axis=0),
+        "max": np.maximum.reduceat(flat, starts, axis=0),
+        "mean": mean,
+        "std": np.sqrt(np.maximum(0, mean_of_squares - mean**2)),
+        "count": lengths.reshape(-1, 1),
+    }
+    keyed = np.sort(episode[:, None] * _BINS + bins, axis=0)  # bins sorted within episodes
+    for q in _QUANTILES:
+        stats[f"q{int(q * 100):02d}"] = _episodes_quantile(keyed, starts, lengths, edges, q)
+    return stats
+
+
+_BINS = 5000  # RunningQuantileStats' num_quantile_bins
+_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot's DEFAULT_QUANTILES
+
+
+class _LinspaceEdges:
+    """Bin edge j (0..B) of each episode and dimension, as ``np.linspace(low, high, B + 1)``
+    computes it (edge j = j * step + low with step = (high - low) / B, the last = high),
+    without building the (B + 1)-long arrays. low, high: (E, d)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, bins: int) -> None:
+        self.low, self.high, self.bins = low, high, bins
+        delta = high - low
+        self.step = delta / bins
+        self.underflows = bool(((self.step == 0) & (delta != 0)).any())
+
+    def at(self, j: np.ndarray, episode: np.ndarray, dims: np.ndarray) -> np.ndarray:
+        low, step = self.low[episode, dims], self.step[episode, dims]
+        inner = j.astype(low.dtype) * step + low
+        return np.where(j == self.bins, self.high[episode, dims], inner)
+
+    def bins_of(self, flat: np.ndarray, episode: np.ndarray) -> np.ndarray | None:
+        """The bin np.histogram counts each sample in (the last edge j with edge <= value,
+        at most B - 1), (N, d); None if the estimate did not settle."""
+        rows, dims = np.broadcast_arrays(episode[:, None], np.arange(flat.shape[1]))
+        step, low = self.step[rows, dims], self.low[rows, dims]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            guess = np.floor((flat - low) / np.where(step > 0, step, 1))
+        j = np.where(step > 0, np.clip(guess, 0, self.bins), self.bins).astype(np.int64)
+        for _ in range(3):
+            j -= self.at(j, rows, dims) > flat
+            j += (j < self.bins) & (self.at(np.minimum(j + 1, self.bins), rows, dims) <= flat)
+        above = (j == self.bins) | (self.at(np.minimum(j + 1, self.bins), rows, dims) > flat)
+        if not (above & (self.at(j, rows, dims) <= flat)).all():
+            return None
+        return np.minimum(j, self.bins - 1)
+
+
+def _episodes_quantile(
+    keyed: np.ndarray, starts: np.ndarray, lengths: np.ndarray, edges: _LinspaceEdges, q: float
+) -> np.ndarray:
+    """Quantile ``q`` of each episode and dimension, (E, d), as lerobot's
+    ``_compute_single_quantile`` reads it from the histogram: its bin is that of the
+    ceil(q * n)-th smallest sample, interpolated by the share of the bin's samples below the
+    target count. keyed: (N, d) episode * B + bin, sorted per column."""
+    target = q * lengths.astype(np.float64)  # (E,), q * count as lerobot computes it
+    episode = np.arange(len(starts))
+    keys = keyed[starts + np.ceil(target).astype(np.int64) - 1]  # (E, d)
+    idx = keys - episode[:, None] * edges.bins
+    before = np.empty(keys.shape, np.float64)
+    in_bin = np.empty(keys.shape, np.float64)
+    for i in range(keys.shape[1]):
+        left = np.searchsorted(keyed[:, i], keys[:, i], side="left")
+        before[:, i] = left - starts
+        in_bin[:, i] = np.searchsorted(keyed[:, i], keys[:, i], side="right") - left
+    fraction = (target[:, None] - before) / in_bin
+    rows, dims = np.broadcast_arrays(episode[:, None], np.arange(keys.shape[1]))
+    low = edges.at(idx, rows, dims)
+    inside = low + fraction * (edges.at(idx + 1, rows, dims) - low)
+    return np.where(idx == 0, edges.low, inside)

@@ -39,10 +39,10 @@ from demoforge.pipelines.machinery.dataset_io import (
 from demoforge.pipelines.machinery.extras import episode_dir
 
 
-def merge_frame_shards(shard_roots: list[Path], out: Path) -> None:
+def merge_frame_shards(shard_roots: list[Path], out: Path, shard_stats: bool = False) -> None:
     """Merge the v3.0 shard datasets at ``shard_roots`` (in order) into ``out``: a
     ``FrameShardMerger`` fed every shard, then finished."""
-    merger = FrameShardMerger(Path(out))
+    merger = FrameShardMerger(Path(out), shard_stats)
     for root in shard_roots:
         merger.add(Path(root))
     merger.finish()
@@ -61,10 +61,15 @@ class FrameShardMerger:
 
     Done here with pyarrow rather than by ``aggregate_datasets`` itself, which loads every
     shard's metadata through HF ``datasets`` (about 1.5 s per shard, measured): with 64
-    shards that is most of a 100k-frame run."""
+    shards that is most of a 100k-frame run.
 
-    def __init__(self, out: Path) -> None:
+    ``shard_stats``: the shards' meta/stats.json aggregate their episode rows as stored
+    (``write_frames_dataset`` writes them so), so a shard merged in place, whose rows keep
+    their numbers, brings its stats.json instead of being aggregated again."""
+
+    def __init__(self, out: Path, shard_stats: bool = False) -> None:
         self.out = Path(out)
+        self.use_shard_stats = shard_stats
         self.info: dict | None = None
         self.tasks: list[str] = []
         self.episodes_tables: list[pa.Table] = []
@@ -97,9 +102,18 @@ class FrameShardMerger:
             data_map[_chunk_file(path)] = (chunk, file)
             state["data_file"] += 1
         video_map = _move_videos(root, info, self.out, state)
-        episodes = _offset_episodes(meta, shift, task_map, self.tasks, data_map, video_map)
+        if in_place and not video_map:
+            episodes = _relocated_episodes(meta, data_map)
+        else:
+            episodes = _offset_episodes(meta, shift, task_map, self.tasks, data_map, video_map)
         self.episodes_tables.append(episodes)
-        self.shard_stats.append(aggregate_stats(stats_from_episode_rows(episodes)))
+        if in_place and self.use_shard_stats:
+            stats = {
+                k: {s: np.asarray(v) for s, v in vs.items()} for k, vs in read_stats(root).items()
+            }
+        else:
+            stats = aggregate_stats(stats_from_episode_rows(episodes))
+        self.shard_stats.append(stats)
         state["episodes"] += info["total_episodes"]
         state["frames"] += info["total_frames"]
 
@@ -199,6 +213,23 @@ def _move_videos(root: Path, info: dict, out: Path, state: dict) -> dict:
             mapping[(key, *_chunk_file(path))] = (chunk, file)
             state["video_file"][key] = index + 1
     return mapping
+
+
+def _relocated_episodes(meta: pa.Table, data_map: dict) -> pa.Table:
+    """The episode rows of a shard merged in place (numbers, tasks and stats kept; no
+    videos): only their data file and meta/episodes file indices change."""
+    chunks, files = (meta[c].to_numpy() for c in ("data/chunk_index", "data/file_index"))
+    moved = np.array([data_map[(c, f)] for c, f in zip(chunks, files, strict=True)]).reshape(-1, 2)
+    updates = {
+        "data/chunk_index": moved[:, 0],
+        "data/file_index": moved[:, 1],
+        "meta/episodes/chunk_index": np.zeros(meta.num_rows, np.int64),
+        "meta/episodes/file_index": np.zeros(meta.num_rows, np.int64),
+    }
+    for name, values in updates.items():
+        position = meta.column_names.index(name)
+        meta = meta.set_column(position, name, pa.array(values, meta.schema.field(name).type))
+    return meta
 
 
 def _offset_episodes(
