@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from demoforge.cache import BoundedCache
@@ -42,6 +41,7 @@ from demoforge.pipelines.machinery.dataset_io import (
     DatasetView,
     files_digest,
     fingerprint_dataset,
+    list_values,
     open_dataset,
     v3_info,
     write_frames_dataset,
@@ -164,12 +164,8 @@ def _numpy(column: pa.ChunkedArray) -> np.ndarray:
     array = column.combine_chunks()
     if not (pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type)):
         return array.to_numpy(zero_copy_only=False).reshape(-1, 1)
-    lengths = pc.list_value_length(array)
-    if array.null_count or pc.min(lengths).as_py() != pc.max(lengths).as_py():
-        return np.asarray(array.to_pylist())
-    values = pc.list_flatten(array).to_numpy(zero_copy_only=False)
-    kind = {"f": np.float64, "i": np.int64, "u": np.int64}.get(values.dtype.kind, values.dtype)
-    return values.astype(kind).reshape(len(array), -1)  # the dtypes np.asarray(to_pylist()) gives
+    values = list_values(array)
+    return values if values is not None else np.asarray(array.to_pylist())
 
 
 def _arrow(values: np.ndarray, dtype: str = "float32") -> pa.Array:

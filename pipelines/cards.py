@@ -25,15 +25,34 @@ from demoforge.data_cards.card import (
 )
 from demoforge.errors import VideoDecodeError
 from demoforge.pipelines.machinery.atomic import write_text_atomic
-from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView, open_dataset
+from demoforge.pipelines.machinery.dataset_io import (
+    DatasetError,
+    DatasetView,
+    open_dataset,
+    read_parquet_file,
+)
 from demoforge.pipelines.machinery.extras import episode_dir
 
 
-def _read_table(path: Path) -> pa.Table:
+def _read_facts_columns(path: Path) -> tuple[pa.Schema, pa.Table]:
+    """The file's schema, and the columns whose values the facts need: the episode and frame
+    indices, the success flags and the variable-length lists (the others' shapes are in
+    their types)."""
+    wanted = {"episode_index", "frame_index", *(key for _, key, _ in SUCCESS_SOURCES)}
     try:
-        return pq.read_table(path)
+        schema = pq.read_schema(path)
+        columns = [f.name for f in schema if f.name in wanted or pa.types.is_list(f.type)]
+        return schema, read_parquet_file(path, columns)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(f"{path}: cannot read parquet: {exc}") from exc
+
+
+def _type_shape(column_type: pa.DataType) -> tuple[int, ...] | None:
+    """(L,) of a fixed-size list type, (1,) of a number or bool, None for anything else."""
+    if pa.types.is_fixed_size_list(column_type):
+        return (column_type.list_size,)
+    numeric = pa.types.is_integer(column_type) or pa.types.is_floating(column_type)
+    return (1,) if numeric or pa.types.is_boolean(column_type) else None
 
 
 def _column_shape(column: pa.ChunkedArray) -> tuple[int, ...] | None:
@@ -135,15 +154,17 @@ def read_data_facts(root: Path) -> DataFacts:
     column_dtypes: dict[str, set] = {}
     last: dict[str, dict[int, tuple[int, object]]] = {key: {} for _, key, _ in SUCCESS_SOURCES}
     for path in files:
-        table = _read_table(path)
+        schema, table = _read_facts_columns(path)
         for column in ("episode_index", "frame_index"):
             if column not in table.column_names:
                 raise DatasetError(f"{path}: no {column} column")
         episodes.update(pc.unique(table["episode_index"]).to_pylist())
         frames += table.num_rows
-        for key in table.column_names:
-            column_shapes.setdefault(key, set()).add(_column_shape(table[key]))
-            column_dtypes.setdefault(key, set()).add(_column_dtype(table.schema.field(key).type))
+        for field in schema:
+            read = field.name in table.column_names
+            shape = _column_shape(table[field.name]) if read else _type_shape(field.type)
+            column_shapes.setdefault(field.name, set()).add(shape)
+            column_dtypes.setdefault(field.name, set()).add(_column_dtype(field.type))
         for _, key, _ in SUCCESS_SOURCES:
             _update_last_frames(last[key], table, key)
     shapes: dict[str, tuple[int, ...]] = {}

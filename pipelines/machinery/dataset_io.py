@@ -16,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from demoforge.cache import BoundedCache
 from demoforge.errors import DemoforgeError, VideoDecodeError
 from demoforge.extractors.state_layout import ElementNames, element_names
 from demoforge.pipelines.machinery.extras import (
@@ -74,11 +76,17 @@ class EpisodeRecord:
     videos: dict[str, tuple[Path, float, float]] = field(default_factory=dict)
 
 
+def read_parquet_file(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """One parquet file's table (``columns`` of it): ``pq.read_table`` without its dataset
+    discovery, which costs more than reading a small metadata file."""
+    return pq.ParquetFile(path).read(columns=columns)
+
+
 def _read_parquet(path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
     if not path.exists():
         raise DatasetError(f"{path}: {what}: file is missing")
     try:
-        return pq.read_table(path, columns=columns)
+        return read_parquet_file(path, columns)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(f"{path}: {what}: cannot read parquet: {exc}") from exc
 
@@ -310,11 +318,11 @@ class DatasetView:
         ``stats/FEATURE/STAT`` columns of a v3.0 episode table; empty for v2.1."""
         if not self.version.startswith("v3"):
             return {}
-        wanted = sorted(set(episodes))
-        tables = [
-            pq.read_table(p, filters=[("episode_index", "in", wanted)])
-            for p in episode_meta_files(self.root)
-        ]
+        wanted = pa.array(sorted(set(episodes)), pa.int64())
+        tables = []
+        for path in episode_meta_files(self.root):
+            rows = parquet_file(path).read()
+            tables.append(rows.filter(pc.is_in(rows["episode_index"], wanted)))
         table = pa.concat_tables(tables, promote_options="permissive")
         indices = table["episode_index"].to_pylist()
         return dict(zip(indices, stats_from_episode_rows(table), strict=True))
@@ -427,12 +435,24 @@ def files_digest(paths: Iterable[Path]) -> str:
     return digest.hexdigest()[:16]
 
 
+_FOOTERS: BoundedCache[tuple, pq.FileMetaData] = BoundedCache(8)
+
+
+def parquet_file(path: Path) -> pq.ParquetFile:
+    """``pq.ParquetFile(path)`` with its footer parsed once per process while the file keeps
+    its size and mtime: a lerobot data file's footer describes one row group per episode
+    (1.7 MB for 1,616 episodes), and every shard of a run opens the same files."""
+    status = Path(path).stat()
+    key = (str(Path(path).resolve()), status.st_size, status.st_mtime_ns)
+    return pq.ParquetFile(path, metadata=_FOOTERS.get(key, lambda: pq.read_metadata(path)))
+
+
 def read_row_groups_of(path: Path, episodes: list[int]) -> pa.Table:
     """The row groups of the parquet file at ``path`` that may hold rows of ``episodes``,
     judged by each group's ``episode_index`` min/max statistics (a group without them is
     read). A superset of those episodes' rows: callers select by ``episode_index``. A
     dataset filter would do the same, at several times the cost per call."""
-    file = pq.ParquetFile(path)
+    file = parquet_file(path)
     meta = file.metadata
     leaf = next(
         (i for i in range(meta.num_columns) if meta.schema.column(i).path == "episode_index"),
@@ -457,7 +477,7 @@ def stats_from_episode_rows(episodes: pa.Table) -> list[dict[str, dict[str, np.n
     """Per-episode ``{feature: {stat: array}}`` from the ``stats/FEATURE/STAT`` columns of an
     episode metadata table, one per row, as lerobot's ``aggregate_stats`` takes them."""
     columns = [c for c in episodes.column_names if c.startswith(EPISODE_STATS_PREFIX)]
-    values = {c: episodes[c].to_pylist() for c in columns}
+    values = {c: _row_arrays(episodes[c]) for c in columns}
     out = []
     for i in range(episodes.num_rows):
         stats: dict[str, dict[str, np.ndarray]] = {}
@@ -468,6 +488,31 @@ def stats_from_episode_rows(episodes: pa.Table) -> list[dict[str, dict[str, np.n
             stats.setdefault(feature, {})[stat] = np.asarray(values[column][i])
         out.append(stats)
     return out
+
+
+def _row_arrays(column: pa.ChunkedArray) -> list:
+    """A list column's rows as arrays (what ``np.asarray`` makes of each row's Python list),
+    None for a null row."""
+    values = list_values(column)
+    return list(values) if values is not None else column.to_pylist()
+
+
+def list_values(column: pa.ChunkedArray | pa.Array) -> np.ndarray | None:
+    """A list column as (N, L), with the dtype ``np.asarray(column.to_pylist())`` would give
+    (float64, int64 or bool), in one conversion; None when a row is null, the rows' lengths
+    differ or the values are not numbers."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    listed = pa.types.is_list(array.type) or pa.types.is_fixed_size_list(array.type)
+    if not listed or array.null_count or not len(array):
+        return None
+    lengths = pc.list_value_length(array)
+    if pc.min(lengths).as_py() != pc.max(lengths).as_py():
+        return None
+    values = pc.list_flatten(array).to_numpy(zero_copy_only=False)
+    as_python = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
+    if values.dtype.kind not in as_python:
+        return None
+    return values.astype(as_python[values.dtype.kind]).reshape(len(array), -1)
 
 
 def open_dataset(root: Path | str) -> DatasetView:

@@ -28,6 +28,7 @@ from demoforge.pipelines.machinery.dataset_io import (
     episode_meta_files,
     read_info,
     read_jsonl,
+    read_parquet_file,
     read_stats,
     read_tasks,
     stats_from_episode_rows,
@@ -85,7 +86,7 @@ class FrameShardMerger:
         own_tasks = [t for _, t in sorted(read_tasks(root).items())]
         self.tasks += [t for t in dict.fromkeys(own_tasks) if t not in self.tasks]
         task_map = _task_map(own_tasks, self.tasks)
-        meta = pa.concat_tables([pq.read_table(p) for p in episode_meta_files(root)])
+        meta = pa.concat_tables([read_parquet_file(p) for p in episode_meta_files(root)])
         shift = _shift(meta, state)
         in_place = shift == (0, 0) and np.array_equal(task_map, np.arange(len(task_map)))
         data_map = {}
