@@ -131,12 +131,19 @@ def kinematic_text(xml: str, keep: str = "handle") -> str:
     xml = _TEXTURE_TAG.sub("", xml)
 
     def geom(match: re.Match) -> str:
-        attributes = _attributes(match.group(0))
+        tag = match.group(0)
+        if "mesh" not in tag:  # most geoms are primitives: no attributes to parse
+            return tag
+        attributes = _attributes(tag)
         is_mesh = attributes.get("type") == "mesh" or "mesh" in attributes
-        return "" if is_mesh and keep not in attributes.get("name", "").lower() else match.group(0)
+        return "" if is_mesh and keep not in attributes.get("name", "").lower() else tag
 
     xml = _GEOM_TAG.sub(geom, xml)
-    used = {_attributes(m.group(0)).get("mesh") for m in _OPEN_GEOM_TAG.finditer(xml)}
+    used = {
+        _attributes(m.group(0)).get("mesh")
+        for m in _OPEN_GEOM_TAG.finditer(xml)
+        if "mesh" in m.group(0)
+    }
 
     def mesh(match: re.Match) -> str:
         attributes = _attributes(match.group(0))

@@ -509,10 +509,9 @@ def list_values(column: pa.ChunkedArray | pa.Array) -> np.ndarray | None:
     if pc.min(lengths).as_py() != pc.max(lengths).as_py():
         return None
     values = pc.list_flatten(array).to_numpy(zero_copy_only=False)
-    as_python = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
-    if values.dtype.kind not in as_python:
+    if values.dtype.kind not in _PYTHON_DTYPES:
         return None
-    return values.astype(as_python[values.dtype.kind]).reshape(len(array), -1)
+    return _as_python(values).reshape(len(array), -1)
 
 
 def open_dataset(root: Path | str) -> DatasetView:
@@ -606,10 +605,17 @@ def write_table_by_episode(table: pa.Table, path: Path) -> None:
 def stored_stats(stats: dict) -> dict[str, dict[str, np.ndarray]]:
     """``{KEY: {STAT: array}}`` as ``stats_from_episode_rows`` reads it back from the episode
     table: each array flattened and through Python numbers (float32 values as float64)."""
-    return {
-        key: {stat: np.asarray(np.asarray(value).reshape(-1).tolist()) for stat, value in v.items()}
-        for key, v in stats.items()
-    }
+    return {key: {stat: _as_python(value) for stat, value in v.items()} for key, v in stats.items()}
+
+
+_PYTHON_DTYPES = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
+
+
+def _as_python(value: np.ndarray) -> np.ndarray:
+    """``np.asarray(np.asarray(value).reshape(-1).tolist())`` without the Python numbers:
+    floats become float64, integers int64 (exact conversions)."""
+    value = np.asarray(value).reshape(-1)
+    return value.astype(_PYTHON_DTYPES.get(value.dtype.kind, value.dtype))
 
 
 def _flat_stats(stats: dict) -> dict[str, list]:
