@@ -11,6 +11,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from demoforge.cache import BoundedCache
 from demoforge.extractors.alignment import (
     REPRODUCE_LIMIT_M,
     RULE_GIVEN,
@@ -18,7 +19,14 @@ from demoforge.extractors.alignment import (
     choose_alignment,
     frame_rows,
 )
-from demoforge.extractors.doors import HANDLE_POINTS, Door, discover_doors, find_eef, frame_body
+from demoforge.extractors.doors import (
+    HANDLE_POINTS,
+    Door,
+    Frame,
+    discover_doors,
+    find_eef,
+    frame_body,
+)
 from demoforge.extractors.handle_features import door_openness
 from demoforge.extractors.replay import StateError, check_states, trace_kinematics
 from demoforge.extractors.scene import load_model
@@ -151,6 +159,29 @@ def _fidelity(
     return float(distance[frame]), frame
 
 
+_STRUCTURES: BoundedCache[tuple, tuple] = BoundedCache(8)
+
+
+def model_structure(
+    model: mujoco.MjModel, overrides: Overrides
+) -> tuple[list[Door], Frame, list[int]]:
+    """The doors (``discover_doors``), end effector (``find_eef``) and finger bodies of
+    ``model``, found once per model object: episodes that share a model get the one the
+    model cache holds. The entry keeps its model, so that no other model takes its id while
+    it is cached."""
+    key = (id(model), overrides.door_joint, overrides.handle, overrides.handle_point, overrides.eef)
+
+    def find() -> tuple:
+        doors = discover_doors(
+            model, overrides.door_joint, overrides.handle, overrides.handle_point
+        )
+        eef = find_eef(model, overrides.eef)
+        return model, doors, eef, finger_bodies(model, frame_body(model, eef))
+
+    _, doors, eef, fingers = _STRUCTURES.get(key, find)
+    return list(doors), eef, fingers
+
+
 def episode_features(
     episode_index: int,
     model_path: Path,
@@ -178,9 +209,7 @@ def episode_features(
     check_states(states, model, where)
     if num_frames is None:
         num_frames = len(recorded_eef) if recorded_eef is not None else len(states)
-    doors = discover_doors(model, overrides.door_joint, overrides.handle, overrides.handle_point)
-    eef = find_eef(model, overrides.eef)
-    fingers = finger_bodies(model, frame_body(model, eef))
+    doors, eef, fingers = model_structure(model, overrides)
     trace = trace_kinematics(model, states, doors, eef, fingers)
     alignment = _alignment(trace.eef_pos, num_frames, recorded_eef, state_alignment, where)
     trace = trace.rows(frame_rows(len(states), num_frames, alignment.alignment))

@@ -129,3 +129,20 @@ def test_kinematic_text_keeps_an_unnamed_mesh_a_handle_geom_uses():
     text = kinematic_text(xml)
     assert "handle_bar.stl" in text and "panel.stl" not in text and "<texture" not in text
     assert 'name="door_handle"' in text and 'name="panel"' not in text
+
+
+def test_doors_are_found_once_per_model_object_and_per_override(door_dataset):
+    from demoforge.extractors.doors import discover_doors, find_eef
+    from demoforge.extractors.episode_features import Overrides, model_structure
+
+    path = open_dataset(door_dataset).extras(0).model_path
+    model = load_model(path, cache=ModelCache(size=2))
+    doors, eef, fingers = model_structure(model, Overrides())
+    again = model_structure(model, Overrides())
+    assert again[0] == doors and again[0] is not doors  # a copy of the cached list
+    assert doors == discover_doors(model) and eef == find_eef(model) and fingers
+    joint = doors[0].joint_name
+    overridden = model_structure(model, Overrides(door_joint=joint, handle_point="body"))
+    assert overridden[0] == discover_doors(model, joint, None, "body")
+    other = load_model(path, cache=None)  # the same XML, another model object
+    assert model_structure(other, Overrides())[0] == doors
