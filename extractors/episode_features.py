@@ -159,7 +159,7 @@ def _fidelity(
     return float(distance[frame]), frame
 
 
-_STRUCTURES: BoundedCache[tuple, tuple] = BoundedCache(8)
+_STRUCTURES: BoundedCache[tuple, tuple] = BoundedCache(32)  # as many as MODEL_CACHE holds
 
 
 def model_structure(

@@ -244,7 +244,6 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     features, named = named_features(view, info["features"])
     features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
     state_names = view.feature_names("observation.state")
-    source_stats = view.episodes_stats(shard.items)
     tables, episodes, records, docs = [], [], [], {}
     changed = {"episode_index", "index"}
     first = job.starts.get(shard.index, (0, 0))  # (episode_index, index) in the output
@@ -268,8 +267,10 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
         tables.append(table)
         start += len(table)
     frames_table = pa.concat_tables(tables, promote_options="permissive")
-    sources = [source_stats.get(e, {}) for e in sorted(shard.items)]
     lengths = [e["length"] for e in episodes]
+    copied = [k for k in frames_table.column_names if k not in changed]
+    source_stats = view.episodes_stats(shard.items, copied)
+    sources = [source_stats.get(e, {}) for e in sorted(shard.items)]
     stats = _episodes_stats(frames_table, lengths, features, sources, changed)
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats, first)

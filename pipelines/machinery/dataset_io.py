@@ -313,15 +313,26 @@ class DatasetView:
                 out[index] = rows
         return out
 
-    def episodes_stats(self, episodes: Iterable[int]) -> dict[int, dict[str, dict]]:
-        """lerobot's per-episode stats (``{feature: {stat: array}}``) of ``episodes`` from the
-        ``stats/FEATURE/STAT`` columns of a v3.0 episode table; empty for v2.1."""
+    def episodes_stats(
+        self, episodes: Iterable[int], features: Iterable[str] | None = None
+    ) -> dict[int, dict[str, dict]]:
+        """lerobot's per-episode stats (``{feature: {stat: array}}``) of ``episodes`` (of
+        ``features``; None: all) from the ``stats/FEATURE/STAT`` columns of a v3.0 episode
+        table; empty for v2.1. Only those columns are read."""
         if not self.version.startswith("v3"):
             return {}
         wanted = pa.array(sorted(set(episodes)), pa.int64())
+        keep = None if features is None else {f"{EPISODE_STATS_PREFIX}{f}/" for f in features}
         tables = []
         for path in episode_meta_files(self.root):
-            rows = parquet_file(path).read()
+            file = parquet_file(path)
+            columns = [
+                c
+                for c in file.schema_arrow.names
+                if c == "episode_index"
+                or (c.startswith(EPISODE_STATS_PREFIX) and (keep is None or _stat_of(c, keep)))
+            ]
+            rows = file.read(columns=columns)
             tables.append(rows.filter(pc.is_in(rows["episode_index"], wanted)))
         table = pa.concat_tables(tables, promote_options="permissive")
         indices = table["episode_index"].to_pylist()
@@ -471,6 +482,12 @@ def read_row_groups_of(path: Path, episodes: list[int]) -> pa.Table:
         if first < len(wanted) and wanted[first] <= stats.max:
             groups.append(g)
     return file.read_row_groups(groups)
+
+
+def _stat_of(column: str, prefixes: set[str]) -> bool:
+    """Whether ``stats/FEATURE/STAT`` is a stat of one of the features ``prefixes`` name
+    (``stats/FEATURE/``)."""
+    return column[: column.rindex("/") + 1] in prefixes
 
 
 def stats_from_episode_rows(episodes: pa.Table) -> list[dict[str, dict[str, np.ndarray]]]:
