@@ -105,10 +105,7 @@ def kinematic_xml(xml: str, keep: str = "handle") -> str:
 
 def read_model_xml(path: Path) -> str:
     """The text of ``model.xml`` or ``model.xml.gz``."""
-    if path.suffix == ".gz":
-        with gzip.open(path, "rt", encoding="utf-8") as f:
-            return f.read()
-    return path.read_text(encoding="utf-8")
+    return model_text(Path(path).read_bytes(), path)
 
 
 _TEXTURE_TAG = re.compile(r"<texture\b[^>]*/>")
@@ -208,16 +205,40 @@ def compile_model(
 class ModelCache:
     """Compiled models by the blake2b digest of their XML text (plus the asset roots and the
     kinematic flag), least recently used dropped beyond ``size`` entries. A cached ``MjModel``
-    is shared: callers must not write to it (replay only reads it)."""
+    is shared: callers must not write to it (replay only reads it).
+
+    ``get_file`` also remembers which text each model file's bytes hold, so that the copies
+    of one file (episodes that share a model) are neither decompressed nor hashed as text
+    again; files that differ only in their gzip header still meet at the text."""
 
     def __init__(self, size: int = 32) -> None:
         self.cache: BoundedCache[str, mujoco.MjModel] = BoundedCache(size)
+        self.texts: BoundedCache[str, str] = BoundedCache(4 * size)  # file digest -> text's
 
     def get(
         self, xml: str, path: Path, roots: dict[str, Path] | None, kinematic: bool
     ) -> mujoco.MjModel:
-        key = digest(xml.encode(), sorted((roots or {}).items()), kinematic)
+        key = self._key(digest(xml.encode()), roots, kinematic)
         return self.cache.get(key, lambda: compile_model(xml, path, roots, kinematic))
+
+    def get_file(
+        self, raw: bytes, path: Path, roots: dict[str, Path] | None, kinematic: bool
+    ) -> mujoco.MjModel:
+        """The model of the file at ``path`` whose bytes are ``raw`` (see ``model_text``)."""
+        file_digest = digest(raw)
+        if file_digest in self.texts:
+            key = self._key(self.texts[file_digest], roots, kinematic)
+            if key in self.cache:
+                return self.cache.get(
+                    key, lambda: compile_model(model_text(raw, path), path, roots, kinematic)
+                )
+        xml = model_text(raw, path)
+        self.texts.get(file_digest, lambda: digest(xml.encode()))
+        return self.get(xml, path, roots, kinematic)
+
+    @staticmethod
+    def _key(text_digest: str, roots: dict[str, Path] | None, kinematic: bool) -> str:
+        return digest(text_digest, sorted((roots or {}).items()), kinematic)
 
     @property
     def hits(self) -> int:
@@ -233,6 +254,7 @@ class ModelCache:
 
     def clear(self) -> None:
         self.cache.clear()
+        self.texts.clear()
 
 
 MODEL_CACHE = ModelCache()  # per process: each worker keeps its own
@@ -251,12 +273,22 @@ def load_model(
     returns the model already compiled from the same XML, shared and read-only.
     """
     try:
-        xml = read_model_xml(path)
-    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
         raise SceneError(f"{path}: cannot read model XML: {exc}") from exc
     if cache is None:
-        return compile_model(xml, path, roots, kinematic)
-    return cache.get(xml, path, roots, kinematic)
+        return compile_model(model_text(raw, path), path, roots, kinematic)
+    return cache.get_file(raw, path, roots, kinematic)
+
+
+def model_text(raw: bytes, path: Path) -> str:
+    """The XML text of a model file's bytes ``raw`` (gzipped when ``path`` ends in .gz);
+    an error names the file."""
+    try:
+        text = (gzip.decompress(raw) if Path(path).suffix == ".gz" else raw).decode("utf-8")
+    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read model XML: {exc}") from exc
+    return text.replace("\r\n", "\n").replace("\r", "\n")  # as text mode reads it
 
 
 def load_model_reference(path: Path, roots: dict[str, Path] | None = None) -> mujoco.MjModel:

@@ -146,3 +146,25 @@ def test_doors_are_found_once_per_model_object_and_per_override(door_dataset):
     assert overridden[0] == discover_doors(model, joint, None, "body")
     other = load_model(path, cache=None)  # the same XML, another model object
     assert model_structure(other, Overrides())[0] == doors
+
+
+def test_copies_of_a_model_file_share_one_model_and_a_broken_copy_is_named(door_dataset, tmp_path):
+    import shutil
+
+    from demoforge.extractors.scene import SceneError
+
+    path = open_dataset(door_dataset).extras(0).model_path
+    cache = ModelCache(size=4)
+    first = load_model(path, cache=cache)
+    copy = shutil.copyfile(path, tmp_path / "copy.xml.gz")  # the same bytes
+    regzipped = tmp_path / "regzipped.xml.gz"  # the same text, another gzip header
+    with gzip.GzipFile(regzipped, "wb", mtime=12345) as f:
+        f.write(read_model_xml(path).encode())
+    assert regzipped.read_bytes() != path.read_bytes()
+    assert load_model(copy, cache=cache) is first
+    assert load_model(regzipped, cache=cache) is first
+    assert cache.misses == 1 and len(cache.texts) == 2
+    broken = tmp_path / "broken.xml.gz"
+    broken.write_bytes(path.read_bytes()[:-40])
+    with pytest.raises(SceneError, match="broken.xml.gz: cannot read model XML"):
+        load_model(broken, cache=cache)
