@@ -635,13 +635,47 @@ def _as_python(value: np.ndarray) -> np.ndarray:
     return value.astype(_PYTHON_DTYPES.get(value.dtype.kind, value.dtype))
 
 
-def _flat_stats(stats: dict) -> dict[str, list]:
-    """``{"stats/KEY/STAT": list}`` of ``{KEY: {STAT: array}}`` (lerobot's ``flatten_dict``)."""
-    return {
-        f"stats/{key}/{stat}": np.asarray(value).reshape(-1).tolist()
-        for key, values in stats.items()
-        for stat, value in values.items()
+def _episodes_table(
+    first: tuple[int, int], episodes: list[dict], episode_stats: list[dict]
+) -> pa.Table:
+    """A shard's meta/episodes rows (see ``write_frames_dataset``), as
+    ``pa.Table.from_pylist`` makes them of one dict per episode (its stats flattened to
+    ``stats/KEY/STAT`` lists, as lerobot's ``flatten_dict`` names them), built column-wise."""
+    lengths = np.array([e["length"] for e in episodes], dtype=np.int64)
+    starts = first[1] + np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64)
+    zeros = np.zeros(len(episodes), np.int64)
+    columns: dict[str, pa.Array | np.ndarray] = {
+        "episode_index": first[0] + np.arange(len(episodes), dtype=np.int64),
+        "tasks": pa.array([e["tasks"] for e in episodes]),
+        "length": lengths,
+        "data/chunk_index": zeros,
+        "data/file_index": zeros,
+        "dataset_from_index": starts,
+        "dataset_to_index": starts + lengths,
     }
+    flat = [
+        {
+            f"stats/{k}/{s}": np.asarray(v).reshape(-1)
+            for k, vs in stats.items()
+            for s, v in vs.items()
+        }
+        for stats in episode_stats
+    ]
+    own = list(flat[0]) if flat else []
+    later = dict.fromkeys(k for f in flat[1:] for k in f if k not in own)  # from_pylist's order
+    columns.update({k: _list_column([f.get(k) for f in flat]) for k in own})
+    columns.update({"meta/episodes/chunk_index": zeros, "meta/episodes/file_index": zeros})
+    columns.update({k: _list_column([f.get(k) for f in flat]) for k in later})
+    return pa.table({k: v if isinstance(v, pa.Array) else pa.array(v) for k, v in columns.items()})
+
+
+def _list_column(values: list[np.ndarray | None]) -> pa.Array:
+    """A list column of 1-d arrays (None: a null row), typed as pyarrow types Python lists."""
+    same = all(v is not None and len(v) == len(values[0]) for v in values)
+    if same and len({v.dtype for v in values}) == 1 and values[0].dtype.kind in "fib":
+        offsets = np.arange(len(values) + 1, dtype=np.int32) * len(values[0])
+        return pa.ListArray.from_arrays(pa.array(offsets), pa.array(np.concatenate(values)))
+    return pa.array([None if v is None else v.tolist() for v in values])
 
 
 def write_frames_dataset(
@@ -682,22 +716,9 @@ def write_frames_dataset(
     )
     tasks_frame.to_parquet(root / TASKS_PATH)
     episode_stats = [stored_stats(s) for s in episode_stats]
-    rows, start = [], first[1]
-    for index, (episode, stats) in enumerate(zip(episodes, episode_stats, strict=True)):
-        row = {
-            "episode_index": first[0] + index,
-            "tasks": episode["tasks"],
-            "length": episode["length"],
-        }
-        row.update({"data/chunk_index": 0, "data/file_index": 0})
-        row.update(dataset_from_index=start, dataset_to_index=start + episode["length"])
-        row.update(_flat_stats(stats))
-        row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
-        rows.append(row)
-        start += episode["length"]
     meta_path = root / EPISODES_DIR / "chunk-000" / "file-000.parquet"
     meta_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(rows), meta_path)
+    pq.write_table(_episodes_table(first, episodes, episode_stats), meta_path)
     write_stats(root, aggregate_stats(episode_stats))
 
 

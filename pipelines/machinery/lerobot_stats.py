@@ -244,18 +244,21 @@ class _LinspaceEdges:
     def bins_of(self, flat: np.ndarray, episode: np.ndarray) -> np.ndarray | None:
         """The bin np.histogram counts each sample in (the last edge j with edge <= value,
         at most B - 1), (N, d); None if the estimate did not settle."""
-        rows, dims = np.broadcast_arrays(episode[:, None], np.arange(flat.shape[1]))
-        step, low = self.step[rows, dims], self.low[rows, dims]
+        low, step, high = self.low[episode], self.step[episode], self.high[episode]
+
+        def edge(j: np.ndarray) -> np.ndarray:
+            return np.where(j == self.bins, high, j.astype(low.dtype) * step + low)
+
         with np.errstate(divide="ignore", invalid="ignore"):
             guess = np.floor((flat - low) / np.where(step > 0, step, 1))
         j = np.where(step > 0, np.clip(guess, 0, self.bins), self.bins).astype(np.int64)
-        for _ in range(3):
-            j -= self.at(j, rows, dims) > flat
-            j += (j < self.bins) & (self.at(np.minimum(j + 1, self.bins), rows, dims) <= flat)
-        above = (j == self.bins) | (self.at(np.minimum(j + 1, self.bins), rows, dims) > flat)
-        if not (above & (self.at(j, rows, dims) <= flat)).all():
-            return None
-        return np.minimum(j, self.bins - 1)
+        for _ in range(4):
+            below = edge(j) > flat
+            above = (j < self.bins) & (edge(np.minimum(j + 1, self.bins)) <= flat)
+            if not (below.any() or above.any()):
+                return np.minimum(j, self.bins - 1)
+            j += above.astype(np.int64) - below
+        return None
 
 
 def _episodes_quantile(
