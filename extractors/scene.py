@@ -109,6 +109,8 @@ def read_model_xml(path: Path) -> str:
 
 
 _TEXTURE_TAG = re.compile(r"<texture\b[^>]*/>")
+_MATERIAL_TAG = re.compile(r"<material\b[^>]*/>")
+_MATERIAL_ATTRIBUTE = re.compile(r'\smaterial\s*=\s*"[^"]*"')
 _GEOM_TAG = re.compile(r"<geom\b[^>]*?/>")
 _OPEN_GEOM_TAG = re.compile(r"<geom\b[^>]*>")
 _MESH_TAG = re.compile(r"<mesh\b[^>]*/>")
@@ -121,11 +123,14 @@ def _attributes(tag: str) -> dict[str, str]:
 
 def kinematic_text(xml: str, keep: str = "handle") -> str:
     """``xml`` with what ``kinematic_xml`` drops cut out of the text itself, no XML tree
-    built: every ``<texture/>``, every self-closing mesh geom (``type="mesh"`` or a ``mesh``
-    attribute) whose name lacks ``keep``, and every ``<mesh/>`` asset that no remaining geom
-    names (a mesh without a name is known by its file's stem, as MuJoCo knows it). A geom or
-    mesh written with children is kept, which only costs compile time."""
+    built: every ``<texture/>``, every ``<material/>`` and ``material="..."`` (looks only: a
+    fifth of the parse of a robosuite scene), every self-closing mesh geom (``type="mesh"`` or
+    a ``mesh`` attribute) whose name lacks ``keep``, and every ``<mesh/>`` asset that no
+    remaining geom names (a mesh without a name is known by its file's stem, as MuJoCo knows
+    it). A geom, material or mesh written with children is kept, which only costs compile
+    time."""
     xml = _TEXTURE_TAG.sub("", xml)
+    xml = _MATERIAL_ATTRIBUTE.sub("", _MATERIAL_TAG.sub("", xml))
 
     def geom(match: re.Match) -> str:
         tag = match.group(0)
@@ -154,9 +159,10 @@ def kinematic_spec(
     xml: str, keep: str = "handle", roots: dict[str, Path] | None = None
 ) -> mujoco.MjSpec:
     """The kinematic copy of ``xml`` as an ``MjSpec``: ``kinematic_text`` of it with asset
-    paths rewritten to ``roots``, parsed by MuJoCo, materials left without textures, masses and inertias bounded (bodies left without
-    geoms still compile). Same joints, qpos addresses, body, site and kept-geom frames as the
-    full model; no Python XML tree (``kinematic_xml``, the former route, took twice as long)."""
+    paths rewritten to ``roots``, parsed by MuJoCo, any material left (one written with
+    children) without textures, masses and inertias bounded (bodies left without geoms still
+    compile). Same joints, qpos addresses, body, site and kept-geom frames as the full model;
+    no Python XML tree (``kinematic_xml``, the former route, took twice as long)."""
     text, _ = rewrite_asset_paths(kinematic_text(xml, keep), roots, check=False)
     spec = mujoco.MjSpec.from_string(text)
     for material in spec.materials:

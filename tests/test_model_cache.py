@@ -122,12 +122,13 @@ def test_kinematic_text_drops_what_the_tree_route_drops(door_dataset):
 def test_kinematic_text_keeps_an_unnamed_mesh_a_handle_geom_uses():
     xml = (
         '<mujoco><asset><mesh file="/x/handle_bar.stl"/><mesh file="/x/panel.stl"/>'
-        '<texture name="t" file="/x/wood.png"/></asset><worldbody><body>'
-        '<geom name="door_handle" type="mesh" mesh="handle_bar"/>'
-        '<geom name="panel" mesh="panel"/></body></worldbody></mujoco>'
+        '<texture name="t" file="/x/wood.png"/><material name="wood" texture="t"/></asset>'
+        '<worldbody><body><geom name="door_handle" type="mesh" mesh="handle_bar" '
+        'material="wood"/><geom name="panel" mesh="panel"/></body></worldbody></mujoco>'
     )
     text = kinematic_text(xml)
     assert "handle_bar.stl" in text and "panel.stl" not in text and "<texture" not in text
+    assert "material" not in text  # neither the material nor what names it
     assert 'name="door_handle"' in text and 'name="panel"' not in text
 
 
