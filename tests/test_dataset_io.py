@@ -161,3 +161,26 @@ def test_row_groups_of_episodes_hold_what_a_filter_reads(tmp_path, statistics):
             assert got.num_rows == sum(min(5, len(episode) - 5 * g) for g in groups)
         else:
             assert got.num_rows == len(episode)
+
+
+def test_episode_frames_come_ordered_by_frame_from_a_shuffled_file(scratch):
+    import pyarrow as pa
+
+    from demoforge.pipelines.machinery.dataset_io import _by_episode_and_frame
+
+    view = open_dataset(scratch)
+    path = view.episode(0).data_path
+    table = pq.read_table(path)
+    pq.write_table(table.take(np.random.default_rng(0).permutation(table.num_rows)), path)
+    assert open_dataset(scratch).episodes_frames([0])[0].equals(table)
+    # episodes interleaved in one file, a frame twice: ordered, ties kept in file order
+    mixed = pa.table(
+        {
+            "episode_index": [3, 1, 3, 1, 1, 3],
+            "frame_index": [1, 1, 0, 0, 1, 2],
+            "row": [0, 1, 2, 3, 4, 5],
+        }
+    )
+    ordered = _by_episode_and_frame(mixed)
+    assert ordered["row"].to_pylist() == [3, 1, 4, 2, 0, 5]
+    assert _by_episode_and_frame(ordered) is ordered  # already ordered: left as it is

@@ -301,10 +301,11 @@ class DatasetView:
                 raise DatasetError(
                     f"{path}: episodes {indices}: cannot read parquet: {exc}"
                 ) from exc
+            table = _by_episode_and_frame(table)
             episode_column = table["episode_index"].to_numpy()
             for index in indices:
-                rows = table.filter(pa.array(episode_column == index))
-                rows = rows.sort_by([("frame_index", "ascending")])
+                start, stop = np.searchsorted(episode_column, [index, index + 1])
+                rows = table.slice(start, stop - start)
                 expected = self.episode(index).length
                 if rows.num_rows != expected:
                     raise DatasetError(
@@ -456,6 +457,16 @@ def parquet_file(path: Path) -> pq.ParquetFile:
     status = Path(path).stat()
     key = (str(Path(path).resolve()), status.st_size, status.st_mtime_ns)
     return pq.ParquetFile(path, metadata=_FOOTERS.get(key, lambda: pq.read_metadata(path)))
+
+
+def _by_episode_and_frame(table: pa.Table) -> pa.Table:
+    """``table`` ordered by (episode_index, frame_index), rows that tie in their file's order
+    (a stable sort; none when already so ordered, as lerobot writes them)."""
+    episode, frame = (table[c].to_numpy() for c in ("episode_index", "frame_index"))
+    step_episode, step_frame = np.diff(episode), np.diff(frame)
+    if ((step_episode > 0) | ((step_episode == 0) & (step_frame >= 0))).all():
+        return table
+    return table.sort_by([("episode_index", "ascending"), ("frame_index", "ascending")])
 
 
 def read_row_groups_of(path: Path, episodes: list[int]) -> pa.Table:
