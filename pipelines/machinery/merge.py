@@ -417,7 +417,8 @@ def copy_extras(view: DatasetView, out: Path, episodes: list[int], first: int = 
     for new, old in enumerate(episodes, start=first):
         source = episode_dir(view.extras_dir, old)
         if source.is_dir():
-            shutil.copytree(source, episode_dir(extras, new))
+            # contents only: the output's files are its own, not stamped as the input's
+            shutil.copytree(source, episode_dir(extras, new), copy_function=shutil.copyfile)
 
 
 LEROBOT_STATS = frozenset({"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"})
