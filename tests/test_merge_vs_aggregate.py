@@ -154,6 +154,9 @@ def test_shards_numbered_in_place_merge_as_shards_numbered_from_zero(tmp_path):
     assert ep_a.equals(ep_b)
     # the in-place shards' stats.json, taken as they are, equal stats aggregated again
     assert read_stats(tmp_path / "a") == read_stats(tmp_path / "b")
+    (in_place[1] / "meta" / "stats.json").unlink()  # a shard without one: its rows are read
+    merge_frame_shards(in_place, tmp_path / "d", shard_stats=True)
+    assert read_stats(tmp_path / "d") == read_stats(tmp_path / "a")
     assert data_files(tmp_path / "b")[1].read_bytes() == shard_bytes  # taken unchanged
     # a shard whose rows are not numbered as its episode metadata says is refused
     bad = _shard(tmp_path / "bad", (3, 12), 2)

@@ -199,9 +199,9 @@ def _column_episodes_stats(values: np.ndarray, bounds: np.ndarray) -> dict | Non
     squares = flat**2
     mean = np.stack([np.mean(flat[a:b], axis=0) for a, b in segments])
     mean_of_squares = np.stack([np.mean(squares[a:b], axis=0) for a, b in segments])
-    low = np.minimum.reduceat(flat, starts, axis=0) - 1e-10
-    high = np.maximum.reduceat(flat, starts, axis=0) + 1e-10
-    edges = _LinspaceEdges(low, high, _BINS)
+    low, high = np.minimum.reduceat(flat, starts, axis=0), np.maximum.reduceat(flat, starts, axis=0)
+    running = compute_stats().RunningQuantileStats()  # lerobot's bin count and quantiles
+    edges = _LinspaceEdges(low - 1e-10, high + 1e-10, running._num_quantile_bins)
     if edges.underflows:
         return None
     episode = np.repeat(np.arange(len(starts)), lengths)
@@ -209,20 +209,16 @@ def _column_episodes_stats(values: np.ndarray, bounds: np.ndarray) -> dict | Non
     if bins is None:
         return None
     stats = {
-        "min": np.minimum.reduceat(flat, starts, axis=0),
-        "max": np.maximum.reduceat(flat, starts, axis=0),
+        "min": low,
+        "max": high,
         "mean": mean,
         "std": np.sqrt(np.maximum(0, mean_of_squares - mean**2)),
         "count": lengths.reshape(-1, 1),
     }
-    keyed = np.sort(episode[:, None] * _BINS + bins, axis=0)  # bins sorted within episodes
-    for q in _QUANTILES:
-        stats[f"q{int(q * 100):02d}"] = _episodes_quantile(keyed, starts, lengths, edges, q)
+    keyed = np.sort(episode[:, None] * edges.bins + bins, axis=0)  # sorted within episodes
+    for q, key in zip(running._quantile_list, running._quantile_keys, strict=True):
+        stats[key] = _episodes_quantile(keyed, starts, lengths, edges, q)
     return stats
-
-
-_BINS = 5000  # RunningQuantileStats' num_quantile_bins
-_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot's DEFAULT_QUANTILES
 
 
 class _LinspaceEdges:

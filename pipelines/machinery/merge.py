@@ -108,11 +108,10 @@ class FrameShardMerger:
         else:
             episodes = _offset_episodes(meta, shift, task_map, self.tasks, data_map, video_map)
         self.episodes_tables.append(episodes)
-        if in_place and self.use_shard_stats:
-            stats = {
-                k: {s: np.asarray(v) for s, v in vs.items()} for k, vs in read_stats(root).items()
-            }
-        else:
+        stats = read_stats(root) if in_place and self.use_shard_stats else {}
+        if stats:
+            stats = {k: {s: np.asarray(v) for s, v in vs.items()} for k, vs in stats.items()}
+        else:  # shifted, renumbered tasks, or a shard without its stats.json
             stats = aggregate_stats(stats_from_episode_rows(episodes))
         self.shard_stats.append(stats)
         state["episodes"] += info["total_episodes"]
