@@ -230,17 +230,12 @@ class ModelCache:
     def get_file(
         self, raw: bytes, path: Path, roots: dict[str, Path] | None, kinematic: bool
     ) -> mujoco.MjModel:
-        """The model of the file at ``path`` whose bytes are ``raw`` (see ``model_text``)."""
-        file_digest = digest(raw)
-        if file_digest in self.texts:
-            key = self._key(self.texts[file_digest], roots, kinematic)
-            if key in self.cache:
-                return self.cache.get(
-                    key, lambda: compile_model(model_text(raw, path), path, roots, kinematic)
-                )
-        xml = model_text(raw, path)
-        self.texts.get(file_digest, lambda: digest(xml.encode()))
-        return self.get(xml, path, roots, kinematic)
+        """The model of the file at ``path`` whose bytes are ``raw`` (see ``model_text``); the
+        text is decoded only when this file's bytes or its model are not cached."""
+        text = functools.cache(lambda: model_text(raw, path))
+        text_digest = self.texts.get(digest(raw), lambda: digest(text().encode()))
+        key = self._key(text_digest, roots, kinematic)
+        return self.cache.get(key, lambda: compile_model(text(), path, roots, kinematic))
 
     @staticmethod
     def _key(text_digest: str, roots: dict[str, Path] | None, kinematic: bool) -> str:

@@ -39,9 +39,9 @@ from demoforge.pipelines.machinery.dataset_io import (
     SOURCE_STATS_PATH,
     DatasetError,
     DatasetView,
+    column_values,
     files_digest,
     fingerprint_dataset,
-    list_values,
     open_dataset,
     v3_info,
     write_frames_dataset,
@@ -159,15 +159,6 @@ def _view(root: Path) -> DatasetView:
     return _VIEWS.get(Path(root), lambda: open_dataset(root))
 
 
-def _numpy(column: pa.ChunkedArray) -> np.ndarray:
-    """A data column as (T, d) (fixed-size lists) or (T, 1) (scalars)."""
-    array = column.combine_chunks()
-    if not (pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type)):
-        return array.to_numpy(zero_copy_only=False).reshape(-1, 1)
-    values = list_values(array)
-    return values if values is not None else np.asarray(array.to_pylist())
-
-
 def _arrow(values: np.ndarray, dtype: str = "float32") -> pa.Array:
     """(T, d) values as lerobot stores them, in ``dtype`` (``float32`` or ``float64``):
     fixed-size lists, or a scalar column when d == 1."""
@@ -211,7 +202,7 @@ def new_columns(
     if job.cfg.concat_state:
         if "observation.state" not in frames.column_names:
             raise DatasetError("--concat-state: the dataset has no observation.state")
-        state = _numpy(frames["observation.state"])
+        state = column_values(frames["observation.state"])
         if state_names is None or len(state_names) != state.shape[1]:
             state_names = [f"state_{i}" for i in range(state.shape[1])]
         dtype = features["observation.state"]["dtype"]
@@ -307,7 +298,9 @@ def _episodes_stats(
     lack, copied otherwise."""
     numeric = [k for k in frames.column_names if features[k]["dtype"] not in ("string", "language")]
     todo = [k for k in numeric if k in changed or any(k not in s for s in sources)]
-    computed = compute_episodes_stats({k: _numpy(frames[k]) for k in todo}, lengths, features)
+    computed = compute_episodes_stats(
+        {k: column_values(frames[k]) for k in todo}, lengths, features
+    )
     out = []
     for own, source in zip(computed, sources, strict=True):
         stats = {k: own[k] for k in todo if k in changed or k not in source}

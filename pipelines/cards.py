@@ -29,7 +29,6 @@ from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
     open_dataset,
-    read_parquet_file,
 )
 from demoforge.pipelines.machinery.extras import episode_dir
 
@@ -40,9 +39,10 @@ def _read_facts_columns(path: Path) -> tuple[pa.Schema, pa.Table]:
     their types)."""
     wanted = {"episode_index", "frame_index", *(key for _, key, _ in SUCCESS_SOURCES)}
     try:
-        schema = pq.read_schema(path)
+        file = pq.ParquetFile(path)
+        schema = file.schema_arrow
         columns = [f.name for f in schema if f.name in wanted or pa.types.is_list(f.type)]
-        return schema, read_parquet_file(path, columns)
+        return schema, file.read(columns=columns)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(f"{path}: cannot read parquet: {exc}") from exc
 

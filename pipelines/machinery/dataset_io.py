@@ -525,6 +525,16 @@ def _row_arrays(column: pa.ChunkedArray) -> list:
     return list(values) if values is not None else column.to_pylist()
 
 
+def column_values(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """A data column as (T, d) (lists, as ``np.asarray(column.to_pylist())`` gives them) or
+    (T, 1) (scalars)."""
+    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if not (pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type)):
+        return array.to_numpy(zero_copy_only=False).reshape(-1, 1)
+    values = list_values(array)
+    return values if values is not None else np.asarray(array.to_pylist())
+
+
 def list_values(column: pa.ChunkedArray | pa.Array) -> np.ndarray | None:
     """A list column as (N, L), with the dtype ``np.asarray(column.to_pylist())`` would give
     (float64, int64 or bool), in one conversion; None when a row is null, the rows' lengths
@@ -649,7 +659,8 @@ def _as_python(value: np.ndarray) -> np.ndarray:
 def _episodes_table(
     first: tuple[int, int], episodes: list[dict], episode_stats: list[dict]
 ) -> pa.Table:
-    """A shard's meta/episodes rows (see ``write_frames_dataset``), as
+    """A shard's meta/episodes rows (see ``write_frames_dataset``; ``episode_stats`` as
+    ``stored_stats`` gives them), as
     ``pa.Table.from_pylist`` makes them of one dict per episode (its stats flattened to
     ``stats/KEY/STAT`` lists, as lerobot's ``flatten_dict`` names them), built column-wise."""
     lengths = np.array([e["length"] for e in episodes], dtype=np.int64)
@@ -664,12 +675,8 @@ def _episodes_table(
         "dataset_from_index": starts,
         "dataset_to_index": starts + lengths,
     }
-    flat = [
-        {
-            f"stats/{k}/{s}": np.asarray(v).reshape(-1)
-            for k, vs in stats.items()
-            for s, v in vs.items()
-        }
+    flat = [  # stored_stats: already flat arrays
+        {f"stats/{k}/{s}": v for k, vs in stats.items() for s, v in vs.items()}
         for stats in episode_stats
     ]
     own = list(flat[0]) if flat else []

@@ -233,9 +233,14 @@ class _LinspaceEdges:
         self.underflows = bool(((self.step == 0) & (delta != 0)).any())
 
     def at(self, j: np.ndarray, episode: np.ndarray, dims: np.ndarray) -> np.ndarray:
-        low, step = self.low[episode, dims], self.step[episode, dims]
-        inner = j.astype(low.dtype) * step + low
-        return np.where(j == self.bins, self.high[episode, dims], inner)
+        """Edge j[i] of episode[i] and dimension dims[i]."""
+        at = (episode, dims)
+        return self._edge(j, self.low[at], self.step[at], self.high[at])
+
+    def _edge(
+        self, j: np.ndarray, low: np.ndarray, step: np.ndarray, high: np.ndarray
+    ) -> np.ndarray:
+        return np.where(j == self.bins, high, j.astype(low.dtype) * step + low)
 
     def bins_of(self, flat: np.ndarray, episode: np.ndarray) -> np.ndarray | None:
         """The bin np.histogram counts each sample in (the last edge j with edge <= value,
@@ -243,7 +248,7 @@ class _LinspaceEdges:
         low, step, high = self.low[episode], self.step[episode], self.high[episode]
 
         def edge(j: np.ndarray) -> np.ndarray:
-            return np.where(j == self.bins, high, j.astype(low.dtype) * step + low)
+            return self._edge(j, low, step, high)
 
         with np.errstate(divide="ignore", invalid="ignore"):
             guess = np.floor((flat - low) / np.where(step > 0, step, 1))

@@ -24,7 +24,7 @@ from demoforge.extractors.handle_features import (
     split_handle_features,
 )
 from demoforge.extractors.state_layout import RULE_NAMES, recorded_eef_from_state
-from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView, list_values
+from demoforge.pipelines.machinery.dataset_io import DatasetError, DatasetView, column_values
 from demoforge.pipelines.sources.base import CardSection, EpisodeColumns, FeatureColumn
 
 OPENNESS_ALL = "observation.door_openness_all"
@@ -44,10 +44,7 @@ def recorded_eef_source(view: DatasetView, frames: pa.Table) -> tuple[np.ndarray
     names = view.feature_names("observation.state")
     if names is None or "observation.state" not in frames.column_names:
         return None, "the dataset has no vector observation.state"
-    state = list_values(frames["observation.state"])
-    if state is None:  # rows of different lengths: recorded_eef_from_state says why
-        state = np.asarray(frames["observation.state"].to_pylist(), dtype=np.float64)
-    state = state.astype(np.float64, copy=False)
+    state = column_values(frames["observation.state"]).astype(np.float64, copy=False)
     eef, how = recorded_eef_from_state(state, names.names)
     if eef is None and names.rule != RULE_NAMES:
         how += f" (its names: {names.rule})"
