@@ -77,9 +77,11 @@ def _other_addresses() -> list[str]:
     found: set[str] = set()
     try:
         found |= set(
-            subprocess.run(["hostname", "-I"], capture_output=True, text=True).stdout.split()
+            subprocess.run(
+                ["hostname", "-I"], capture_output=True, text=True, timeout=10
+            ).stdout.split()
         )
-    except OSError:
+    except (OSError, subprocess.TimeoutExpired):
         pass
     for family, probe in ((socket.AF_INET, "192.0.2.1"), (socket.AF_INET6, "2001:db8::1")):
         try:
@@ -124,33 +126,61 @@ def _drawn(page, baseline: np.ndarray, timeout_s: float) -> tuple[bytes, float]:
         time.sleep(1.0)
 
 
-def _served_blueprint(grpc_port: int, timeout_s: float = 20.0) -> set[str]:
-    """Entity paths of the views in the blueprint the gRPC server hands a new client."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "received.rrd"
-        saver = subprocess.Popen(
-            [str(rerun_executable()), f"rerun+http://127.0.0.1:{grpc_port}/proxy", "--save", path],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        try:
-            deadline, contents = time.monotonic() + timeout_s, set()
-            while not contents and time.monotonic() < deadline:
-                time.sleep(0.5)
-                try:
-                    reader = RrdReader(path)
-                    for store in reader.blueprints():
-                        for chunk in reader.stream(store=store).collect().stream():
-                            batch = chunk.to_record_batch()
-                            if "ViewContents:query" in batch.schema.names:
-                                for query in batch.column("ViewContents:query").to_pylist():
-                                    contents |= set(query or [])
-                except Exception:  # noqa: BLE001 - the file is still being written
-                    contents = set()
-        finally:
-            saver.terminate()
-            saver.wait(timeout=10)
+def _view_contents(path: Path) -> set[str]:
+    """Entity paths of the views in the blueprints of a finished ``.rrd``."""
+    reader, contents = RrdReader(path), set()
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store).collect().stream():
+            batch = chunk.to_record_batch()
+            if "ViewContents:query" in batch.schema.names:
+                for query in batch.column("ViewContents:query").to_pylist():
+                    contents |= set(query or [])
     return contents
+
+
+def _save_served(grpc_port: int, path: Path, deadline: float) -> None:
+    """What the gRPC server hands a new client, saved to ``path`` by a ``rerun --save`` client
+    that is stopped once the file stopped growing for a second (so that the file is never read
+    while it is written)."""
+    saver = subprocess.Popen(
+        [str(rerun_executable()), f"rerun+http://127.0.0.1:{grpc_port}/proxy", "--save", path],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        size, since = -1, time.monotonic()
+        while time.monotonic() < deadline and saver.poll() is None:
+            time.sleep(0.25)
+            now = path.stat().st_size if path.exists() else 0
+            if now != size:
+                size, since = now, time.monotonic()
+            elif size > 0 and time.monotonic() - since >= 1.0:
+                break
+    finally:
+        saver.terminate()
+        try:
+            saver.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(saver.pid, signal.SIGKILL)
+            saver.wait()
+
+
+def _served_blueprint(grpc_port: int, timeout_s: float = 30.0) -> set[str]:
+    """Entity paths of the views in the blueprint the gRPC server hands a new client (empty
+    when none arrived within ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    with tempfile.TemporaryDirectory() as tmp:
+        for attempt in range(1000):
+            path = Path(tmp) / f"received-{attempt}.rrd"
+            _save_served(grpc_port, path, deadline)
+            try:
+                contents = _view_contents(path)
+            except Exception:  # noqa: BLE001 - nothing (or no whole message) arrived in time
+                contents = set()
+            if contents or time.monotonic() >= deadline:
+                return contents
+    return set()
 
 
 @contextmanager
