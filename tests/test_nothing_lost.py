@@ -227,7 +227,7 @@ def test_a_second_writer_of_one_output_is_refused_naming_the_pid(ds, tmp_path):
 
 OUTPUT_PARAMS = {"out", "rrd", "as_features"}
 INPUT_PARAMS = {"source", "path", "paths", "dataset", "labeled", "ground_truth", "idm"}
-INPUT_PARAMS |= {"run_a", "run_b"}
+INPUT_PARAMS |= {"run_a", "run_b", "sources"}
 
 
 def _path_params(command) -> list[str]:
@@ -258,6 +258,7 @@ def _bad_invocations(ds: Path, tmp_path: Path) -> dict[tuple[tuple[str, ...], st
     return {
         (("collect",), "out"): ["collect", "--out", ds],
         (("augment",), "out"): ["augment", ds, ds / "x"],
+        (("merge",), "out"): ["merge", ds, ds, "--out", ds / "m"],
         (("view",), "rrd"): ["view", ds, "--rrd", ds / "meta" / "info.json"],
         (("query",), "out"): ["query", ds, "-q", "SELECT 1", "--format", "json", "--out", ds / "q"],
         (("eval", "sim"), "out"): ["eval", "sim", "--policy", "zero", "--dataset", ds, "--out"]

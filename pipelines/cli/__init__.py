@@ -49,6 +49,7 @@ from demoforge.pipelines.machinery.progress import (  # noqa: E402
     progress_bar,
     run_with_progress,
 )
+from demoforge.pipelines.merge_datasets import MergeConfig  # noqa: E402
 from demoforge.pipelines.track import TrackConfig  # noqa: E402
 from demoforge.pipelines.train import TrainConfig  # noqa: E402
 
@@ -272,6 +273,24 @@ def card(cfg: CardConfig) -> None:
         )
         return
     console.print(f"wrote {write_card(cfg.path)}", markup=False)
+
+
+@command(app, "merge", MergeConfig)
+def merge(cfg: MergeConfig) -> None:
+    """Merge datasets into one, keeping their saved simulator states (extras/).
+
+    lerobot's aggregate_datasets merges the data, videos, tasks and stats; each input's
+    extras/ episodes follow, renumbered the same way. The inputs must have the same fps and
+    features and, where they have extras/, the same environment."""
+    from demoforge.pipelines.merge_datasets import merge_datasets
+
+    report = merge_datasets(cfg)
+    extras = "with extras/" if report.extras else "no extras/"
+    console.print(
+        f"wrote {report.out}: {report.episodes} episodes, {report.frames} frames from "
+        f"{len(cfg.sources)} datasets, {extras}",
+        markup=False,
+    )
 
 
 @command(app, "view", ViewConfig)

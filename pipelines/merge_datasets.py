@@ -1,0 +1,145 @@
+"""``demoforge merge``: several LeRobot v3.0 datasets as one, with their ``extras/``.
+
+lerobot's ``aggregate_datasets`` (the code behind ``lerobot-edit-dataset merge``) merges data,
+videos, tasks and stats, and drops what it does not know: the saved simulator states. Here it
+does the merge, into a folder written aside, and each input's ``extras/`` episodes are copied
+after it, renumbered as lerobot renumbers the episodes (input order, then episode order). The
+inputs must agree on what their episodes mean: fps, features, and the environment their
+states were saved from (``extras/dataset_meta.json`` without its tool versions).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from demoforge.data_cards.card import ProvenanceStep, command_line, read_card_meta
+from demoforge.errors import OptionError
+from demoforge.options import input_path, output_path
+from demoforge.pipelines.cards import write_card
+from demoforge.pipelines.machinery.atomic import atomic_output_dir
+from demoforge.pipelines.machinery.dataset_io import (
+    DatasetError,
+    DatasetView,
+    dataset_fingerprint,
+    open_dataset,
+)
+from demoforge.pipelines.machinery.guard import guarded
+from demoforge.pipelines.machinery.merge import copy_extras
+
+# dataset_meta.json keys that may differ between inputs recorded from the same environment
+TOOL_KEYS = frozenset({"versions"})
+
+
+@dataclass
+class MergeConfig:
+    sources: list[Path] = input_path(
+        help="Datasets to merge (v3.0), in the order their episodes follow.", positional=True
+    )
+    out: Path = output_path(help="Output dataset folder (must not exist).")
+
+    def __post_init__(self) -> None:
+        if len(self.sources) < 2:
+            raise OptionError("merge needs at least two datasets")
+
+
+@dataclass
+class MergeReport:
+    out: Path
+    episodes: int
+    frames: int
+    extras: bool  # whether the merged dataset has extras/ (every input had)
+
+
+def check_mergeable(views: list[DatasetView]) -> bool:
+    """Refuse inputs whose episodes cannot share one dataset, naming the input that differs
+    from the first; returns whether they have ``extras/`` (all of them or none)."""
+    first = views[0]
+    for view in views:
+        if not view.version.startswith("v3"):
+            raise DatasetError(f"{view.root}: merge reads v3.0 datasets (this is {view.version})")
+    for view in views[1:]:
+        if view.fps != first.fps:
+            raise DatasetError(f"{view.root}: fps {view.fps}, but {first.root} has {first.fps}")
+        mine, theirs = _feature_shapes(view), _feature_shapes(first)
+        if mine != theirs:
+            differ = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
+            raise DatasetError(
+                f"{view.root}: features differ from {first.root}'s: {', '.join(differ)}"
+            )
+    with_extras = [v.extras_dir.is_dir() for v in views]
+    if any(with_extras) and not all(with_extras):
+        missing = next(v.root for v, has in zip(views, with_extras, strict=True) if not has)
+        raise DatasetError(
+            f"{missing}: has no extras/ where other inputs have saved states: merged, its "
+            "episodes would have none"
+        )
+    environment = _environment(first)
+    for view in views[1:]:
+        if with_extras[0] and _environment(view) != environment:
+            raise DatasetError(
+                f"{view.extras_dir / 'dataset_meta.json'}: recorded from another environment "
+                f"than {first.extras_dir / 'dataset_meta.json'} (env name, kwargs or controller)"
+            )
+    return all(with_extras)
+
+
+def _feature_shapes(view: DatasetView) -> dict[str, tuple]:
+    """Per feature: (dtype, shape, names), what an episode's frames must agree on."""
+    return {
+        key: (f.get("dtype"), tuple(f.get("shape") or ()), json.dumps(f.get("names")))
+        for key, f in view.features.items()
+    }
+
+
+def _environment(view: DatasetView) -> dict:
+    return {k: v for k, v in view.dataset_meta.items() if k not in TOOL_KEYS}
+
+
+@guarded
+def merge_datasets(cfg: MergeConfig) -> MergeReport:
+    """Write ``cfg.out``: the inputs' episodes in order, merged by lerobot's
+    ``aggregate_datasets``, with every input's ``extras/`` renumbered alongside and a card
+    whose provenance names every input."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    sources = [Path(s) for s in cfg.sources]
+    views = [open_dataset(s) for s in sources]
+    with_extras = check_mergeable(views)
+    with atomic_output_dir(Path(cfg.out)) as tmp:
+        aggregate_datasets(
+            repo_ids=[f"local/{s.name}" for s in sources],
+            aggr_repo_id=f"local/{Path(cfg.out).name}",
+            roots=sources,
+            aggr_root=tmp,
+        )
+        first = 0
+        for view in views:
+            episodes = [e.index for e in view.episodes]
+            copy_extras(view, tmp, episodes, first)
+            first += len(episodes)
+        write_card(tmp, _card_meta(sources))
+    merged = open_dataset(cfg.out)
+    return MergeReport(
+        Path(cfg.out), len(merged.episodes), sum(e.length for e in merged.episodes), with_extras
+    )
+
+
+def _card_meta(sources: list[Path]):
+    """The first input's card text, with a ``merge`` step naming every input."""
+    meta = read_card_meta(sources[0])
+    if meta is None:
+        return None
+    meta.title = f"{meta.title} (merged with {len(sources) - 1} more)"
+    meta.provenance.append(
+        ProvenanceStep(
+            step="merge",
+            command=command_line(),
+            parameters={
+                "inputs": [str(s) for s in sources],
+                "input_fingerprints": [dataset_fingerprint(s) for s in sources],
+            },
+        )
+    )
+    return meta
