@@ -58,18 +58,31 @@ def _read_until(process: subprocess.Popen, marker: str, timeout_s: float) -> str
     return out
 
 
-def _stop(process: subprocess.Popen) -> str:
-    """Ctrl-C to the command; its whole process group is killed if it does not stop."""
+def _stop(process: subprocess.Popen, timeout_s: float = 15.0) -> str:
+    """Ctrl-C to the command; its whole process group is killed if it does not stop (and
+    whatever of the group is left once it stopped). Returns the rest of its output, read for
+    at most ``timeout_s`` (a process left holding the pipe cannot block the test)."""
     if process.poll() is None:
         process.send_signal(signal.SIGINT)
         try:
-            process.wait(timeout=15)
+            process.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-    rest = process.stdout.read().decode(errors="replace")
+            pass
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    process.wait()
+    rest, deadline = b"", time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([process.stdout], [], [], 1.0)
+        if ready:
+            chunk = os.read(process.stdout.fileno(), 65536)
+            if not chunk:
+                break
+            rest += chunk
     process.stdout.close()
-    return rest
+    return rest.decode(errors="replace")
 
 
 def _other_addresses() -> list[str]:
