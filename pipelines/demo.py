@@ -52,9 +52,6 @@ POLICY_IMAGE_SIZE = 48  # their video: the IDM's own input size (no resize)
 POLICY_CAMERA = "robot0_eye_in_hand"
 ANNOTATED = 10  # of them, the episodes that keep their actions for the IDM and arm (a)
 IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 at 1125 steps
-# DrQ's random shift: held-out label R2 mean 0.74 against 0.70 without, x (the approach) 0.65
-# against 0.42; 2,000 steps without it gave 0.70 (docs/results/idm_quality.md)
-IDM_SHIFT = 4
 FOLLOW_EPISODES = 5  # labeled episodes also replayed open-loop and followed in simulation
 POLICY_EVAL_SEEDS = 30  # sim seeds shared by every policy
 TRACK_EPISODES = [0, 1, 2]
@@ -246,7 +243,6 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
         camera=POLICY_CAMERA,
         image_size=POLICY_IMAGE_SIZE,
         idm_steps=IDM_STEPS,
-        idm_shift=IDM_SHIFT,
         follow_episodes=FOLLOW_EPISODES,
         eval_seeds=POLICY_EVAL_SEEDS,
         executor=executor,
