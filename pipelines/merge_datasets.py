@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from demoforge.data_cards.card import ProvenanceStep, command_line, read_card_meta
+from demoforge.data_cards.card import CardMeta, ProvenanceStep, command_line, read_card_meta
 from demoforge.errors import OptionError
 from demoforge.options import input_path, output_path
 from demoforge.pipelines.cards import write_card
@@ -76,8 +76,8 @@ def check_mergeable(views: list[DatasetView]) -> bool:
             "episodes would have none"
         )
     environment = _environment(first)
-    for view in views[1:]:
-        if with_extras[0] and _environment(view) != environment:
+    for view in views[1:] if with_extras[0] else []:
+        if _environment(view) != environment:
             raise DatasetError(
                 f"{view.extras_dir / 'dataset_meta.json'}: recorded from another environment "
                 f"than {first.extras_dir / 'dataset_meta.json'} (env name, kwargs or controller)"
@@ -120,13 +120,11 @@ def merge_datasets(cfg: MergeConfig) -> MergeReport:
             copy_extras(view, tmp, episodes, first)
             first += len(episodes)
         write_card(tmp, _card_meta(sources))
-    merged = open_dataset(cfg.out)
-    return MergeReport(
-        Path(cfg.out), len(merged.episodes), sum(e.length for e in merged.episodes), with_extras
-    )
+    episodes = [e for view in views for e in view.episodes]
+    return MergeReport(Path(cfg.out), len(episodes), sum(e.length for e in episodes), with_extras)
 
 
-def _card_meta(sources: list[Path]):
+def _card_meta(sources: list[Path]) -> CardMeta | None:
     """The first input's card text, with a ``merge`` step naming every input."""
     meta = read_card_meta(sources[0])
     if meta is None:

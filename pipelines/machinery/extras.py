@@ -86,6 +86,18 @@ def read_episode_meta(extras: Path, episode_index: int) -> dict:
     return json.loads(meta_path.read_text(encoding="utf-8")) if meta_path.exists() else {}
 
 
+def renumber_episode_meta(extras: Path, episode_index: int) -> None:
+    """Set the ``episode_index`` that episode ``episode_index``'s ``ep_meta.json`` records
+    (where it records one: a copied episode keeps its input's number otherwise)."""
+    path = episode_dir(extras, episode_index) / "ep_meta.json"
+    if not path.is_file():
+        return
+    meta = json.loads(path.read_text(encoding="utf-8"))
+    if isinstance(meta, dict) and "episode_index" in meta:
+        meta["episode_index"] = episode_index
+        path.write_text(json.dumps(meta, indent=2), encoding="utf-8")
+
+
 def read_episode_extras(extras: Path, episode_index: int, num_frames: int) -> EpisodeExtras:
     """Read one episode's extras and check that it has ``num_frames`` or ``num_frames + 1``
     state rows; all of them are returned (``EpisodeExtras.saved_states``).

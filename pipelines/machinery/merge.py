@@ -37,7 +37,7 @@ from demoforge.pipelines.machinery.dataset_io import (
     write_stats,
     write_table_by_episode,
 )
-from demoforge.pipelines.machinery.extras import episode_dir
+from demoforge.pipelines.machinery.extras import episode_dir, renumber_episode_meta
 
 
 def merge_frame_shards(shard_roots: list[Path], out: Path, shard_stats: bool = False) -> None:
@@ -419,17 +419,7 @@ def copy_extras(view: DatasetView, out: Path, episodes: list[int], first: int = 
             # contents only: the output's files are its own, not stamped as the input's
             shutil.copytree(source, episode_dir(extras, new), copy_function=shutil.copyfile)
             if new != old:
-                _renumber_episode_meta(episode_dir(extras, new) / "ep_meta.json", new)
-
-
-def _renumber_episode_meta(path: Path, episode_index: int) -> None:
-    """Set the ``episode_index`` an ``ep_meta.json`` records (where it records one)."""
-    if not path.is_file():
-        return
-    meta = json.loads(path.read_text(encoding="utf-8"))
-    if isinstance(meta, dict) and "episode_index" in meta:
-        meta["episode_index"] = episode_index
-        path.write_text(json.dumps(meta, indent=2), encoding="utf-8")
+                renumber_episode_meta(extras, new)
 
 
 LEROBOT_STATS = frozenset({"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"})
