@@ -1,5 +1,5 @@
 """What buys a frames-only IDM label R² on these CPUs: camera, resolution, frame gap,
-random-shift augmentation and more annotated episodes, each against the demo's setting in the
+random-shift and colour-jitter augmentation and more annotated episodes, each against the demo's setting in the
 same run. One recording (wide placement, failed episodes dropped, two cameras); every variant
 trains on the first ``annotated`` episodes and labels the held-out rest.
 
@@ -39,19 +39,21 @@ CAMERAS = ("agentview", "robot0_eye_in_hand")
 @dataclass(frozen=True)
 class Variant:
     """One IDM setting; the defaults are the demo's (``pipelines.demo``: wrist camera, 48 px,
-    frame gap 1, no shift, 10 annotated episodes, 1,000 steps)."""
+    frame gap 1, no shift or jitter, 10 annotated episodes, 1,000 steps)."""
 
     camera: str = "robot0_eye_in_hand"
     image_size: int = 48
     frame_gap: int = 1
     shift: int = 0
+    jitter: float = 0.0
     annotated: int = 10
     steps: int | None = None  # None: --steps
 
     @property
     def tag(self) -> str:
         return (
-            f"{self.camera}_{self.image_size}_k{self.frame_gap}_s{self.shift}_a{self.annotated}"
+            f"{self.camera}_{self.image_size}_k{self.frame_gap}_s{self.shift}_j{self.jitter}"
+            f"_a{self.annotated}"
             f"_n{self.steps}"
         )
 
@@ -63,6 +65,7 @@ VARIANTS = {
     "32px": Variant(image_size=32),
     "gap2": Variant(frame_gap=2),
     "shift4": Variant(shift=4),
+    "jitter 0.2": Variant(jitter=0.2),
     "2000 steps": Variant(steps=2000),
     "shift4 2000 steps": Variant(shift=4, steps=2000),  # augmentation tends to need longer
     "20 annotated": Variant(annotated=20),
@@ -77,7 +80,9 @@ def score_variant(
     threads and label workers (0: torch's default and 2 workers)."""
     steps = v.steps or steps
     annotated = list(range(v.annotated))
-    settings = TrainSettings(steps=steps, lr=1e-3, val_every=steps // 4, shift=v.shift)
+    settings = TrainSettings(
+        steps=steps, lr=1e-3, val_every=steps // 4, shift=v.shift, jitter=v.jitter
+    )
     start = time.perf_counter()
     train_on_dataset(
         IDMTrainConfig(videos, root / f"idm_{v.tag}", camera=v.camera, image_size=v.image_size,

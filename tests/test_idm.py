@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import nn
 
+from demoforge.errors import OptionError
 from demoforge.labelers.idm import (
     Episode,
     IDMConfig,
@@ -242,6 +243,28 @@ def test_random_shift_moves_both_frames_of_a_pair_alike():
     assert torch.equal(shifted[:, :3], shifted[:, 3:])  # the same offset for both frames
     assert not torch.equal(shifted, pairs)  # some pair was moved
     assert random_shift(pairs, 0, gen) is pairs
+
+
+def test_color_jitter_changes_both_frames_of_a_pair_alike():
+    from demoforge.labelers.idm.train import color_jitter
+
+    gen = torch.Generator().manual_seed(0)
+    frame = torch.rand(8, 3, 16, 16) * 0.5 + 0.25  # away from the clamp
+    pairs = torch.cat([frame, frame], dim=1)
+    jittered = color_jitter(pairs, 0.2, gen)
+    assert jittered.shape == pairs.shape
+    assert torch.equal(jittered[:, :3], jittered[:, 3:])  # the same gains for both frames
+    assert 0 <= jittered.min() and jittered.max() <= 1
+    change = (jittered - pairs).abs().amax(dim=(1, 2, 3))
+    assert (change > 1e-3).all() and (change < 0.5).all()  # every pair changed, within 1 ± 0.2
+    assert color_jitter(pairs, 0.0, gen) is pairs
+
+
+def test_jitter_outside_zero_to_one_is_refused():
+    from demoforge.labelers.idm import TrainSettings
+
+    with pytest.raises(OptionError, match="--jitter"):
+        TrainSettings(jitter=1.5)
 
 
 def _with_poses(ep: Episode) -> Episode:

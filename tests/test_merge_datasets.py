@@ -55,9 +55,10 @@ def test_merge_keeps_each_episodes_saved_states(door_dataset, second_dataset, tm
     first_frame = merged[merged.meta.episodes["dataset_from_index"][1]]
     door_frame = load_lerobot(door_dataset)[0]
     np.testing.assert_array_equal(first_frame["observation.state"], door_frame["observation.state"])
-    assert read_dataset_meta(out / "extras")["env_kwargs"] == read_dataset_meta(
-        door_dataset / "extras"
-    )["env_kwargs"]
+    assert (
+        read_dataset_meta(out / "extras")["env_kwargs"]
+        == read_dataset_meta(door_dataset / "extras")["env_kwargs"]
+    )
 
     # the states replay into the episodes they sit beside: augment's fidelity check passes
     report = augment(AugmentConfig(source=out, out=tmp_path / "aug", episodes=[0, 3]))

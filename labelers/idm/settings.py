@@ -31,8 +31,16 @@ class TrainSettings:
     shift: int = option(  # DrQ's random shift
         0, "Random-shift augmentation: both frames moved by up to N px (0: none).", minimum=0
     )
+    jitter: float = option(
+        0.0,
+        "Colour-jitter augmentation: brightness, contrast and per-channel gains drawn from "
+        "1 ± J, the same for both frames of a pair (0: none).",
+        minimum=0,
+    )
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.jitter) and self.jitter < 1):
+            raise OptionError(f"--jitter must be in [0, 1), got {self.jitter}")
         for name, value in (("--lr", self.lr), ("grad_clip", self.grad_clip)):
             if not (math.isfinite(value) and value > 0):
                 raise OptionError(f"{name} must be a finite number > 0, got {value}")

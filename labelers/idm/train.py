@@ -132,6 +132,32 @@ def random_shift(pairs: torch.Tensor, pad: int, generator: torch.Generator) -> t
     return torch.stack(crops)
 
 
+def color_jitter(pairs: torch.Tensor, strength: float, generator: torch.Generator) -> torch.Tensor:
+    """Colour jitter of (B, 3F, H, W) pairs of F RGB frames in [0, 1]: per pair a brightness
+    gain, a contrast gain about the pair's mean and one gain per colour channel, each drawn
+    from U(1 - ``strength``, 1 + ``strength``) and applied alike to every frame of the pair
+    (their difference, the motion, is only rescaled); clamped to [0, 1]. ``strength`` 0
+    returns ``pairs``."""
+    if strength == 0:
+        return pairs
+    b, c, h, w = pairs.shape
+    frames = pairs.view(b, c // 3, 3, h, w)
+    gains = 1 + strength * (2 * torch.rand(2, b, generator=generator) - 1)
+    channel = 1 + strength * (2 * torch.rand(b, 1, 3, 1, 1, generator=generator) - 1)
+    brightness, contrast = gains[0].view(b, 1, 1, 1, 1), gains[1].view(b, 1, 1, 1, 1)
+    mean = frames.mean(dim=(1, 2, 3, 4), keepdim=True)
+    jittered = (frames - mean) * contrast + mean
+    jittered = jittered * brightness * channel.to(pairs.device)
+    return jittered.clamp_(0, 1).view(b, c, h, w)
+
+
+def augment_pairs(
+    pairs: torch.Tensor, settings: TrainSettings, generator: torch.Generator
+) -> torch.Tensor:
+    """``settings``' augmentations of (B, C, H, W) pairs: the random shift, then colour jitter."""
+    return color_jitter(random_shift(pairs, settings.shift, generator), settings.jitter, generator)
+
+
 def validate(
     models: list[InverseDynamicsModel],
     cfg: IDMConfig,
@@ -275,10 +301,10 @@ def _batch_loss(
     frames, states, target = windows.batch(rows)
     width = cfg.frame_gap * cfg.action_dim
     if not motion:
-        out = model(random_shift(frames, settings.shift, gen), states)
+        out = model(augment_pairs(frames, settings, gen), states)
         return torch.nn.functional.mse_loss(out[:, :width], target)
     pairs, motions = windows.motion_batch(motion, gen)
-    out = model(random_shift(torch.cat([frames, pairs]), settings.shift, gen))
+    out = model(augment_pairs(torch.cat([frames, pairs]), settings, gen))
     n = len(rows)
     action_loss = torch.nn.functional.mse_loss(out[:n, :width], target)
     return (action_loss + torch.nn.functional.mse_loss(out[n:, width:], motions)) / 2
