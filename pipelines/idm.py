@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from demoforge.errors import OptionError
-from demoforge.labelers.idm.settings import POOLINGS, TrainSettings
+from demoforge.labelers.idm.settings import FRAME_INPUTS, POOLINGS, TrainSettings
 from demoforge.options import EPISODES, input_path, option, output_path
 
 if TYPE_CHECKING:
@@ -49,6 +49,13 @@ class IDMTrainConfig:
         "How image features are pooled: mean (UniPi) or keypoints (mean and a spatial softmax, "
         "which keeps where things are: use it with --motion-span).",
         choices=lambda: POOLINGS,
+    )
+    frames_input: str = option(
+        "pair",
+        "What the model sees of its two frames: pair (both, UniPi) or difference (only "
+        "o_{t+k} - o_t, the motion without the view, so it cannot read the task's phase from "
+        "the first frame).",
+        choices=lambda: FRAME_INPUTS,
     )
     motion_span: int = option(
         0,
@@ -219,6 +226,7 @@ def train_on_dataset(cfg: IDMTrainConfig, on_step: Callable[[dict], None] | None
         state_names=view.names("observation.state") if cfg.with_state else [],
         motion_span=cfg.motion_span,
         pooling=cfg.pooling,
+        frames_input=cfg.frames_input,
     )
     model_cfg, result = train_idm(model_cfg, train, val, settings, on_step)
     metrics = {

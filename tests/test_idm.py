@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from demoforge.errors import OptionError
+from demoforge.errors import InputError, OptionError
 from demoforge.labelers.idm import (
     Episode,
     IDMConfig,
@@ -258,6 +258,25 @@ def test_color_jitter_changes_both_frames_of_a_pair_alike():
     change = (jittered - pairs).abs().amax(dim=(1, 2, 3))
     assert (change > 1e-3).all() and (change < 0.5).all()  # every pair changed, within 1 ± 0.2
     assert color_jitter(pairs, 0.0, gen) is pairs
+
+
+def test_difference_input_sees_the_motion_and_not_the_view():
+    cfg = IDMConfig(action_names=["x", "y"], camera="c", image_size=16, channels=4,
+                    frames_input="difference")  # fmt: skip
+    model = build_model(cfg, seed=0).eval()
+    view_a, view_b, motion = torch.rand(3, 1, 3, 16, 16).unbind(0)
+    motion = motion * 0.1
+    with torch.no_grad():
+        still_a = model(torch.cat([view_a, view_a], dim=1))
+        still_b = model(torch.cat([view_b, view_b], dim=1))
+        moved_a = model(torch.cat([view_a, view_a + motion], dim=1))
+        moved_b = model(torch.cat([view_b, view_b + motion], dim=1))
+    torch.testing.assert_close(still_a, still_b)  # no motion: the view does not matter
+    torch.testing.assert_close(moved_a, moved_b)  # the same motion, another view
+    assert not torch.allclose(moved_a, still_a)
+    assert IDMConfig.from_dict(cfg.to_dict()).frames_input == "difference"
+    with pytest.raises(InputError, match="frames_input"):
+        IDMConfig.from_dict({**cfg.to_dict(), "frames_input": "flow"})
 
 
 def test_jitter_outside_zero_to_one_is_refused():

@@ -19,12 +19,13 @@ import torch
 from torch import nn
 
 from demoforge.errors import InputError, OptionError
-from demoforge.labelers.idm.settings import POOLINGS
+from demoforge.labelers.idm.settings import FRAME_INPUTS, POOLINGS
 
 CONFIG_VERSION = 1
 # observation.state's end-effector pose (m, quaternion x y z w), whose motion a model learns
 POSE_NAMES = [f"eef_pos_{a}" for a in "xyz"] + [f"eef_quat_{a}" for a in "xyzw"]
 MOTION_DIM = 6  # position change (m) then rotation vector (rad), world frame
+DIFFERENCE_GAIN = 4.0  # frames_input "difference": o_{t+k} - o_t scaled toward the pair's range
 
 
 @dataclass
@@ -72,6 +73,8 @@ class IDMConfig:
     pooling: ``mean`` (UniPi: every pixel's features averaged, which keeps what is seen but not
     where) or ``keypoints`` (also a spatial softmax per channel, as robomimic's visual encoders:
     the expected image x, y of each feature, which is where things are).
+    frames_input: ``pair`` (both frames, UniPi) or ``difference`` (only o_{t+k} - o_t: the
+    motion without the view, so that the phase of the task cannot be read from the first frame).
     """
 
     action_names: list[str]
@@ -84,6 +87,7 @@ class IDMConfig:
     state_names: list[str] = field(default_factory=list)
     motion_span: int = 0
     pooling: str = "mean"
+    frames_input: str = "pair"
     normalisation: Normalisation | None = None
     ensemble: int = 1
     # action name -> the (at most 2) values it takes in training, e.g. a gripper's -1 / +1:
@@ -120,6 +124,10 @@ class IDMConfig:
         cfg.check_sizes()
         if cfg.pooling not in POOLINGS:
             raise InputError(f"pooling {cfg.pooling!r}: must be one of {list(POOLINGS)}")
+        if cfg.frames_input not in FRAME_INPUTS:
+            raise InputError(
+                f"frames_input {cfg.frames_input!r}: must be one of {list(FRAME_INPUTS)}"
+            )
         return cfg
 
     def check_sizes(self) -> None:
@@ -180,14 +188,16 @@ def spatial_softmax(features: torch.Tensor) -> torch.Tensor:
 
 
 class InverseDynamicsModel(nn.Module):
-    """UniPi IDM. Input frames (B, 6, H, W) float in [0, 1] (o_t RGB then o_{t+k} RGB),
+    """UniPi IDM. Input frames (B, 6, H, W) float in [0, 1] (o_t RGB then o_{t+k} RGB; with
+    ``frames_input`` "difference" only their difference reaches the convolutions),
     optional states (B, 2*S) normalised; output (B, k*A + M) normalised actions, then (with
     motion targets, M = 6) the normalised end-effector motion from the first frame to the
     second."""
 
     def __init__(self, cfg: IDMConfig):
         super().__init__()
-        self.stem = nn.Conv2d(6, cfg.channels, 3, padding=1)
+        self.difference = cfg.frames_input == "difference"
+        self.stem = nn.Conv2d(3 if self.difference else 6, cfg.channels, 3, padding=1)
         self.blocks = nn.Sequential(
             *[ResidualBlock(cfg.channels) for _ in range(cfg.residual_blocks)]
         )
@@ -200,7 +210,11 @@ class InverseDynamicsModel(nn.Module):
         )
 
     def forward(self, frames: torch.Tensor, states: torch.Tensor | None = None) -> torch.Tensor:
-        x = self.blocks(torch.relu(self.stem(frames - 0.5)))
+        if self.difference:  # motion of one step: a few hundredths of the [0, 1] range
+            frames = (frames[:, 3:] - frames[:, :3]) * DIFFERENCE_GAIN
+        else:
+            frames = frames - 0.5
+        x = self.blocks(torch.relu(self.stem(frames)))
         pooled = x.mean(dim=(2, 3))
         if self.keypoints:
             pooled = torch.cat([pooled, spatial_softmax(x)], dim=1)

@@ -11,6 +11,7 @@ from demoforge.options import option
 
 DEVICES = ("auto", "cpu", "cuda")
 POOLINGS = ("mean", "keypoints")  # the IDM's image pooling (labelers.idm.model)
+FRAME_INPUTS = ("pair", "difference")  # what the IDM sees of its two frames
 
 
 @dataclass
