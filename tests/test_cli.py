@@ -156,3 +156,26 @@ def test_progress_prints_lines_where_the_output_is_a_log(monkeypatch):
             bar.update(task, advance=1, status="ok")
     lines = [line for line in log.getvalue().splitlines() if line.startswith("work: ")]
     assert [line.split(",")[0] for line in lines] == [f"work: {5 * i}/50" for i in range(1, 11)]
+
+
+def test_a_closed_output_pipe_is_no_bug(tmp_path, monkeypatch):
+    # `demoforge collect --help | head -3`: head leaves while demoforge still writes
+    import os
+    import sys
+
+    import pytest
+    import typer
+
+    from demoforge.pipelines.cli import user_errors
+
+    monkeypatch.setenv("DEMOFORGE_LOG_DIR", str(tmp_path / "logs"))
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    monkeypatch.setattr(sys, "stdout", os.fdopen(write_end, "w"))
+    with pytest.raises(typer.Exit) as exit_info, user_errors():
+        print("usage " * 20_000, flush=True)
+    assert exit_info.value.exit_code == 1
+    assert not (tmp_path / "logs").exists()  # no bug report
+    with pytest.raises(typer.Exit), user_errors():  # a broken pipe elsewhere is still a bug
+        raise BrokenPipeError("a worker's pipe")
+    assert len(list((tmp_path / "logs").iterdir())) == 1

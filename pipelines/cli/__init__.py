@@ -176,6 +176,19 @@ _CLICK_EXITS: tuple[type[BaseException], ...] = (
 )
 
 
+def _stdout_closed() -> bool:
+    """Whether standard output is a pipe whose reading end is closed (poll reports an error
+    on the writing end of a pipe that has no reader)."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poller.poll(0))
+    except (OSError, ValueError):  # no file descriptor (a test's captured output)
+        return False
+
+
 @contextmanager
 def user_errors(writing: Path | None = None) -> Iterator[None]:
     """User errors (``DemoforgeError``, OS errors about the user's paths) become one line
@@ -186,6 +199,12 @@ def user_errors(writing: Path | None = None) -> Iterator[None]:
         yield
     except _CLICK_EXITS:
         raise
+    except BrokenPipeError as exc:
+        if not _stdout_closed():
+            _report_bug(exc)
+        # the reader of our output went away (``demoforge ... --help | head``): nothing to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        raise typer.Exit(code=1) from None
     except Exception as exc:
         message = user_error_message(exc)
         if writing is not None and isinstance(exc, OSError) and not exc.filename:
