@@ -52,6 +52,9 @@ POLICY_IMAGE_SIZE = 48  # their video: the IDM's own input size (no resize)
 POLICY_CAMERA = "robot0_eye_in_hand"
 ANNOTATED = 10  # of them, the episodes that keep their actions for the IDM and arm (a)
 IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 at 1125 steps
+# a failed expert episode runs to this many frames and is dropped; the kept ones end within
+# about 70 (successes take ~50 steps at the wide placement, then 10 settle frames)
+POLICY_MAX_FRAMES = 150
 FOLLOW_EPISODES = 5  # labeled episodes also replayed open-loop and followed in simulation
 POLICY_EVAL_SEEDS = 30  # sim seeds shared by every policy
 TRACK_EPISODES = [0, 1, 2]
@@ -242,6 +245,7 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
         annotated=ANNOTATED,
         camera=POLICY_CAMERA,
         image_size=POLICY_IMAGE_SIZE,
+        max_steps=POLICY_MAX_FRAMES,
         idm_steps=IDM_STEPS,
         follow_episodes=FOLLOW_EPISODES,
         eval_seeds=POLICY_EVAL_SEEDS,
