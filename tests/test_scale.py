@@ -24,7 +24,7 @@ from demoforge.pipelines.machinery.dataset_io import (
     read_stats,
 )
 from demoforge.pipelines.machinery.merge import replicate_dataset
-from demoforge.pipelines.machinery.shards import ExecutorConfig, ShardError
+from demoforge.pipelines.machinery.shards import ExecutorConfig, ResumeError, ShardError
 from tests.conftest import SMALL_ENV
 
 EXECUTORS = {
@@ -171,6 +171,10 @@ def test_killed_eval_sim_resumes_to_the_same_rows(tmp_path):
     ]
     done = _kill_after_first_shard(command, tmp_path / "run.partial")
     assert not out.exists() and len(done) < 6
+    # another policy's resume would report the random policy's episodes as its own
+    with pytest.raises(ResumeError, match='policy: "random" -> "zero"'):
+        eval_sim(SimEvalConfig(policy="zero", out=out, episodes=6, max_steps=15, shard_size=1,
+                               resume=True))  # fmt: skip
     finished = []
     cfg = SimEvalConfig(
         policy="random", out=out, episodes=6, max_steps=15, shard_size=1, resume=True

@@ -46,6 +46,8 @@ from demoforge.options import (
     output_path,
 )
 from demoforge.pipelines.machinery.dataset_io import (
+    dataset_fingerprint,
+    files_digest,
     open_dataset,
 )
 from demoforge.pipelines.machinery.guard import guarded
@@ -311,6 +313,16 @@ def _validate_sim(cfg: SimEvalConfig):
     return policy, spec
 
 
+def input_fingerprint(cfg: SimEvalConfig) -> dict:
+    """What a resume must find unchanged of the inputs: the policy spec, its files (names,
+    sizes and modification times) and the training dataset's content."""
+    return {
+        "policy": cfg.policy,
+        "policy_files": files_digest(policy_paths(cfg.policy)),
+        "dataset": None if cfg.dataset is None else dataset_fingerprint(cfg.dataset),
+    }
+
+
 @guarded
 def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None = None) -> dict:
     """Roll ``cfg.policy`` out for ``cfg.episodes`` seeds, as shards of seeds (see
@@ -326,6 +338,7 @@ def eval_sim(cfg: SimEvalConfig, on_episodes: Callable[[int, int], None] | None 
         "step": "eval sim",
         **options_fingerprint(cfg),
         "shard_size": shard_size,
+        **input_fingerprint(cfg),
     }
     run_sharded(
         Path(cfg.out),
