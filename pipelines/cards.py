@@ -15,6 +15,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from demoforge.data_cards.card import (
+    CARD_META,
     SUCCESS_OPENNESS,
     CardMeta,
     DataFacts,
@@ -24,7 +25,7 @@ from demoforge.data_cards.card import (
     write_card_meta,
 )
 from demoforge.errors import VideoDecodeError
-from demoforge.pipelines.machinery.atomic import write_text_atomic
+from demoforge.pipelines.machinery.atomic import NotOursError, write_text_atomic
 from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
     DatasetView,
@@ -197,11 +198,18 @@ def card_text(root: Path, meta: CardMeta | None = None, facts: DataFacts | None 
 
 
 def write_card(root: Path, meta: CardMeta | None = None) -> Path:
-    """Store ``meta`` (when given) and (re)write README.md at the dataset root."""
+    """Store ``meta`` (when given) and (re)write README.md at the dataset root. Without
+    ``meta``, a README.md that demoforge did not write (no ``meta/demoforge.json``: a hub
+    dataset's card, the user's notes) is refused, never replaced."""
     root = Path(root)
+    path = root / "README.md"
     if meta is not None:
         write_card_meta(root, meta)
-    path = root / "README.md"
+    elif (path.exists() or path.is_symlink()) and read_card_meta(root) is None:
+        raise NotOursError(
+            f"{path}: demoforge did not write this card (no {CARD_META} beside it), so it is "
+            "left as it is: move it away to write a card here"
+        )
     write_text_atomic(path, card_text(root, meta))
     return path
 

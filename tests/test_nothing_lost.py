@@ -96,6 +96,16 @@ def test_view_rrd_onto_an_input_or_an_existing_file_is_refused(ds, tracks, tmp_p
     assert tree_hash(ds) == before and tree_hash(tracks) == tracks_before
 
 
+def test_card_never_replaces_a_readme_demoforge_did_not_write(ds):
+    (ds / "meta" / "demoforge.json").unlink()  # as a hub dataset: its own card, no card meta
+    (ds / "README.md").write_text("# my dataset\n\nnotes of mine\n")
+    before = tree_hash(ds)
+    assert_refused(demoforge("card", ds), "did not write this card", "left as it is")
+    assert tree_hash(ds) == before
+    (ds / "README.md").unlink()  # nothing in the way: the card is written
+    assert demoforge("card", ds).returncode == 0 and (ds / "README.md").exists()
+
+
 def test_demo_never_deletes_a_folder_it_did_not_make(tmp_path):
     mine = tmp_path / "mine"
     mine.mkdir()
