@@ -4,6 +4,7 @@ combination, training on arrays (real torch on the CPU)."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -110,6 +111,33 @@ def test_corrupt_safetensors_is_a_clear_error(tmp_path):
     path = tmp_path / "m" / "model.safetensors"
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(IDMLoadError, match="model.safetensors: cannot read safetensors"):
+        load_idm(tmp_path / "m")
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        ({"normalisation.action_mean": [float("nan"), 0.0, 0.0]}, "means finite"),
+        ({"normalisation.action_std": [1.0, float("inf"), 1.0]}, "stds finite"),
+        ({"normalisation.action_std": [0.0, 0.0, 0.0]}, "> 0"),
+        ({"normalisation.action_mean": [0.0]}, "action_mean/std: 3 values"),
+        ({"discrete_actions": {"gripper": []}}, "discrete_actions 'gripper'"),
+        ({"discrete_actions": {"elbow": [1.0]}}, "discrete_actions 'elbow'"),
+        ({"channels": 10_000_000}, "stem.weight"),  # checked on shapes: nothing allocated
+    ],
+)
+def test_a_tampered_config_is_refused_before_labeling(tmp_path, edit, needle):
+    cfg = _cfg()
+    save_idm(tmp_path / "m", cfg, [build_model(cfg, seed=0).state_dict()], {}, [])
+    raw = json.loads((tmp_path / "m" / "config.json").read_text())
+    for key, value in edit.items():
+        *parents, name = key.split(".")
+        target = raw
+        for parent in parents:
+            target = target[parent]
+        target[name] = value
+    (tmp_path / "m" / "config.json").write_text(json.dumps(raw))
+    with pytest.raises(IDMLoadError, match=re.escape(needle)):
         load_idm(tmp_path / "m")
 
 

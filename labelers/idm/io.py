@@ -95,8 +95,8 @@ def load_idm(folder: Path, device: torch.device | str = "cpu") -> LoadedIDM:
         raise IDMLoadError(f"{path}: model weights are missing")
     models = []
     for i, state in enumerate(_member_states(path, cfg)):
-        model = InverseDynamicsModel(cfg)
-        expected = model.state_dict()
+        with torch.device("meta"):  # shapes only: a tampered config allocates nothing
+            expected = InverseDynamicsModel(cfg).state_dict()
         for name, tensor in expected.items():
             got = state.get(name)
             if got is None or got.shape != tensor.shape:
@@ -109,6 +109,7 @@ def load_idm(folder: Path, device: torch.device | str = "cpu") -> LoadedIDM:
         extra = sorted(set(state) - set(expected))
         if extra:
             raise IDMLoadError(f"{path}: member {i} has unexpected tensors {extra[:5]}")
+        model = InverseDynamicsModel(cfg)
         model.load_state_dict(state, strict=True)
         models.append(model.to(device).eval())
     metrics_path = folder / METRICS

@@ -122,6 +122,7 @@ class IDMConfig:
         if cfg.version != CONFIG_VERSION:
             raise InputError(f"IDM config version {cfg.version}, this code reads {CONFIG_VERSION}")
         cfg.check_sizes()
+        cfg.check_normalisation()
         if cfg.pooling not in POOLINGS:
             raise InputError(f"pooling {cfg.pooling!r}: must be one of {list(POOLINGS)}")
         if cfg.frames_input not in FRAME_INPUTS:
@@ -129,6 +130,27 @@ class IDMConfig:
                 f"frames_input {cfg.frames_input!r}: must be one of {list(FRAME_INPUTS)}"
             )
         return cfg
+
+    def check_normalisation(self) -> None:
+        """Finite means and finite positive stds, as many as the actions and states (motion
+        statistics exist only once a motion model is trained), and discrete action values
+        that are finite, of named actions: a hand-edited config.json may hold others."""
+        norm = self.normalisation
+        if norm is not None:
+            sizes = {"action": (self.action_dim,), "state": (self.state_dim,)}
+            sizes["motion"] = (0, self.motion_dim)
+            for what, allowed in sizes.items():
+                mean, std = getattr(norm, f"{what}_mean"), getattr(norm, f"{what}_std")
+                if len(mean) not in allowed or len(std) != len(mean):
+                    raise InputError(f"normalisation {what}_mean/std: {allowed[-1]} values each")
+                finite = np.isfinite(mean).all() and np.isfinite(std).all()
+                if not finite or min(std, default=1.0) <= 0:
+                    raise InputError(f"normalisation {what}: means finite, stds finite and > 0")
+        for name, values in self.discrete_actions.items():
+            if name not in self.action_names or not values or not np.isfinite(values).all():
+                raise InputError(
+                    f"discrete_actions {name!r}: must name an action and list finite values"
+                )
 
     def check_sizes(self) -> None:
         """The sizes ``idm train`` accepts (a hand-edited config.json may hold others)."""
