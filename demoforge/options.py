@@ -302,6 +302,9 @@ def _jsonable(value: Any) -> Any:
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
 
+MAX_EPISODES = 10_000_000  # an episode list is expanded: a larger index is a typo, not data
+
+
 def parse_episode_spec(spec: str | None) -> list[int] | None:
     """``"0,3,5-9"`` -> ``[0, 3, 5, 6, 7, 8, 9]``; None or empty -> None (all episodes).
 
@@ -320,6 +323,11 @@ def parse_episode_spec(spec: str | None) -> list[int] | None:
         hi = int(match[2]) if match[2] is not None else lo
         if hi < lo:
             raise OptionError(f"bad episode spec {spec!r}: range {part!r} ends before it starts")
+        if hi >= MAX_EPISODES:
+            raise OptionError(
+                f"bad episode spec {spec!r}: {hi} is beyond the {MAX_EPISODES:,} episodes a "
+                "dataset can hold here"
+            )
         out.update(range(lo, hi + 1))
     return sorted(out)
 

@@ -32,6 +32,7 @@ from demoforge.options import (
     option,
     options_fingerprint,
     output_path,
+    render_episode_spec,
 )
 from demoforge.pipelines.cards import write_card
 from demoforge.pipelines.machinery.dataset_io import (
@@ -353,8 +354,8 @@ def selected_episodes(
     missing = sorted(set(episodes) - set(all_episodes))
     if missing:
         raise DatasetError(
-            f"{view.root}: episodes {missing} do not exist (the dataset has episodes "
-            f"{all_episodes[0]}-{all_episodes[-1]})"
+            f"{view.root}: episodes {render_episode_spec(missing)} do not exist (the dataset "
+            f"has episodes {all_episodes[0]}-{all_episodes[-1]})"
         )
     if needs_extras and not view.extras_dir.is_dir():
         raise DatasetError(

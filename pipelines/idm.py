@@ -13,7 +13,7 @@ import numpy as np
 
 from demoforge.errors import OptionError
 from demoforge.labelers.idm.settings import FRAME_INPUTS, POOLINGS, TrainSettings
-from demoforge.options import EPISODES, input_path, option, output_path
+from demoforge.options import EPISODES, input_path, option, output_path, render_episode_spec
 
 if TYPE_CHECKING:
     from demoforge.labelers.idm import Episode
@@ -142,7 +142,7 @@ def split_episodes(
     if among is not None:
         missing = sorted(set(among) - set(episodes))
         if missing:
-            raise DatasetError(f"{view.root}: episodes {missing} do not exist")
+            raise DatasetError(f"{view.root}: episodes {render_episode_spec(missing)} do not exist")
         episodes = sorted(set(among))
     if len(episodes) < 2:
         raise DatasetError(f"{view.root}: need at least 2 episodes (training and validation)")
@@ -150,7 +150,9 @@ def split_episodes(
         val = episodes[-max(1, len(episodes) // 5) :]
     missing = sorted(set(val) - set(episodes))
     if missing:
-        raise DatasetError(f"{view.root}: validation episodes {missing} do not exist")
+        raise DatasetError(
+            f"{view.root}: validation episodes {render_episode_spec(missing)} do not exist"
+        )
     train = [e for e in episodes if e not in set(val)]
     if not train:
         raise DatasetError(f"{view.root}: every episode is a validation episode")

@@ -44,6 +44,7 @@ from demoforge.options import (
     option,
     options_fingerprint,
     output_path,
+    render_episode_spec,
 )
 from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
@@ -189,7 +190,10 @@ def _dataset_videos(cfg: TrackConfig) -> tuple[str, dict[int, VideoItem], bool]:
     episodes = sorted(set(cfg.episodes)) if cfg.episodes else all_eps
     missing = sorted(set(episodes) - set(all_eps))
     if missing:
-        raise TrackError(f"{cfg.source}: episodes {missing} do not exist ({len(all_eps)} episodes)")
+        raise TrackError(
+            f"{cfg.source}: episodes {render_episode_spec(missing)} do not exist "
+            f"({len(all_eps)} episodes)"
+        )
     probes: dict[Path, tuple] = {}
     videos = {}
     for ep in episodes:

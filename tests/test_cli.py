@@ -124,13 +124,18 @@ def test_errors_are_one_plain_line_even_for_names_with_markup(tmp_path):
 
 
 def test_bad_episode_specs_are_clear_errors(door_dataset, tmp_path):
-    for spec in ("3-1", "abc", "-1", "1-", "1-3-5"):
+    # the last one would be expanded into more numbers than memory holds
+    for spec in ("3-1", "abc", "-1", "1-", "1-3-5", "0-99999999999999999999"):
         result = runner.invoke(
             app, ["augment", str(door_dataset), str(tmp_path / "out"), "--episodes", spec]
         )
         assert result.exit_code == 2, spec
         assert "bad episode spec" in result.output, spec
         assert not (tmp_path / "out").exists()
+    result = runner.invoke(
+        app, ["augment", str(door_dataset), str(tmp_path / "out"), "--episodes", "0-1000000"]
+    )
+    assert result.exit_code == 2 and "episodes 3-1000000 do not exist" in result.output
 
 
 def test_output_inside_the_input_is_refused_by_the_cli(door_dataset, tmp_path):

@@ -308,7 +308,7 @@ def test_annotated_episodes_keep_their_true_actions(action_free, idm_model, tmp_
         np.testing.assert_allclose(view.column(episode, "action"), truth[episode], atol=1e-6)
     assert np.abs(view.column(1, "action") - truth[1]).max() > 1e-3  # a label, not the truth
     assert "Episodes 0,2 are annotated" in (out / "README.md").read_text()
-    with pytest.raises(LabelError, match=r"annotated episodes \[7\] do not exist"):
+    with pytest.raises(LabelError, match="annotated episodes 7 do not exist"):
         label(LabelConfig(action_free, tmp_path / "bad", idm_model[0], annotated=[7]))
 
 
@@ -320,7 +320,7 @@ def test_idm_learns_only_from_the_chosen_episodes(door_dataset, tmp_path):
     metrics = train_on_dataset(cfg)
     assert metrics["train_episodes"] == [1] and metrics["val_episodes"] == [2]
     bad = IDMTrainConfig(door_dataset, tmp_path / "n", settings=settings, episodes=[0, 9])
-    with pytest.raises(ValueError, match=r"episodes \[9\] do not exist"):
+    with pytest.raises(ValueError, match="episodes 9 do not exist"):
         train_on_dataset(bad)
 
 

@@ -414,7 +414,9 @@ def _check_annotated(cfg: LabelConfig, source: Path, episodes: list[int]) -> Non
         return
     missing = sorted(set(cfg.annotated) - set(episodes))
     if missing:
-        raise LabelError(f"{source}: --annotated episodes {missing} do not exist")
+        raise LabelError(
+            f"{source}: --annotated episodes {render_episode_spec(missing)} do not exist"
+        )
     truth, _ = read_ground_truth(source)
     lacking = sorted(set(cfg.annotated) - set(truth))
     if lacking:
