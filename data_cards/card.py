@@ -21,6 +21,7 @@ from pathlib import Path
 import jinja2
 import yaml
 
+from demoforge.errors import InputError
 from demoforge.evaluators.criteria import DEFAULT_THRESHOLD
 from demoforge.extractors.state_layout import declared_names
 
@@ -109,8 +110,15 @@ def cli_command(subcommand: str, *arguments: object, **options: object) -> str:
 
 
 def read_card_meta(root: Path) -> CardMeta | None:
+    """The card's stored parts, None when the dataset has none; a damaged file is an error
+    naming it."""
     path = Path(root) / CARD_META
-    return CardMeta.from_json(path.read_text(encoding="utf-8")) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        return CardMeta.from_json(path.read_text(encoding="utf-8"))
+    except (ValueError, TypeError, AttributeError, KeyError) as exc:  # JSON, UTF-8, fields
+        raise InputError(f"{path}: not a demoforge card file ({exc})") from exc
 
 
 def write_card_meta(root: Path, meta: CardMeta) -> None:

@@ -230,7 +230,10 @@ def check_card(root: Path) -> list[str]:
     if not path.exists():
         return [*problems, f"{path}: no data card"]
     expected = card_text(root, facts=facts).splitlines()
-    actual = path.read_text(encoding="utf-8").splitlines()
+    try:
+        actual = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        return [*problems, f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})"]
     return problems + [
         line
         for line in difflib.unified_diff(

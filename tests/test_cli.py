@@ -184,3 +184,40 @@ def test_a_closed_output_pipe_is_no_bug(tmp_path, monkeypatch):
     with pytest.raises(typer.Exit), user_errors():  # a broken pipe elsewhere is still a bug
         raise BrokenPipeError("a worker's pipe")
     assert len(list((tmp_path / "logs").iterdir())) == 1
+
+
+def test_damaged_eval_runs_and_card_files_are_named_not_bugs(door_dataset, tmp_path):
+    import json
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    good = tmp_path / "good"
+    good.mkdir()
+    (good / "summary.json").write_text(json.dumps({"kind": "sim", "policy": "zero"}))
+    pq.write_table(pa.table({"seed": [1, 2], "success": [True, False]}), good / "episodes.parquet")
+    damage = {
+        "truncated.json": lambda r: (r / "summary.json").write_text('{"kind": "si'),
+        "a list": lambda r: (r / "summary.json").write_text("[]"),
+        "no kind": lambda r: (r / "summary.json").write_text('{"policy": "zero"}'),
+        "truncated rows": lambda r: (r / "episodes.parquet").write_bytes(b"PAR1\x00"),
+        "no seed": lambda r: pq.write_table(pa.table({"x": [1]}), r / "episodes.parquet"),
+    }
+    for name, spoil in damage.items():
+        run = tmp_path / name.replace(" ", "_")
+        shutil.copytree(good, run)
+        spoil(run)
+        result = runner.invoke(app, ["eval", "compare", str(good), str(run)])
+        assert result.exit_code == 2, (name, result.output)
+        assert "internal error" not in result.output and str(run) in result.output, name
+    copy = tmp_path / "ds"
+    shutil.copytree(door_dataset, copy)
+    (copy / "README.md").write_bytes(b"\xff\xfe not utf-8")
+    result = runner.invoke(app, ["card", "--check", str(copy)])
+    assert result.exit_code == 1 and "not UTF-8" in result.output
+    meta = copy / "meta" / "demoforge.json"
+    meta.write_text(meta.read_text()[:40])
+    for args in (["card", "--check", str(copy)], ["card", str(copy)]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2 and "not a demoforge card file" in result.output, args

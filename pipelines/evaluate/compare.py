@@ -17,12 +17,29 @@ from demoforge.evaluators.stats import (
 )
 from demoforge.pipelines.evaluate.sim import EvalError
 
+RUN_COLUMNS = {"sim": ("seed", "success"), "offline": ("episode",)}  # what pairing reads
+
 
 def _load_run(path: Path) -> tuple[dict, pa.Table]:
+    """An eval run's summary and episode rows, checked for what ``compare_runs`` reads."""
     path = Path(path)
-    if not (path / "summary.json").exists() or not (path / "episodes.parquet").exists():
+    summary_path, rows_path = path / "summary.json", path / "episodes.parquet"
+    if not summary_path.exists() or not rows_path.exists():
         raise EvalError(f"{path}: not an eval run (summary.json and episodes.parquet expected)")
-    return json.loads((path / "summary.json").read_text()), pq.read_table(path / "episodes.parquet")
+    try:
+        summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise EvalError(f"{summary_path}: not valid JSON ({exc})") from exc
+    if not isinstance(summary, dict) or summary.get("kind") not in RUN_COLUMNS:
+        raise EvalError(f"{summary_path}: no eval run summary (its kind is not sim or offline)")
+    try:
+        table = pq.read_table(rows_path)
+    except (pa.ArrowException, OSError) as exc:
+        raise EvalError(f"{rows_path}: cannot read the episode rows ({exc})") from exc
+    missing = [c for c in RUN_COLUMNS[summary["kind"]] if c not in table.column_names]
+    if missing:
+        raise EvalError(f"{rows_path}: a {summary['kind']} run without columns {missing}")
+    return summary, table
 
 
 def compare_runs(run_a: Path, run_b: Path) -> dict:
@@ -35,8 +52,8 @@ def compare_runs(run_a: Path, run_b: Path) -> dict:
         "kind": summary_a["kind"],
         "a": str(run_a),
         "b": str(run_b),
-        "policy_a": summary_a["policy"],
-        "policy_b": summary_b["policy"],
+        "policy_a": summary_a.get("policy"),
+        "policy_b": summary_b.get("policy"),
     }
     if summary_a["kind"] == "sim":
         a = {r["seed"]: r["success"] for r in table_a.to_pylist()}
