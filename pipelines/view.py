@@ -268,6 +268,21 @@ def _wait_listening(
         raise ServeError(f"{what} did not listen on {host}:{waiting[0]} within {timeout_s:.0f} s")
 
 
+def _check_free(host: str, ports: list[int]) -> None:
+    """Each port can be bound on ``host``: a server started on a port that another process
+    holds would fail, and the wait for it would find the other process listening there."""
+    for port in ports:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers bind
+            try:
+                probe.bind((host, port))
+            except OSError as exc:
+                raise ServeError(
+                    f"{host}:{port} is in use by another process ({exc.strerror}): choose "
+                    "another port"
+                ) from None
+
+
 @contextmanager
 def _rerun_server(arguments: list[str], host: str, ports: list[int], timeout_s: float):
     """The ``rerun`` binary run with ``arguments`` until the context exits; waits until it
@@ -276,6 +291,7 @@ def _rerun_server(arguments: list[str], host: str, ports: list[int], timeout_s: 
     import tempfile
 
     what = f"rerun {' '.join(arguments[:1])}"
+    _check_free(host, ports)
     with tempfile.TemporaryFile() as log:
         server = subprocess.Popen(
             [str(rerun_executable()), *arguments], stdout=subprocess.DEVNULL, stderr=log

@@ -175,3 +175,17 @@ def test_eval_run_recording_and_evals_view(tmp_path):
         [run], "SELECT policy, count(*) AS n, sum(success::INT) AS wins FROM evals GROUP BY 1"
     ).to_pylist()
     assert evals == [{"policy": "expert", "n": 3, "wins": 3}]
+
+
+def test_serving_on_a_port_another_process_holds_is_refused():
+    import socket
+
+    from demoforge.pipelines.view import ServeError, grpc_server
+
+    with socket.socket() as other:  # e.g. python -m http.server on that port
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        with pytest.raises(ServeError, match=f"127.0.0.1:{port} is in use by another process"):
+            with grpc_server(port):
+                pass
