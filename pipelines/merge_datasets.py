@@ -52,6 +52,22 @@ class MergeReport:
     extras: bool  # whether the merged dataset has extras/ (every input had)
 
 
+CONCAT_UNSAFE = ("'", "\n", "\r")  # lerobot writes paths into ffmpeg concat lists unquoted
+
+
+def check_concat_safe(paths: list[Path]) -> None:
+    """lerobot's video merge lists each file as ``file '<absolute path>'`` in an ffmpeg
+    concat file without escaping: a quote or a line break in a path breaks the list (or adds
+    entries to it), so such a path is refused, naming it."""
+    for path in paths:
+        full = str(Path(path).absolute())
+        if any(c in full for c in CONCAT_UNSAFE):
+            raise DatasetError(
+                f"{full}: merge cannot handle a path with a quote (') or a line break (lerobot "
+                "lists videos for ffmpeg unescaped): rename or link it elsewhere"
+            )
+
+
 def check_mergeable(views: list[DatasetView]) -> bool:
     """Refuse inputs whose episodes cannot share one dataset, naming the input that differs
     from the first; returns whether they have ``extras/`` (all of them or none)."""
@@ -107,6 +123,8 @@ def merge_datasets(cfg: MergeConfig) -> MergeReport:
     sources = [Path(s) for s in cfg.sources]
     views = [open_dataset(s) for s in sources]
     with_extras = check_mergeable(views)
+    if any(view.video_keys for view in views):
+        check_concat_safe([*sources, Path(cfg.out)])
     with atomic_output_dir(Path(cfg.out)) as tmp:
         aggregate_datasets(
             repo_ids=[f"local/{s.name}" for s in sources],

@@ -98,3 +98,15 @@ def test_merge_refuses_inputs_that_cannot_share_a_dataset(door_dataset, tmp_path
     assert_refused(demoforge("merge", door_dataset, "--out", out), "at least two")
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fps", "it's <env>", "no extras"]
+
+
+def test_a_path_lerobots_video_merge_cannot_list_is_refused_naming_it(door_dataset, tmp_path):
+    quoted = _copy(door_dataset, tmp_path, "q'uote")
+    before = tree_hash(quoted)
+    for inputs, out, named in (
+        ((door_dataset, quoted), tmp_path / "m", quoted),
+        ((door_dataset, door_dataset), tmp_path / "m'q", tmp_path / "m'q"),
+    ):
+        line = assert_refused(demoforge("merge", *inputs, "--out", out), "a quote (')")
+        assert str(named) in line and not out.exists()
+    assert tree_hash(quoted) == before
