@@ -83,6 +83,17 @@ def test_training_beats_constant_mean_and_writes_a_model_folder(idm_model):
     assert cfg.camera == "agentview" and cfg.ensemble == 2
 
 
+def test_an_action_free_dataset_cannot_be_scored_or_replayed_offline(
+    door_dataset, action_free, tmp_path
+):
+    from demoforge.pipelines.evaluate import OfflineEvalConfig, eval_offline
+
+    for policy, dataset in (("zero", action_free), (f"replay:{action_free}", door_dataset)):
+        with pytest.raises(ValueError, match=f"{action_free}: no action column"):
+            eval_offline(OfflineEvalConfig(policy=policy, dataset=dataset, out=tmp_path / "o"))
+    assert not (tmp_path / "o").exists()
+
+
 def test_action_free_copy_has_no_action_and_keeps_the_truth(door_dataset, action_free):
     info = json.loads((action_free / "meta" / "info.json").read_text())
     assert "action" not in info["features"]

@@ -292,6 +292,11 @@ def eval_offline(cfg: OfflineEvalConfig, on_episode: Callable[[int], None] | Non
     from demoforge.pipelines.machinery.policy_io import make_policy
 
     view = open_dataset(cfg.dataset)
+    if "action" not in view.features:
+        raise EvalError(
+            f"{cfg.dataset}: no action column to score against (an action-free dataset: "
+            "label it first, or score its labels with label score)"
+        )
     episodes = cfg.episodes or [e.index for e in view.episodes]
     for ep in episodes:
         view.episode(ep)  # raises for episodes that do not exist

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from demoforge.evaluators.policies.registry import make_policy as _make_policy
 from demoforge.evaluators.policies.replay import RecordedEpisode
-from demoforge.pipelines.machinery.dataset_io import open_dataset
+from demoforge.pipelines.machinery.dataset_io import DatasetError, open_dataset
 
 
 def read_recorded_episode(dataset: Path, episode: int) -> RecordedEpisode:
@@ -15,6 +15,8 @@ def read_recorded_episode(dataset: Path, episode: int) -> RecordedEpisode:
     from demoforge.extractors.scene import read_model_xml
 
     view = open_dataset(dataset)
+    if "action" not in view.features:
+        raise DatasetError(f"{dataset}: no action column: a replay needs recorded actions")
     extras = view.extras(episode)
     return RecordedEpisode(
         dataset=str(dataset),
