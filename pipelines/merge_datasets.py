@@ -52,6 +52,32 @@ class MergeReport:
     extras: bool  # whether the merged dataset has extras/ (every input had)
 
 
+def check_readable(view: DatasetView) -> None:
+    """Every metadata file of an input parses, every parquet file's footer reads and every
+    video opens, so that damage is named here, by file, rather than deep inside lerobot."""
+    import av
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = Path(view.root)
+    for path in sorted((root / "meta").glob("*.json")):
+        try:
+            json.loads(path.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
+    for path in sorted([*(root / "meta").rglob("*.parquet"), *(root / "data").rglob("*.parquet")]):
+        try:
+            pq.read_metadata(path)
+        except (pa.ArrowException, OSError) as exc:
+            raise DatasetError(f"{path}: not a readable parquet file ({exc})") from exc
+    for path in sorted((root / "videos").rglob("*.mp4")):
+        try:
+            with av.open(str(path)) as container:
+                container.streams.video[0]  # noqa: B018 (raises IndexError without one)
+        except (av.error.FFmpegError, IndexError) as exc:
+            raise DatasetError(f"{path}: not a readable video ({exc})") from exc
+
+
 CONCAT_UNSAFE = ("'", "\n", "\r")  # lerobot writes paths into ffmpeg concat lists unquoted
 
 
@@ -122,6 +148,8 @@ def merge_datasets(cfg: MergeConfig) -> MergeReport:
 
     sources = [Path(s) for s in cfg.sources]
     views = [open_dataset(s) for s in sources]
+    for view in views:
+        check_readable(view)
     with_extras = check_mergeable(views)
     if any(view.video_keys for view in views):
         check_concat_safe([*sources, Path(cfg.out)])

@@ -110,3 +110,18 @@ def test_a_path_lerobots_video_merge_cannot_list_is_refused_naming_it(door_datas
         line = assert_refused(demoforge("merge", *inputs, "--out", out), "a quote (')")
         assert str(named) in line and not out.exists()
     assert tree_hash(quoted) == before
+
+
+def test_a_damaged_input_file_is_named_before_lerobot_reads_it(door_dataset, tmp_path):
+    out = tmp_path / "merged"
+    for name, relative in (
+        ("episodes", next(p for p in (door_dataset / "meta" / "episodes").rglob("*.parquet"))),
+        ("tasks", door_dataset / "meta" / "tasks.parquet"),
+        ("stats", door_dataset / "meta" / "stats.json"),
+        ("video", next(p for p in (door_dataset / "videos").rglob("*.mp4"))),
+    ):
+        bad = _copy(door_dataset, tmp_path, name)
+        damaged = bad / relative.relative_to(door_dataset)
+        damaged.write_bytes(damaged.read_bytes()[: len(damaged.read_bytes()) // 3])
+        line = assert_refused(demoforge("merge", door_dataset, bad, "--out", out), str(damaged))
+        assert "internal error" not in line and not out.exists()
