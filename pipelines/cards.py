@@ -214,18 +214,32 @@ def write_card(root: Path, meta: CardMeta | None = None) -> Path:
     return path
 
 
+def unparsable_json(root: Path) -> list[str]:
+    """``"<file>: not valid JSON (...)"`` for each JSON file of ``meta/`` and ``extras/`` (the
+    stats, the environment, each episode's metadata) that does not parse."""
+    root = Path(root)
+    problems = []
+    for path in sorted([*(root / "meta").glob("*.json"), *(root / "extras").rglob("*.json")]):
+        try:
+            json.loads(path.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            problems.append(f"{path}: not valid JSON ({exc})")
+    return problems
+
+
 def check_card(root: Path) -> list[str]:
     """Problems with the card of the dataset at ``root``; empty when it matches.
 
-    First the figures the card states, recomputed from the data (episodes, frames, feature
-    shapes, success rate); then the lines where README.md differs from the card the data
-    renders. A folder that is not a dataset raises ``DatasetError`` saying so.
+    First the metadata files that do not parse; then the figures the card states, recomputed
+    from the data (episodes, frames, feature shapes, success rate); then the lines where
+    README.md differs from the card the data renders. A folder that is not a dataset raises
+    ``DatasetError`` saying so.
     """
     import difflib
 
     view = open_dataset(root)  # "not a LeRobot dataset" before anything else
     facts = read_data_facts(root)
-    problems = fact_problems(view.info, read_card_meta(root), facts)
+    problems = unparsable_json(root) + fact_problems(view.info, read_card_meta(root), facts)
     path = Path(root) / "README.md"
     if not path.exists():
         return [*problems, f"{path}: no data card"]

@@ -216,6 +216,15 @@ def test_damaged_eval_runs_and_card_files_are_named_not_bugs(door_dataset, tmp_p
     (copy / "README.md").write_bytes(b"\xff\xfe not utf-8")
     result = runner.invoke(app, ["card", "--check", str(copy)])
     assert result.exit_code == 1 and "not UTF-8" in result.output
+    (copy / "README.md").unlink()
+    assert runner.invoke(app, ["card", str(copy)]).exit_code == 0
+    assert runner.invoke(app, ["card", "--check", str(copy)]).exit_code == 0
+    for damaged in (copy / "meta" / "stats.json", copy / "extras" / "dataset_meta.json"):
+        text = damaged.read_text()
+        damaged.write_text(text[: len(text) // 2])
+        result = runner.invoke(app, ["card", "--check", str(copy)])
+        assert result.exit_code == 1 and "not valid JSON" in result.output, damaged
+        damaged.write_text(text)
     meta = copy / "meta" / "demoforge.json"
     meta.write_text(meta.read_text()[:40])
     for args in (["card", "--check", str(copy)], ["card", str(copy)]):
