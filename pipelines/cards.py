@@ -205,11 +205,13 @@ def write_card(root: Path, meta: CardMeta | None = None) -> Path:
     path = root / "README.md"
     if meta is not None:
         write_card_meta(root, meta)
-    elif (path.exists() or path.is_symlink()) and read_card_meta(root) is None:
-        raise NotOursError(
-            f"{path}: demoforge did not write this card (no {CARD_META} beside it), so it is "
-            "left as it is: move it away to write a card here"
-        )
+    else:
+        open_dataset(root)  # "not a LeRobot dataset" before anything else
+        if (path.exists() or path.is_symlink()) and read_card_meta(root) is None:
+            raise NotOursError(
+                f"{path}: demoforge did not write this card (no {CARD_META} beside it), so it "
+                "is left as it is: move it away to write a card here"
+            )
     write_text_atomic(path, card_text(root, meta))
     return path
 
