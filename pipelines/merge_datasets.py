@@ -17,7 +17,7 @@ from pathlib import Path
 from demoforge.data_cards.card import CardMeta, ProvenanceStep, command_line, read_card_meta
 from demoforge.errors import OptionError
 from demoforge.options import input_path, output_path
-from demoforge.pipelines.cards import write_card
+from demoforge.pipelines.cards import unparsable_json, write_card
 from demoforge.pipelines.machinery.atomic import atomic_output_dir
 from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
@@ -60,11 +60,9 @@ def check_readable(view: DatasetView) -> None:
     import pyarrow.parquet as pq
 
     root = Path(view.root)
-    for path in sorted((root / "meta").glob("*.json")):
-        try:
-            json.loads(path.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
+    damaged = unparsable_json(root)
+    if damaged:
+        raise DatasetError(damaged[0])
     for path in sorted([*(root / "meta").rglob("*.parquet"), *(root / "data").rglob("*.parquet")]):
         try:
             pq.read_metadata(path)
