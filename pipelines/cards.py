@@ -6,7 +6,10 @@ frames, feature shapes, success rate) is recomputed from the data files and comp
 
 from __future__ import annotations
 
+import gzip
 import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -216,9 +219,12 @@ def write_card(root: Path, meta: CardMeta | None = None) -> Path:
     return path
 
 
-def unparsable_json(root: Path) -> list[str]:
+def damaged_metadata(root: Path) -> list[str]:
     """``"<file>: not valid JSON (...)"`` for each JSON file of ``meta/`` and ``extras/`` (the
-    stats, the environment, each episode's metadata) that does not parse."""
+    stats, the environment, each episode's metadata) that does not parse, then
+    ``"<file>: damaged (...)"`` for each episode's saved states (``.npz``) or model
+    (``.xml.gz``) whose CRC-32 checks fail or that is cut short: both formats carry a checksum
+    of their contents, so a flipped byte is found there too."""
     root = Path(root)
     problems = []
     for path in sorted([*(root / "meta").glob("*.json"), *(root / "extras").rglob("*.json")]):
@@ -226,7 +232,32 @@ def unparsable_json(root: Path) -> list[str]:
             json.loads(path.read_text(encoding="utf-8"))
         except (ValueError, UnicodeDecodeError) as exc:
             problems.append(f"{path}: not valid JSON ({exc})")
+    for path in sorted((root / "extras").rglob("*.npz")):
+        problems += _crc_problem(path, _check_zip)
+    for path in sorted((root / "extras").rglob("*.gz")):
+        problems += _crc_problem(path, _check_gzip)
     return problems
+
+
+def _check_zip(path: Path) -> None:
+    with zipfile.ZipFile(path) as archive:
+        bad = archive.testzip()
+    if bad is not None:
+        raise zipfile.BadZipFile(f"member {bad} fails its CRC-32")
+
+
+def _check_gzip(path: Path) -> None:
+    with gzip.open(path, "rb") as stream:
+        while stream.read(1 << 20):
+            pass
+
+
+def _crc_problem(path: Path, check) -> list[str]:
+    try:
+        check(path)
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        return [f"{path}: damaged ({exc})"]
+    return []
 
 
 def check_card(root: Path) -> list[str]:
@@ -241,7 +272,7 @@ def check_card(root: Path) -> list[str]:
 
     view = open_dataset(root)  # "not a LeRobot dataset" before anything else
     facts = read_data_facts(root)
-    problems = unparsable_json(root) + fact_problems(view.info, read_card_meta(root), facts)
+    problems = damaged_metadata(root) + fact_problems(view.info, read_card_meta(root), facts)
     path = Path(root) / "README.md"
     if not path.exists():
         return [*problems, f"{path}: no data card"]

@@ -7,6 +7,8 @@ from typer.testing import CliRunner
 from demoforge.pipelines import __version__
 from demoforge.pipelines.cli import app
 
+CRC_FILES = ("states.npz", "model.xml.gz")  # episode files that carry a CRC-32
+
 runner = CliRunner()
 
 
@@ -225,6 +227,12 @@ def test_damaged_eval_runs_and_card_files_are_named_not_bugs(door_dataset, tmp_p
         result = runner.invoke(app, ["card", "--check", str(copy)])
         assert result.exit_code == 1 and "not valid JSON" in result.output, damaged
         damaged.write_text(text)
+    for damaged in (copy / "extras" / "episode_000000" / name for name in CRC_FILES):
+        data = damaged.read_bytes()  # one bit flipped inside the compressed contents
+        damaged.write_bytes(data[:200] + bytes([data[200] ^ 1]) + data[201:])
+        result = runner.invoke(app, ["card", "--check", str(copy)])
+        assert result.exit_code == 1 and f"{damaged}: damaged" in result.output, damaged
+        damaged.write_bytes(data)
     meta = copy / "meta" / "demoforge.json"
     meta.write_text(meta.read_text()[:40])
     for args in (["card", "--check", str(copy)], ["card", str(copy)]):

@@ -119,6 +119,7 @@ def test_a_damaged_input_file_is_named_before_lerobot_reads_it(door_dataset, tmp
         ("tasks", door_dataset / "meta" / "tasks.parquet"),
         ("stats", door_dataset / "meta" / "stats.json"),
         ("video", next(p for p in (door_dataset / "videos").rglob("*.mp4"))),
+        ("states", door_dataset / "extras" / "episode_000001" / "states.npz"),
     ):
         bad = _copy(door_dataset, tmp_path, name)
         damaged = bad / relative.relative_to(door_dataset)
