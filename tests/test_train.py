@@ -177,7 +177,7 @@ def test_cached_items_equal_lerobots_own_at_every_index(state_dataset):
         )
         assert isinstance(cached, ItemCache) and len(cached) == len(plain)
         assert cached.meta.total_episodes == plain.meta.total_episodes  # attributes pass through
-        for _ in range(2):  # the first read fills the cache, the second is served from it
+        for _ in range(2):  # served from the cache, twice
             for i in range(len(plain)):
                 assert _same_item(cached[i], plain[i]), (episodes, i)
         assert plain[len(plain) - 1]["action_is_pad"].any()  # the padding was exercised

@@ -1,11 +1,12 @@
 """lerobot-train with the items of a state-only dataset kept in memory.
 
 LeRobot's ``LeRobotDataset`` fetches every item, and each delta-timestamp window in it, through
-the Hugging Face ``datasets`` Arrow path, which deep-copies the dataset's features on every
-query: about 3 ms an item, some 85% of a small ACT's training step on one CPU thread. A
-state-only dataset (no video, no image columns) fits in memory as one tensor per key, so each
-item is computed once by LeRobot's own ``__getitem__`` and then served from those tensors. The
-training sees exactly the items LeRobot would give it, in the order its sampler draws them.
+the Hugging Face ``datasets`` Arrow path, which builds a new ``datasets.Dataset`` (and deep-copies
+its features) on every query: 6-9 ms an item, some 85% of a small ACT's training step on one
+CPU thread. A state-only dataset (no video, no image columns) fits in memory as one tensor per
+key, so every item is computed once, before training, by LeRobot's own ``get_item`` reading
+from the dataset's columns converted once (``ColumnRows``), and then served from those tensors.
+The training sees exactly the items LeRobot would give it, in the order its sampler draws them.
 
 Run as ``python -m pipelines.machinery.cached_items <lerobot-train arguments>``.
 """
@@ -19,8 +20,36 @@ import torch
 MAX_CACHE_BYTES = 1 << 30  # above this the dataset is read the plain LeRobot way
 
 
+class ColumnRows:
+    """A torch-formatted ``datasets.Dataset`` read whole once, indexed as LeRobot's reader
+    indexes it: ``rows[i]`` the row dict, ``rows[key][indices]`` the list of the column's
+    values at those rows. Each value is converted by the dataset's own transform, as a row
+    read from the Arrow table would be."""
+
+    def __init__(self, arrow) -> None:
+        self._columns: dict[str, list] = arrow[:]
+        self._length = len(arrow)
+
+    def __len__(self) -> int:
+        return self._length
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            return _ColumnValues(self._columns[key])
+        return {name: values[key] for name, values in self._columns.items()}
+
+
+class _ColumnValues:
+    def __init__(self, values: list) -> None:
+        self._values = values
+
+    def __getitem__(self, indices: list[int]) -> list:
+        return [self._values[i] for i in indices]
+
+
 class ItemCache(torch.utils.data.Dataset):
-    """A LeRobot dataset whose items are computed once, then stored one tensor per key.
+    """A LeRobot dataset whose items are all computed when it is made, then served from one
+    tensor per key.
 
     ``dataset[i]``: LeRobot's item ``i`` (a dict of tensors and strings); a tensor value of
     shape S is stored in a (len(dataset), *S) tensor of its dtype, any other value in a list.
@@ -29,9 +58,16 @@ class ItemCache(torch.utils.data.Dataset):
 
     def __init__(self, dataset) -> None:
         self.dataset = dataset
-        self._filled = torch.zeros(len(dataset), dtype=torch.bool)
         self._tensors: dict[str, torch.Tensor] = {}
         self._others: dict[str, list] = {}
+        reader = dataset.reader
+        arrow = reader.hf_dataset
+        reader.hf_dataset = ColumnRows(arrow)  # LeRobot's get_item, without a query per row
+        try:
+            for idx in range(len(dataset)):
+                self._store(idx, reader.get_item(idx))
+        finally:
+            reader.hf_dataset = arrow
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -42,12 +78,8 @@ class ItemCache(torch.utils.data.Dataset):
         return getattr(self.dataset, name)
 
     def __getitem__(self, idx: int) -> dict:
-        if self._filled[idx]:
-            item = {key: values[idx] for key, values in self._tensors.items()}
-            item.update((key, values[idx]) for key, values in self._others.items())
-            return item
-        item = self.dataset[idx]
-        self._store(idx, item)
+        item = {key: values[idx] for key, values in self._tensors.items()}
+        item.update((key, values[idx]) for key, values in self._others.items())
         return item
 
     def _store(self, idx: int, item: dict) -> None:
@@ -63,7 +95,6 @@ class ItemCache(torch.utils.data.Dataset):
             values[idx] = item[key]
         for key, values in self._others.items():
             values[idx] = item[key]
-        self._filled[idx] = True
 
 
 def item_bytes(item: dict) -> int:
@@ -83,9 +114,7 @@ def cache_items(dataset, max_bytes: int = MAX_CACHE_BYTES):
         logging.info(f"items need {needed / 2**20:.0f} MiB, over the cache limit: not cached")
         return dataset
     logging.info(f"items cached in memory: {needed / 2**20:.1f} MiB")
-    cache = ItemCache(dataset)
-    cache._store(0, first)  # already computed for the estimate
-    return cache
+    return ItemCache(dataset)
 
 
 def main() -> None:
