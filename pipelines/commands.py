@@ -93,7 +93,7 @@ class CompareConfig:
 @dataclass
 class DemoConfig:
     out: Path = output_path(Path("runs/demo"), "Folder for everything the demo writes.")
-    episodes: int = option(12, "Episodes of the demo dataset (the last 4 are held out).", minimum=6)
+    episodes: int = option(6, "Episodes of the demo dataset (the last 4 are held out).", minimum=6)
     workers: int = option(2, "Worker processes for simulation.", minimum=1, execution=True)
     overwrite: bool = option(
         True, "Replace a folder an earlier demo wrote (any other existing folder is refused)."

@@ -44,8 +44,13 @@ from demoforge.pipelines.view import Sink, view_dataset
 
 PLACEMENT = "wide"
 SETTLE_STEPS = 40  # frames recorded after success: ~100-frame (5 s) episodes at 20 Hz
+# a failed expert episode of the demo dataset is cut here (it is kept, and counted by the card)
+COLLECT_MAX_FRAMES = 150
 POLICY_SEEDS = 60  # expert seeds recorded for the policies (failures dropped)
-POLICY_IMAGE_SIZE = 48  # their video: the IDM's own input size (no resize)
+POLICY_IMAGE_SIZE = 48  # their video
+# The IDM's input: on the same 17 held-out episodes, 32 px labeled with R2 mean 0.67 against
+# 0.70 at 48 px, and trained 2.5x faster (201 against 499 s, docs/labeling.md)
+IDM_IMAGE_SIZE = 32
 # The IDM's camera: the wrist camera shows the fingers. IDMs trained on the same 10 annotated
 # episodes labeled 17 held-out ones with R2 0.69 mean, 0.94 on the gripper (wrist) against
 # 0.54 and 0.61 (agentview) (docs/labeling.md).
@@ -55,10 +60,13 @@ IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 
 # a failed expert episode runs to this many frames and is dropped; the kept ones end within
 # about 70 (successes take ~50 steps at the wide placement, then 10 settle frames)
 POLICY_MAX_FRAMES = 150
-FOLLOW_EPISODES = 5  # labeled episodes also replayed open-loop and followed in simulation
-POLICY_EVAL_SEEDS = 30  # sim seeds shared by every policy
+FOLLOW_EPISODES = 3  # labeled episodes also replayed open-loop and followed in simulation
+POLICY_EVAL_SEEDS = 25  # sim seeds shared by every policy
+# Steps per scored episode: the policies' successes take 45-64 steps (one of 120 in the demo of
+# 2026-12-20 took 122), so most of a longer limit is spent on episodes that have failed
+POLICY_EVAL_STEPS = 120
 TRACK_EPISODES = [0, 1, 2]
-CABINET_EPISODES = 6
+CABINET_EPISODES = 4
 DEMO_MARK = "demoforge demo"  # the owner marker's fingerprint in a demo folder
 
 
@@ -85,7 +93,7 @@ class Stages:
 
 
 def run_demo(
-    out: Path, episodes: int = 12, workers: int = 2, overwrite: bool = True
+    out: Path, episodes: int, workers: int = 2, overwrite: bool = True
 ) -> list[StageResult]:
     """Run every stage into ``out``: a new folder, or (``overwrite``) one an earlier demo made;
     any other existing folder is refused, never deleted."""
@@ -126,6 +134,7 @@ def collect_stage(stages: Stages, out: Path, episodes: int, executor: ExecutorCo
         out=out / "door_demo",
         episodes=episodes,
         seed=0,
+        max_steps=COLLECT_MAX_FRAMES,
         settle_steps=SETTLE_STEPS,
         env=DoorEnvConfig(placement=PLACEMENT),
         executor=executor,
@@ -211,7 +220,7 @@ def evaluate_stages(
     """The expert and the zero policy in simulation and their paired comparison; the expert
     offline on held-out episodes."""
     runs = out / "eval"
-    for policy, n, steps in (("expert", 20, 200), ("zero", 10, 100)):
+    for policy, n, steps in (("expert", 10, 200), ("zero", 10, 100)):
         cfg = SimEvalConfig(
             policy=policy,
             out=runs / f"sim_{policy}",
@@ -245,10 +254,12 @@ def policy_stages(stages: Stages, out: Path, executor: ExecutorConfig) -> None:
         annotated=ANNOTATED,
         camera=POLICY_CAMERA,
         image_size=POLICY_IMAGE_SIZE,
+        idm_image_size=IDM_IMAGE_SIZE,
         max_steps=POLICY_MAX_FRAMES,
         idm_steps=IDM_STEPS,
         follow_episodes=FOLLOW_EPISODES,
         eval_seeds=POLICY_EVAL_SEEDS,
+        eval_max_steps=POLICY_EVAL_STEPS,
         executor=executor,
     )
     console.print("policy data: record, train the IDM, label, train four policies", style="bold")

@@ -112,7 +112,7 @@ def test_demo_never_deletes_a_folder_it_did_not_make(tmp_path):
     (mine / "thesis.tex").write_text("years of work")
     assert_refused(demoforge("demo", "--out", mine), "not made by demoforge demo")
     with pytest.raises(NotOursError, match="not made by demoforge demo"):
-        run_demo(mine, overwrite=True)
+        run_demo(mine, episodes=6, overwrite=True)
     assert (mine / "thesis.tex").read_text() == "years of work"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
     earlier = claim(tmp_path / "earlier", DEMO_MARK)
