@@ -219,12 +219,13 @@ def write_card(root: Path, meta: CardMeta | None = None) -> Path:
     return path
 
 
-def damaged_metadata(root: Path) -> list[str]:
+def damaged_files(root: Path) -> list[str]:
     """``"<file>: not valid JSON (...)"`` for each JSON file of ``meta/`` and ``extras/`` (the
     stats, the environment, each episode's metadata) that does not parse, then
     ``"<file>: damaged (...)"`` for each episode's saved states (``.npz``) or model
-    (``.xml.gz``) whose CRC-32 checks fail or that is cut short: both formats carry a checksum
-    of their contents, so a flipped byte is found there too."""
+    (``.xml.gz``) and each data file (``.parquet``) whose CRC-32 checks fail or that is cut
+    short: these formats carry checksums of their contents, so a flipped byte is found too
+    (in a parquet file, in the pages written with one)."""
     root = Path(root)
     problems = []
     for path in sorted([*(root / "meta").glob("*.json"), *(root / "extras").rglob("*.json")]):
@@ -236,7 +237,17 @@ def damaged_metadata(root: Path) -> list[str]:
         problems += _crc_problem(path, _check_zip)
     for path in sorted((root / "extras").rglob("*.gz")):
         problems += _crc_problem(path, _check_gzip)
+    for path in sorted((root / "data").rglob("*.parquet")):
+        problems += _crc_problem(path, _check_parquet_pages)
     return problems
+
+
+def _check_parquet_pages(path: Path) -> None:
+    """Every page read, one row group at a time; pages written with a CRC-32 (demoforge's
+    writers write one, lerobot's do not) are checked against it."""
+    data = pq.ParquetFile(path, page_checksum_verification=True)
+    for group in range(data.num_row_groups):
+        data.read_row_group(group)
 
 
 def _check_zip(path: Path) -> None:
@@ -255,7 +266,7 @@ def _check_gzip(path: Path) -> None:
 def _crc_problem(path: Path, check) -> list[str]:
     try:
         check(path)
-    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, pa.ArrowException) as exc:
         return [f"{path}: damaged ({exc})"]
     return []
 
@@ -272,7 +283,7 @@ def check_card(root: Path) -> list[str]:
 
     view = open_dataset(root)  # "not a LeRobot dataset" before anything else
     facts = read_data_facts(root)
-    problems = damaged_metadata(root) + fact_problems(view.info, read_card_meta(root), facts)
+    problems = damaged_files(root) + fact_problems(view.info, read_card_meta(root), facts)
     path = Path(root) / "README.md"
     if not path.exists():
         return [*problems, f"{path}: no data card"]

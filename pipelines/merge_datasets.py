@@ -17,7 +17,7 @@ from pathlib import Path
 from demoforge.data_cards.card import CardMeta, ProvenanceStep, command_line, read_card_meta
 from demoforge.errors import OptionError
 from demoforge.options import input_path, output_path
-from demoforge.pipelines.cards import damaged_metadata, write_card
+from demoforge.pipelines.cards import damaged_files, write_card
 from demoforge.pipelines.machinery.atomic import atomic_output_dir
 from demoforge.pipelines.machinery.dataset_io import (
     DatasetError,
@@ -60,7 +60,7 @@ def check_readable(view: DatasetView) -> None:
     import pyarrow.parquet as pq
 
     root = Path(view.root)
-    damaged = damaged_metadata(root)
+    damaged = damaged_files(root)
     if damaged:
         raise DatasetError(damaged[0])
     for path in sorted([*(root / "meta").rglob("*.parquet"), *(root / "data").rglob("*.parquet")]):

@@ -188,6 +188,26 @@ def test_a_closed_output_pipe_is_no_bug(tmp_path, monkeypatch):
     assert len(list((tmp_path / "logs").iterdir())) == 1
 
 
+def test_a_flipped_byte_in_a_data_page_fails_card_check(door_dataset, tmp_path):
+    """demoforge's parquet writer puts a CRC-32 in each page header; card --check verifies."""
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "handles"
+    assert (
+        runner.invoke(app, ["augment", str(door_dataset), str(out), "--no-videos"]).exit_code == 0
+    )
+    assert runner.invoke(app, ["card", "--check", str(out)]).exit_code == 0
+    data = next((out / "data").rglob("*.parquet"))
+    chunk = pq.read_metadata(data).row_group(0).column(0)
+    where = chunk.data_page_offset + chunk.total_compressed_size // 2
+    good = data.read_bytes()
+    data.unlink()  # written anew: the file may be a hard link
+    data.write_bytes(good[:where] + bytes([good[where] ^ 0x10]) + good[where + 1 :])
+    result = runner.invoke(app, ["card", "--check", str(out)])
+    assert result.exit_code == 1 and f"{data}: damaged" in result.output, result.output
+    assert "CRC" in result.output
+
+
 def test_damaged_eval_runs_and_card_files_are_named_not_bugs(door_dataset, tmp_path):
     import json
     import shutil

@@ -631,11 +631,18 @@ def v3_info(view: DatasetView) -> dict:
 def write_table_by_episode(table: pa.Table, path: Path) -> None:
     """Write ``table`` (a contiguous ``episode_index`` column) with one parquet row group per
     episode, snappy and dictionary-encoded: what lerobot's
-    ``io_utils.write_table_one_row_group_per_episode`` writes, without importing lerobot."""
+    ``io_utils.write_table_one_row_group_per_episode`` writes, without importing lerobot, and
+    with a CRC-32 in each page header, which ``card --check`` verifies."""
     episode_index = table.column("episode_index").to_numpy(zero_copy_only=False)
     starts = np.concatenate(([0], np.nonzero(np.diff(episode_index))[0] + 1))
     stops = np.append(starts[1:], len(episode_index))
-    with pq.ParquetWriter(str(path), table.schema, compression="snappy", use_dictionary=True) as w:
+    with pq.ParquetWriter(
+        str(path),
+        table.schema,
+        compression="snappy",
+        use_dictionary=True,
+        write_page_checksum=True,
+    ) as w:
         for start, stop in zip(starts, stops, strict=True):
             w.write_table(table.slice(start, stop - start))
 
