@@ -243,8 +243,8 @@ def damaged_files(root: Path) -> list[str]:
 
 
 def _check_parquet_pages(path: Path) -> None:
-    """Every page read, one row group at a time; pages written with a CRC-32 (demoforge's
-    writers write one, lerobot's do not) are checked against it."""
+    """Every page read, one row group at a time; pages written with a CRC-32
+    (``write_table_by_episode`` writes one, lerobot's writer does not) are checked against it."""
     data = pq.ParquetFile(path, page_checksum_verification=True)
     for group in range(data.num_row_groups):
         data.read_row_group(group)
