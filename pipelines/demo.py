@@ -62,8 +62,8 @@ IDM_STEPS = 1000  # validation R2 on the demo data: 0.39-0.93 at 750, 0.49-0.93 
 POLICY_MAX_FRAMES = 150
 FOLLOW_EPISODES = 3  # labeled episodes also replayed open-loop and followed in simulation
 POLICY_EVAL_SEEDS = 25  # sim seeds shared by every policy
-# Steps per scored episode: the policies' successes take 45-64 steps (one of 120 in the demo of
-# 2026-12-20 took 122), so most of a longer limit is spent on episodes that have failed
+# Steps per scored episode: 42 of the 43 successes of the four policies in a demo run of
+# 2026-12-20 took 45-64 steps (one 122), so most of a longer limit is spent on failed episodes
 POLICY_EVAL_STEPS = 120
 TRACK_EPISODES = [0, 1, 2]
 CABINET_EPISODES = 4

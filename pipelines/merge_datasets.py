@@ -53,8 +53,9 @@ class MergeReport:
 
 
 def check_readable(view: DatasetView) -> None:
-    """Every metadata file of an input parses, every parquet file's footer reads and every
-    video opens, so that damage is named here, by file, rather than deep inside lerobot."""
+    """Every file ``cards.damaged_files`` checks is whole (JSON, saved states and models, every
+    page of the data files), every metadata parquet file's footer reads and every video opens,
+    so that damage is named here, by file, rather than deep inside lerobot."""
     import av
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -63,7 +64,7 @@ def check_readable(view: DatasetView) -> None:
     damaged = damaged_files(root)
     if damaged:
         raise DatasetError(damaged[0])
-    for path in sorted([*(root / "meta").rglob("*.parquet"), *(root / "data").rglob("*.parquet")]):
+    for path in sorted((root / "meta").rglob("*.parquet")):  # data/ was read page by page
         try:
             pq.read_metadata(path)
         except (pa.ArrowException, OSError) as exc:
