@@ -164,19 +164,20 @@ def io_limit_seconds(root: Path, tmp: Path) -> float:
 
 def replay_limit_seconds(root: Path) -> float:
     """Reading every episode's extras, compiling each distinct model once (uncached
-    ``load_model``) and a bare ``mj_kinematics`` pass over every saved state."""
+    ``load_model``, one ``MjData`` each) and a bare ``mj_kinematics`` pass over every saved
+    state."""
     from demoforge.extractors.scene import load_model
 
     view = open_dataset(root)
-    models: dict[bytes, mujoco.MjModel] = {}
+    models: dict[bytes, tuple[mujoco.MjModel, mujoco.MjData]] = {}
     start = time.perf_counter()
     for ep in view.episodes:
         extras = view.extras(ep.index)
         digest = hashlib.blake2b(read_model_xml(extras.model_path).encode()).digest()
         if digest not in models:
-            models[digest] = load_model(extras.model_path, cache=None)
-        model = models[digest]
-        data = mujoco.MjData(model)
+            model = load_model(extras.model_path, cache=None)
+            models[digest] = model, mujoco.MjData(model)
+        model, data = models[digest]
         for row in extras.states:
             data.qpos[:] = row[1 : 1 + model.nq]
             mujoco.mj_kinematics(model, data)

@@ -28,7 +28,7 @@ from demoforge.extractors.doors import (
     frame_body,
 )
 from demoforge.extractors.handle_features import door_openness
-from demoforge.extractors.replay import StateError, check_states, trace_kinematics
+from demoforge.extractors.replay import StateError, check_states, replay_data, trace_kinematics
 from demoforge.extractors.scene import load_model
 from demoforge.extractors.target_door import choose_target_door, finger_bodies, first_grasp_frame
 from demoforge.options import option
@@ -210,7 +210,7 @@ def episode_features(
     if num_frames is None:
         num_frames = len(recorded_eef) if recorded_eef is not None else len(states)
     doors, eef, fingers = model_structure(model, overrides)
-    trace = trace_kinematics(model, states, doors, eef, fingers)
+    trace = trace_kinematics(model, states, doors, eef, fingers, replay_data(model))
     alignment = _alignment(trace.eef_pos, num_frames, recorded_eef, state_alignment, where)
     trace = trace.rows(frame_rows(len(states), num_frames, alignment.alignment))
     grasp = first_grasp_frame(trace.finger_pos)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from demoforge.cache import BoundedCache
 from demoforge.errors import DemoforgeError
 from demoforge.extractors.doors import Door, Frame
 from demoforge.extractors.handle_features import door_openness, frame_pos, stack_features
@@ -111,6 +112,17 @@ class KinematicTrace:
             self.hinge_anchor[:, target],
             self.hinge_axis[:, target],
         )
+
+
+_DATA: BoundedCache[int, tuple[mujoco.MjModel, mujoco.MjData]] = BoundedCache(32)
+
+
+def replay_data(model: mujoco.MjModel) -> mujoco.MjData:
+    """One ``MjData`` per model object, reused by every episode replayed with it (building one
+    costs about 0.8 ms, as much as ~170 frames of ``mj_kinematics``). Reuse is exact: ``mj_kinematics``
+    computes every frame from ``qpos`` and the mocap poses, which replay leaves at the model's.
+    The entry keeps its model, so that no other model takes its id while it is cached."""
+    return _DATA.get(id(model), lambda: (model, mujoco.MjData(model)))[1]
 
 
 def trace_kinematics(

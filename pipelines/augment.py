@@ -236,11 +236,8 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     features, named = named_features(view, info["features"])
     features = {k: v for k, v in features.items() if v["dtype"] not in ("video", "image")}
     state_names = view.feature_names("observation.state")
-    tables, episodes, records, docs = [], [], [], {}
-    changed = {"episode_index", "index"}
-    first = job.starts.get(shard.index, (0, 0))  # (episode_index, index) in the output
-    first_episode, start = first
-    for local, (episode, frames) in enumerate(sorted(view.episodes_frames(shard.items).items())):
+    frames_of, columns_of, episodes, records, docs = [], [], [], [], {}
+    for episode, frames in sorted(view.episodes_frames(shard.items).items()):
         result = source.episode(view, episode, frames)
         columns = new_columns(
             job,
@@ -250,15 +247,21 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
             features,
             state_names.names if state_names else None,
         )
-        table = _episode_table(frames, features, columns, first_episode + local, start)
-        features.update({k: c.spec for k, c in columns.items()})
-        changed.update(columns)
-        episodes.append({"tasks": view.episode(episode).tasks, "length": len(table)})
-        records.append({"episode_index": episode, "frames": len(table), **result.record})
+        if columns_of and list(columns) != list(columns_of[0]):
+            raise DatasetError(
+                f"{view.root}: episode {episode} gets the columns {sorted(columns)}, episode "
+                f"{records[0]['episode_index']} got {sorted(columns_of[0])}: every episode "
+                "needs the same new columns"
+            )
+        frames_of.append(frames.select([k for k in frames.column_names if k in features]))
+        columns_of.append(columns)
+        episodes.append({"tasks": view.episode(episode).tasks, "length": frames.num_rows})
+        records.append({"episode_index": episode, "frames": frames.num_rows, **result.record})
         docs.update({k: asdict(c.doc) for k, c in columns.items()})
-        tables.append(table)
-        start += len(table)
-    frames_table = pa.concat_tables(tables, promote_options="permissive")
+    first = job.starts.get(shard.index, (0, 0))  # (episode_index, index) in the output
+    frames_table = _shard_table(frames_of, columns_of, first)
+    features.update({k: c.spec for k, c in columns_of[-1].items()})
+    changed = {"episode_index", "index", *columns_of[-1]}
     lengths = [e["length"] for e in episodes]
     copied = [k for k in frames_table.column_names if k not in changed]
     source_stats = view.episodes_stats(shard.items, copied)
@@ -269,24 +272,29 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     return {"records": records, "docs": docs, "named": named}
 
 
-def _episode_table(
-    frames: pa.Table, features: dict, columns: dict[str, FeatureColumn], local: int, start: int
+def _shard_table(
+    frames_of: list[pa.Table], columns_of: list[dict[str, FeatureColumn]], first: tuple[int, int]
 ) -> pa.Table:
-    """One episode's rows with the new columns, ``episode_index`` = ``local`` and ``index``
-    from ``start``: numbered as in the output, so that the merge takes the file unchanged."""
-    table = frames.select([k for k in frames.column_names if k in features])
+    """A shard's rows: each episode's source rows (``frames_of``, one table per episode, in
+    ``frame_index`` order) one after another, with its new columns (``columns_of``; the same
+    keys for every episode: a source column they name is replaced in place, the others are
+    appended), ``episode_index`` from ``first[0]`` and ``index`` from ``first[1]``: numbered
+    as in the output, so that the merge takes the file unchanged."""
+    table = pa.concat_tables(frames_of, promote_options="permissive")
+    lengths = [t.num_rows for t in frames_of]
     renumbered = {
-        "episode_index": np.full(len(table), local, np.int64),
-        "index": np.arange(start, start + len(table), dtype=np.int64),
+        "episode_index": np.repeat(np.arange(first[0], first[0] + len(lengths)), lengths),
+        "index": np.arange(first[1], first[1] + table.num_rows, dtype=np.int64),
     }
     for key, values in renumbered.items():
-        table = table.set_column(table.column_names.index(key), key, pa.array(values))
-    for key, column in columns.items():
-        values = _arrow(column.values, column.dtype)
+        table = table.set_column(table.column_names.index(key), key, pa.array(values, pa.int64()))
+    for key, column in columns_of[0].items():
+        values = np.concatenate([columns[key].values for columns in columns_of])
+        array = _arrow(values, column.dtype)
         if key in table.column_names:
-            table = table.set_column(table.column_names.index(key), key, values)
+            table = table.set_column(table.column_names.index(key), key, array)
         else:
-            table = table.append_column(key, values)
+            table = table.append_column(key, array)
     return table
 
 

@@ -169,3 +169,21 @@ def test_copies_of_a_model_file_share_one_model_and_a_broken_copy_is_named(door_
     broken.write_bytes(path.read_bytes()[:-40])
     with pytest.raises(SceneError, match="broken.xml.gz: cannot read model XML"):
         load_model(broken, cache=cache)
+
+
+def test_reused_replay_data_traces_what_a_fresh_one_does(door_dataset):
+    import mujoco
+
+    from demoforge.extractors.episode_features import Overrides, model_structure
+    from demoforge.extractors.replay import replay_data, trace_kinematics
+
+    view = open_dataset(door_dataset)
+    model = load_model(view.extras(0).model_path, cache=None)
+    doors, eef, fingers = model_structure(model, Overrides())
+    assert replay_data(model) is replay_data(model)
+    for episode in (1, 0):  # episode 0 starts where episode 1's last frame left the data
+        states = view.extras(episode).saved_states
+        shared = trace_kinematics(model, states, doors, eef, fingers, replay_data(model))
+        fresh = trace_kinematics(model, states, doors, eef, fingers, mujoco.MjData(model))
+        for name, values in vars(fresh).items():
+            np.testing.assert_array_equal(getattr(shared, name), values, err_msg=name)
