@@ -70,7 +70,11 @@ def main() -> None:
     start = time.perf_counter()
     at_once = compute_episodes_stats(laid, [args.frames] * args.episodes, inputs[0][1])
     once_s = time.perf_counter() - start
-    for results in (ours, at_once):
+    rows = [
+        {k: {s: v[e] for s, v in vs.items()} for k, vs in at_once.items()}
+        for e in range(len(theirs))
+    ]
+    for results in (ours, rows):
         for a, b in zip(results, theirs, strict=True):
             for key in b:
                 for stat in b[key]:

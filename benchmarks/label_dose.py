@@ -36,6 +36,7 @@ from demoforge.pipelines.machinery.dataset_io import (  # noqa: E402
     column_values,
     open_dataset,
     read_info,
+    stored_columns,
     write_frames_dataset,
 )
 from demoforge.pipelines.machinery.lerobot_stats import compute_episodes_stats  # noqa: E402
@@ -66,8 +67,10 @@ def write_with_actions(source: Path, out: Path, actions: np.ndarray) -> Path:
     frames = frames.set_column(frames.column_names.index("action"), "action", column)
     numeric = [k for k in frames.column_names if info["features"][k]["dtype"] != "string"]
     lengths = [e.length for e in view.episodes]
-    stats = compute_episodes_stats(
-        {k: column_values(frames[k]) for k in numeric}, lengths, info["features"]
+    stats = stored_columns(
+        compute_episodes_stats(
+            {k: column_values(frames[k]) for k in numeric}, lengths, info["features"]
+        )
     )
     episodes = [{"tasks": e.tasks, "length": e.length} for e in view.episodes]
     shutil.rmtree(out, ignore_errors=True)

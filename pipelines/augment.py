@@ -40,10 +40,12 @@ from demoforge.pipelines.machinery.dataset_io import (
     SOURCE_STATS_PATH,
     DatasetError,
     DatasetView,
+    EpisodeStats,
     column_values,
     files_digest,
     fingerprint_dataset,
     open_dataset,
+    stored_columns,
     v3_info,
     write_frames_dataset,
 )
@@ -265,8 +267,7 @@ def augment_shard(job: AugmentJob, shard: Shard, shard_dir: Path) -> dict:
     lengths = [e["length"] for e in episodes]
     copied = [k for k in frames_table.column_names if k not in changed]
     source_stats = view.episodes_stats(shard.items, copied)
-    sources = [source_stats.get(e, {}) for e in sorted(shard.items)]
-    stats = _episodes_stats(frames_table, lengths, features, sources, changed)
+    stats = _episodes_stats(frames_table, lengths, features, source_stats, changed)
     info = {**info, "features": {k: features[k] for k in frames_table.column_names}}
     write_frames_dataset(shard_dir, info, view.tasks, frames_table, episodes, stats, first)
     return {"records": records, "docs": docs, "named": named}
@@ -299,23 +300,18 @@ def _shard_table(
 
 
 def _episodes_stats(
-    frames: pa.Table, lengths: list[int], features: dict, sources: list[dict], changed: set[str]
-) -> list[dict]:
+    frames: pa.Table, lengths: list[int], features: dict, source: EpisodeStats, changed: set[str]
+) -> EpisodeStats:
     """lerobot's per-episode stats of a shard's episodes (``frames``: ``lengths`` frames of
-    each, one after another; ``sources``: the source's stats of each): recomputed
-    (``compute_episodes_stats``) for ``changed`` columns and for any an episode's source stats
-    lack, copied otherwise."""
+    each, one after another; ``source``: the source's stats of them): recomputed
+    (``compute_episodes_stats``) for ``changed`` columns and for those ``source`` lacks,
+    copied otherwise."""
     numeric = [k for k in frames.column_names if features[k]["dtype"] not in ("string", "language")]
-    todo = [k for k in numeric if k in changed or any(k not in s for s in sources)]
+    todo = [k for k in numeric if k in changed or k not in source]
     computed = compute_episodes_stats(
         {k: column_values(frames[k]) for k in todo}, lengths, features
     )
-    out = []
-    for own, source in zip(computed, sources, strict=True):
-        stats = {k: own[k] for k in todo if k in changed or k not in source}
-        stats.update({k: source[k] for k in numeric if k not in stats})
-        out.append(stats)
-    return out
+    return {**stored_columns(computed), **{k: source[k] for k in numeric if k not in todo}}
 
 
 def shard_starts(shards: list[Shard], view: DatasetView) -> dict[int, tuple[int, int]]:

@@ -100,7 +100,7 @@ def test_lerobot_reads_the_same_items_from_both(merged_both_ways):
 
 def _shard(root, first: tuple[int, int], episodes: int, length: int = 4):
     """A two-column shard dataset of ``episodes`` episodes numbered from ``first``."""
-    from demoforge.pipelines.machinery.dataset_io import write_frames_dataset
+    from demoforge.pipelines.machinery.dataset_io import stats_columns, write_frames_dataset
 
     e0, f0 = first
     n = episodes * length
@@ -133,6 +133,7 @@ def _shard(root, first: tuple[int, int], episodes: int, length: int = 4):
         for i in range(0, n, length)
     ]
     episode_rows = [{"tasks": ["open the door"], "length": length}] * episodes
+    stats = stats_columns(stats)
     write_frames_dataset(root, info, {0: "open the door"}, frames, episode_rows, stats, first)
     return root
 

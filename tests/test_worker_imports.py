@@ -132,7 +132,7 @@ def test_the_faster_quantile_stats_equal_lerobots_over_several_updates():
 
 
 def test_the_stats_of_episodes_laid_end_to_end_are_lerobots_per_episode():
-    """``compute_episodes_stats`` (all of a shard's episodes at once) gives, episode by episode,
+    """``compute_episodes_stats`` (all of a shard's episodes at once) gives, row by row,
     the numbers of lerobot's ``compute_episode_stats``: flat, partly constant, plateaued
     float32, tied, integer, boolean and extreme columns; NaN and one-frame episodes go through
     lerobot's own code."""
@@ -164,11 +164,11 @@ def test_the_stats_of_episodes_laid_end_to_end_are_lerobots_per_episode():
         for e, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
             episode = {k: v[start:stop] for k, v in columns.items()}
             theirs = real.compute_episode_stats(episode, features)
-            assert set(ours[e]) == set(theirs)
+            assert set(ours) == set(theirs)
             for key, stats in theirs.items():
-                assert set(ours[e][key]) == set(stats)
+                assert set(ours[key]) == set(stats)
                 for stat, value in stats.items():
-                    assert ours[e][key][stat].shape == value.shape, (e, key, stat)
+                    assert ours[key][stat][e].shape == value.shape, (e, key, stat)
                     np.testing.assert_array_equal(
-                        ours[e][key][stat], value, err_msg=f"episode {e} {key}/{stat}"
+                        ours[key][stat][e], value, err_msg=f"episode {e} {key}/{stat}"
                     )

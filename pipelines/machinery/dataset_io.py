@@ -41,6 +41,9 @@ MODALITY_PATH = Path("meta") / "modality.json"  # GR00T's layout of state/action
 SOURCE_STATS_PATH = Path("meta") / "source_stats.json"  # the input's stats.json, kept verbatim
 # meta/ entries that demoforge reads and rewrites itself; any other entry of an input's meta/
 # (RoboCasa's modality.json and embodiment.json) is copied to an output unchanged
+# per-episode stats of E episodes, column-wise: {feature: {stat: (E, L)}}, row e episode e's
+# stat flattened, floats as float64 and integers as int64 (as the episode table stores them)
+EpisodeStats = dict[str, dict[str, np.ndarray]]
 KNOWN_META_ENTRIES = frozenset(
     {
         "info.json",
@@ -316,13 +319,14 @@ class DatasetView:
 
     def episodes_stats(
         self, episodes: Iterable[int], features: Iterable[str] | None = None
-    ) -> dict[int, dict[str, dict]]:
-        """lerobot's per-episode stats (``{feature: {stat: array}}``) of ``episodes`` (of
-        ``features``; None: all) from the ``stats/FEATURE/STAT`` columns of a v3.0 episode
-        table; empty for v2.1. Only those columns are read."""
+    ) -> EpisodeStats:
+        """lerobot's per-episode stats of ``episodes`` (of ``features``; None: all) from the
+        ``stats/FEATURE/STAT`` columns of a v3.0 episode table, as ``EpisodeStats`` with rows
+        in episode order; a feature is left out unless every one of these episodes has every
+        stat of it, and all of them are left out for v2.1. Only those columns are read."""
         if not self.version.startswith("v3"):
             return {}
-        wanted = pa.array(sorted(set(episodes)), pa.int64())
+        wanted = np.array(sorted(set(episodes)), np.int64)
         keep = None if features is None else {f"{EPISODE_STATS_PREFIX}{f}/" for f in features}
         tables = []
         for path in episode_meta_files(self.root):
@@ -334,10 +338,12 @@ class DatasetView:
                 or (c.startswith(EPISODE_STATS_PREFIX) and (keep is None or _stat_of(c, keep)))
             ]
             rows = file.read(columns=columns)
-            tables.append(rows.filter(pc.is_in(rows["episode_index"], wanted)))
+            tables.append(rows.filter(pc.is_in(rows["episode_index"], pa.array(wanted))))
         table = pa.concat_tables(tables, promote_options="permissive")
-        indices = table["episode_index"].to_pylist()
-        return dict(zip(indices, stats_from_episode_rows(table), strict=True))
+        table = table.sort_by("episode_index")
+        if not np.array_equal(table["episode_index"].to_numpy(), wanted):
+            return {}
+        return stats_from_episode_columns(table)
 
     def column(self, episode_index: int, key: str) -> np.ndarray:
         """One feature of one episode as a (T, ...) array."""
@@ -518,6 +524,24 @@ def stats_from_episode_rows(episodes: pa.Table) -> list[dict[str, dict[str, np.n
     return out
 
 
+def stats_from_episode_columns(episodes: pa.Table) -> EpisodeStats:
+    """``EpisodeStats`` of the rows of an episode metadata table, from its
+    ``stats/FEATURE/STAT`` columns: the features whose every stat is a number list of one
+    length in every row (others are left out: ``stats_from_episode_rows`` reads those)."""
+    out: EpisodeStats = {}
+    dropped = set()
+    for column in episodes.column_names:
+        if not column.startswith(EPISODE_STATS_PREFIX):
+            continue
+        feature, _, stat = column.removeprefix(EPISODE_STATS_PREFIX).rpartition("/")
+        values = list_values(episodes[column])
+        if values is None:
+            dropped.add(feature)
+        else:
+            out.setdefault(feature, {})[stat] = values
+    return {k: v for k, v in out.items() if k not in dropped}
+
+
 def _row_arrays(column: pa.ChunkedArray) -> list:
     """A list column's rows as arrays (what ``np.asarray`` makes of each row's Python list),
     None for a null row."""
@@ -653,6 +677,26 @@ def stored_stats(stats: dict) -> dict[str, dict[str, np.ndarray]]:
     return {key: {stat: _as_python(value) for stat, value in v.items()} for key, v in stats.items()}
 
 
+def stored_columns(stats: dict[str, dict[str, np.ndarray]]) -> EpisodeStats:
+    """``{KEY: {STAT: (E, ...)}}`` (``compute_episodes_stats``) as the episode table stores
+    it: ``EpisodeStats``, each row flattened and through Python numbers, as ``stored_stats``."""
+    return {
+        key: {stat: _as_python(value).reshape(len(value), -1) for stat, value in v.items()}
+        for key, v in stats.items()
+    }
+
+
+def stats_columns(per_episode: list[dict]) -> EpisodeStats:
+    """``EpisodeStats`` of per-episode ``{KEY: {STAT: array}}`` (every episode with the same
+    keys and stats), as ``stored_stats`` stores each."""
+    rows = [stored_stats(s) for s in per_episode]
+    if any(
+        {k: list(v) for k, v in r.items()} != {k: list(v) for k, v in rows[0].items()} for r in rows
+    ):
+        raise ValueError("every episode needs the same stats")
+    return {k: {s: np.stack([r[k][s] for r in rows]) for s in v} for k, v in rows[0].items()}
+
+
 _PYTHON_DTYPES = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
 
 
@@ -664,10 +708,9 @@ def _as_python(value: np.ndarray) -> np.ndarray:
 
 
 def _episodes_table(
-    first: tuple[int, int], episodes: list[dict], episode_stats: list[dict]
+    first: tuple[int, int], episodes: list[dict], episode_stats: EpisodeStats
 ) -> pa.Table:
-    """A shard's meta/episodes rows (see ``write_frames_dataset``; ``episode_stats`` as
-    ``stored_stats`` gives them), as
+    """A shard's meta/episodes rows (see ``write_frames_dataset``), as
     ``pa.Table.from_pylist`` makes them of one dict per episode (its stats flattened to
     ``stats/KEY/STAT`` lists, as lerobot's ``flatten_dict`` names them), built column-wise."""
     lengths = np.array([e["length"] for e in episodes], dtype=np.int64)
@@ -682,25 +725,13 @@ def _episodes_table(
         "dataset_from_index": starts,
         "dataset_to_index": starts + lengths,
     }
-    flat = [  # stored_stats: already flat arrays
-        {f"stats/{k}/{s}": v for k, vs in stats.items() for s, v in vs.items()}
-        for stats in episode_stats
-    ]
-    own = list(flat[0]) if flat else []
-    later = dict.fromkeys(k for f in flat[1:] for k in f if k not in own)  # from_pylist's order
-    columns.update({k: _list_column([f.get(k) for f in flat]) for k in own})
+    for key, stats in episode_stats.items():
+        for stat, values in stats.items():
+            offsets = np.arange(len(values) + 1, dtype=np.int32) * values.shape[1]
+            flat = pa.array(values.reshape(-1))
+            columns[f"stats/{key}/{stat}"] = pa.ListArray.from_arrays(pa.array(offsets), flat)
     columns.update({"meta/episodes/chunk_index": zeros, "meta/episodes/file_index": zeros})
-    columns.update({k: _list_column([f.get(k) for f in flat]) for k in later})
     return pa.table({k: v if isinstance(v, pa.Array) else pa.array(v) for k, v in columns.items()})
-
-
-def _list_column(values: list[np.ndarray | None]) -> pa.Array:
-    """A list column of 1-d arrays (None: a null row), typed as pyarrow types Python lists."""
-    same = all(v is not None and len(v) == len(values[0]) for v in values)
-    if same and len({v.dtype for v in values}) == 1 and values[0].dtype.kind in "fib":
-        offsets = np.arange(len(values) + 1, dtype=np.int32) * len(values[0])
-        return pa.ListArray.from_arrays(pa.array(offsets), pa.array(np.concatenate(values)))
-    return pa.array([None if v is None else v.tolist() for v in values])
 
 
 def write_frames_dataset(
@@ -720,14 +751,15 @@ def write_frames_dataset(
     frames: every frame row, ``episode_index`` E..E+len(episodes)-1 and ``index`` F..F+N-1,
         where ``first`` = (E, F): a shard numbered where it goes in a merged output.
     episodes: per episode ``{"tasks": [str], "length": int}``, in order.
-    episode_stats: per episode ``{key: {stat: array}}`` from lerobot's ``compute_episode_stats``.
+    episode_stats: ``EpisodeStats`` of the episodes (``stored_columns`` of
+        ``compute_episodes_stats``, or ``stats_columns`` of per-episode stats).
 
-    meta/stats.json aggregates the episode stats as the episode table stores them
-    (``stored_stats``): what a merge would compute from the shard's episode rows.
+    meta/stats.json aggregates the episode stats as the episode table stores them: what a
+    merge would compute from the shard's episode rows.
     """
     import pandas as pd
 
-    from demoforge.pipelines.machinery.lerobot_stats import aggregate_stats
+    from demoforge.pipelines.machinery.lerobot_stats import aggregate_stats_columns
 
     root = Path(root)
     data_path = root / "data" / "chunk-000" / "file-000.parquet"
@@ -740,11 +772,10 @@ def write_frames_dataset(
         {"task_index": list(tasks)}, index=pd.Index(list(tasks.values()), name="task")
     )
     tasks_frame.to_parquet(root / TASKS_PATH)
-    episode_stats = [stored_stats(s) for s in episode_stats]
     meta_path = root / EPISODES_DIR / "chunk-000" / "file-000.parquet"
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(_episodes_table(first, episodes, episode_stats), meta_path)
-    write_stats(root, aggregate_stats(episode_stats))
+    write_stats(root, aggregate_stats_columns(episode_stats))
 
 
 def write_stats(root: Path, stats: dict) -> None:

@@ -160,27 +160,42 @@ def aggregate_stats(stats_list: list[dict]) -> dict:
 
 def compute_episodes_stats(
     columns: dict[str, np.ndarray], lengths: list[int], features: dict
-) -> list[dict]:
+) -> dict[str, dict[str, np.ndarray]]:
     """``compute_episode_stats`` of each of several episodes laid end to end, with the same
     results, computed for all of them at once.
 
     columns: per feature, (N,) or (N, d) with N = sum(lengths), episode after episode.
     lengths: (E,) frames per episode. features: info.json's features (for their dtypes).
-    Returns E dicts ``{feature: {stat: array}}`` as ``compute_episode_stats`` returns them.
-    A column with NaN or inf, or an episode of one frame, goes through
-    ``compute_episode_stats`` itself."""
+    Returns ``{feature: {stat: (E, ...)}}``: row e is what ``compute_episode_stats`` returns
+    for episode e (its shape and dtype). A column with NaN or inf, or an episode of one
+    frame, goes through ``compute_episode_stats`` itself."""
     bounds = np.concatenate(([0], np.cumsum(lengths, dtype=np.int64)))
-    out: list[dict] = [{} for _ in lengths]
+    out: dict[str, dict[str, np.ndarray]] = {}
     for key, values in columns.items():
         if features[key]["dtype"] in ("string", "language"):
             continue
         stats = _column_episodes_stats(values, bounds) if min(lengths, default=0) > 1 else None
-        for e, (start, stop) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-            if stats is None:
-                own = compute_episode_stats({key: values[start:stop]}, {key: features[key]})
-                out[e][key] = own[key]
-            else:
-                out[e][key] = {stat: array[e] for stat, array in stats.items()}
+        if stats is None:
+            rows = [
+                compute_episode_stats({key: values[a:b]}, {key: features[key]})[key]
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+            ]
+            stats = {stat: np.stack([row[stat] for row in rows]) for stat in rows[0]}
+        out[key] = stats
+    return out
+
+
+def aggregate_stats_columns(stats: dict[str, dict[str, np.ndarray]]) -> dict:
+    """lerobot's ``aggregate_stats`` over E episodes given as ``{feature: {stat: (E, ...)}}``
+    (row e episode e's stat, every episode with every stat): lerobot's
+    ``aggregate_feature_stats`` of each feature, fed the rows as they are (its stacking gives
+    back these arrays, so the numbers are its own); the per-value shape checks of
+    ``aggregate_stats`` are left out."""
+    aggregate = compute_stats().aggregate_feature_stats
+    out = {}
+    for key, columns in stats.items():
+        count = len(next(iter(columns.values())))
+        out[key] = aggregate([{s: v[e] for s, v in columns.items()} for e in range(count)])
     return out
 
 
