@@ -110,15 +110,20 @@ def read_model_xml(path: Path) -> str:
 
 _TEXTURE_TAG = re.compile(r"<texture\b[^>]*/>")
 _MATERIAL_TAG = re.compile(r"<material\b[^>]*/>")
-_MATERIAL_ATTRIBUTE = re.compile(r'\smaterial\s*=\s*"[^"]*"')
-_GEOM_TAG = re.compile(r"<geom\b[^>]*?/>")
-_OPEN_GEOM_TAG = re.compile(r"<geom\b[^>]*>")
+# literal first, so that the search skips ahead (a leading \s tried every whitespace: 5x slower)
+_MATERIAL_ATTRIBUTE = re.compile(r'material\s*=\s*"[^"]*"')
+_GEOM_TAG = re.compile(r"<geom\b[^>]*>")
 _MESH_TAG = re.compile(r"<mesh\b[^>]*/>")
 _ATTRIBUTE = re.compile(r'([\w:-]+)\s*=\s*"([^"]*)"')
 
 
 def _attributes(tag: str) -> dict[str, str]:
     return dict(_ATTRIBUTE.findall(tag))
+
+
+def _without_attribute(match: re.Match) -> str:
+    """A ``material="..."`` match cut out, unless it is the tail of another attribute's name."""
+    return "" if match.string[match.start() - 1].isspace() else match.group(0)
 
 
 def kinematic_text(xml: str, keep: str = "handle") -> str:
@@ -130,7 +135,8 @@ def kinematic_text(xml: str, keep: str = "handle") -> str:
     it). A geom, material or mesh written with children is kept, which only costs compile
     time."""
     xml = _TEXTURE_TAG.sub("", xml)
-    xml = _MATERIAL_ATTRIBUTE.sub("", _MATERIAL_TAG.sub("", xml))
+    xml = _MATERIAL_ATTRIBUTE.sub(_without_attribute, _MATERIAL_TAG.sub("", xml))
+    used: set[str | None] = set()
 
     def geom(match: re.Match) -> str:
         tag = match.group(0)
@@ -138,14 +144,12 @@ def kinematic_text(xml: str, keep: str = "handle") -> str:
             return tag
         attributes = _attributes(tag)
         is_mesh = attributes.get("type") == "mesh" or "mesh" in attributes
-        return "" if is_mesh and keep not in attributes.get("name", "").lower() else tag
+        if tag.endswith("/>") and is_mesh and keep not in attributes.get("name", "").lower():
+            return ""
+        used.add(attributes.get("mesh"))
+        return tag
 
     xml = _GEOM_TAG.sub(geom, xml)
-    used = {
-        _attributes(m.group(0)).get("mesh")
-        for m in _OPEN_GEOM_TAG.finditer(xml)
-        if "mesh" in m.group(0)
-    }
 
     def mesh(match: re.Match) -> str:
         attributes = _attributes(match.group(0))

@@ -132,6 +132,14 @@ def test_kinematic_text_keeps_an_unnamed_mesh_a_handle_geom_uses():
     assert 'name="door_handle"' in text and 'name="panel"' not in text
 
 
+def test_kinematic_text_cuts_material_attributes_not_names_that_end_in_material():
+    text = kinematic_text(
+        '<mujoco><worldbody><geom name="a"\tmaterial="m" size="1"/>'
+        '<site name="s" submaterial="k"/></worldbody></mujoco>'
+    )
+    assert 'material="m"' not in text and 'submaterial="k"' in text and 'size="1"' in text
+
+
 def test_doors_are_found_once_per_model_object_and_per_override(door_dataset):
     from demoforge.extractors.doors import discover_doors, find_eef
     from demoforge.extractors.episode_features import Overrides, model_structure
