@@ -144,6 +144,18 @@ def test_augment_refuses_its_own_partial_folder_as_input(ds, tmp_path):
     assert tree_hash(source) == before and not (tmp_path / "in").exists()
 
 
+def test_a_pipe_in_an_input_extras_folder_is_refused_not_read(ds, tmp_path):
+    """A copy of the extras opens each file: a named pipe would block it for ever."""
+    pipe = ds / "extras" / "episode_000000" / "notes"
+    os.mkfifo(pipe)
+    before = tree_hash(ds)
+    result = demoforge("augment", ds, tmp_path / "out")
+    last = (result.stdout + result.stderr).strip().splitlines()[-1]
+    assert result.returncode == 2 and last.startswith("error: "), result.stdout + result.stderr
+    assert str(pipe) in last and "not a file or folder" in last
+    assert not (tmp_path / "out").exists() and tree_hash(ds) == before
+
+
 def test_a_folder_named_like_a_leftover_is_not_deleted(ds, tmp_path):
     before = tree_hash(ds)
     for name in ("out.partial", ".out.tmp-1234abcd"):

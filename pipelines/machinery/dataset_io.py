@@ -370,7 +370,11 @@ def episode_meta_files(root: Path) -> list[Path]:
 def read_tasks(root: Path) -> dict[int, str]:
     """``{task_index: task}`` of a v3.0 dataset's ``meta/tasks.parquet`` (lerobot writes the
     task string as the pandas index)."""
-    table = _read_parquet(Path(root) / TASKS_PATH, "tasks").to_pandas()
+    arrow = _read_parquet(Path(root) / TASKS_PATH, "tasks")
+    if {"task", "task_index"} <= set(arrow.column_names):  # as lerobot writes it: no pandas
+        tasks = zip(arrow["task_index"].to_pylist(), arrow["task"].to_pylist(), strict=True)
+        return {int(i): str(t) for i, t in tasks}
+    table = arrow.to_pandas()
     if "task" not in table.columns:
         table = table.reset_index().rename(columns={"index": "task"})
     return {int(i): str(t) for i, t in zip(table["task_index"], table["task"], strict=True)}

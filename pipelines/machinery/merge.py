@@ -416,10 +416,27 @@ def copy_extras(view: DatasetView, out: Path, episodes: list[int], first: int = 
     for new, old in enumerate(episodes, start=first):
         source = episode_dir(view.extras_dir, old)
         if source.is_dir():
-            # contents only: the output's files are its own, not stamped as the input's
-            shutil.copytree(source, episode_dir(extras, new), copy_function=shutil.copyfile)
+            _copy_contents(str(source), str(episode_dir(extras, new)))
             if new != old:
                 renumber_episode_meta(extras, new)
+
+
+def _copy_contents(source: str, target: str) -> None:
+    """A new folder ``target`` with the contents of the folder ``source`` (files and links
+    as their targets' contents, subfolders by ``copytree``): the output's files are its own,
+    not stamped as the input's. Plain opens, not ``shutil.copyfile``, whose checks cost more
+    than copying an episode's three small files."""
+    os.mkdir(target)
+    with os.scandir(source) as entries:
+        for entry in entries:
+            path = os.path.join(target, entry.name)
+            if entry.is_dir():
+                shutil.copytree(entry.path, path, copy_function=shutil.copyfile)
+                continue
+            if not entry.is_file():  # a pipe or a device would block or never end
+                raise DatasetError(f"{entry.path}: not a file or folder; extras hold files")
+            with open(entry.path, "rb") as read, open(path, "xb") as write:
+                shutil.copyfileobj(read, write)
 
 
 LEROBOT_STATS = frozenset({"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"})
