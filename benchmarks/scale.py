@@ -82,7 +82,8 @@ print(time.perf_counter() - start, int("torch" in sys.modules), int("lerobot" in
 WORKER_IMPORTS = (
     "import demoforge.pipelines.augment, demoforge.pipelines.machinery.shards\n"
     "import demoforge.pipelines.sources.handles\n"
-    "from demoforge.pipelines.machinery.lerobot_stats import compute_stats; compute_stats()"
+    "from demoforge.pipelines.machinery.lerobot_stats import compute_stats; compute_stats()\n"
+    "import pyarrow; pyarrow.array([0])  # pyarrow's first conversion imports pandas"
 )
 FORMER_WORKER_IMPORTS = (
     "import demoforge.pipelines.augment, demoforge.pipelines.sources.handles\n"

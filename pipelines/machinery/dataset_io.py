@@ -464,9 +464,14 @@ def parquet_file(path: Path) -> pq.ParquetFile:
     """``pq.ParquetFile(path)`` with its footer parsed once per process while the file keeps
     its size and mtime: a lerobot data file's footer describes one row group per episode
     (1.7 MB for 1,616 episodes), and every shard of a run opens the same files."""
-    status = Path(path).stat()
-    key = (str(Path(path).resolve()), status.st_size, status.st_mtime_ns)
+    key = _file_key(path)
     return pq.ParquetFile(path, metadata=_FOOTERS.get(key, lambda: pq.read_metadata(path)))
+
+
+def _file_key(path: Path) -> tuple:
+    """A file's identity while it keeps its size and mtime."""
+    status = Path(path).stat()
+    return str(Path(path).resolve()), status.st_size, status.st_mtime_ns
 
 
 def _by_episode_and_frame(table: pa.Table) -> pa.Table:
@@ -485,24 +490,43 @@ def read_row_groups_of(path: Path, episodes: list[int]) -> pa.Table:
     read). A superset of those episodes' rows: callers select by ``episode_index``. A
     dataset filter would do the same, at several times the cost per call."""
     file = parquet_file(path)
-    meta = file.metadata
-    leaf = next(
-        (i for i in range(meta.num_columns) if meta.schema.column(i).path == "episode_index"),
-        None,
-    )
-    if leaf is None:
-        raise DatasetError(f"{path}: episodes {episodes}: no episode_index column")
+    low, high = _episode_ranges(file.metadata, path, episodes)
     wanted = np.sort(np.asarray(episodes, dtype=np.int64))
-    groups = []
-    for g in range(meta.num_row_groups):
-        stats = meta.row_group(g).column(leaf).statistics
-        if stats is None or not stats.has_min_max:
-            groups.append(g)
-            continue
-        first = np.searchsorted(wanted, stats.min, side="left")
-        if first < len(wanted) and wanted[first] <= stats.max:
-            groups.append(g)
-    return file.read_row_groups(groups)
+    first = np.searchsorted(wanted, low, side="left")
+    inside = first < len(wanted)
+    inside[inside] = wanted[first[inside]] <= high[inside]
+    return file.read_row_groups(np.flatnonzero(inside).tolist())
+
+
+_RANGES: BoundedCache[tuple, np.ndarray | None] = BoundedCache(8)  # as _FOOTERS, by file
+
+
+def _episode_ranges(
+    meta: pq.FileMetaData, path: Path, episodes: list[int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(G,) int64 min and max ``episode_index`` of each row group of a file's footer ``meta``
+    (a group without statistics spans every episode), read once per file (``_file_key``): a
+    100 MB lerobot data file has thousands of row groups, and every shard asks."""
+
+    def ranges() -> np.ndarray | None:
+        leaf = next(
+            (i for i in range(meta.num_columns) if meta.schema.column(i).path == "episode_index"),
+            None,
+        )
+        if leaf is None:
+            return None
+        bounds = np.array([np.iinfo(np.int64).min, np.iinfo(np.int64).max] * meta.num_row_groups)
+        bounds = bounds.reshape(-1, 2)
+        for g in range(meta.num_row_groups):
+            stats = meta.row_group(g).column(leaf).statistics
+            if stats is not None and stats.has_min_max:
+                bounds[g] = stats.min, stats.max
+        return bounds
+
+    bounds = _RANGES.get(_file_key(path), ranges)
+    if bounds is None:
+        raise DatasetError(f"{path}: episodes {episodes}: no episode_index column")
+    return bounds[:, 0], bounds[:, 1]
 
 
 def _stat_of(column: str, prefixes: set[str]) -> bool:
