@@ -515,8 +515,8 @@ def _episode_ranges(
         )
         if leaf is None:
             return None
-        bounds = np.array([np.iinfo(np.int64).min, np.iinfo(np.int64).max] * meta.num_row_groups)
-        bounds = bounds.reshape(-1, 2)
+        everything = [np.iinfo(np.int64).min, np.iinfo(np.int64).max]
+        bounds = np.tile(np.array(everything, np.int64), (meta.num_row_groups, 1))
         for g in range(meta.num_row_groups):
             stats = meta.row_group(g).column(leaf).statistics
             if stats is not None and stats.has_min_max:
@@ -715,14 +715,12 @@ def stored_columns(stats: dict[str, dict[str, np.ndarray]]) -> EpisodeStats:
 
 
 def stats_columns(per_episode: list[dict]) -> EpisodeStats:
-    """``EpisodeStats`` of per-episode ``{KEY: {STAT: array}}`` (every episode with the same
-    keys and stats), as ``stored_stats`` stores each."""
-    rows = [stored_stats(s) for s in per_episode]
-    if any(
-        {k: list(v) for k, v in r.items()} != {k: list(v) for k, v in rows[0].items()} for r in rows
-    ):
-        raise ValueError("every episode needs the same stats")
-    return {k: {s: np.stack([r[k][s] for r in rows]) for s in v} for k, v in rows[0].items()}
+    """``EpisodeStats`` of per-episode ``{KEY: {STAT: array}}`` (every episode with the first
+    one's keys and stats): the rows stacked, then ``stored_columns``."""
+    first = per_episode[0]
+    return stored_columns(
+        {k: {s: np.stack([e[k][s] for e in per_episode]) for s in v} for k, v in first.items()}
+    )
 
 
 _PYTHON_DTYPES = {"f": np.float64, "i": np.int64, "u": np.int64, "b": np.bool_}
