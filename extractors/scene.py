@@ -159,20 +159,29 @@ def kinematic_text(xml: str, keep: str = "handle") -> str:
     return _MESH_TAG.sub(mesh, xml)
 
 
+# Replay runs only mj_kinematics, which needs a small stack and no constraint arena. robosuite
+# sizes its arena for njmax = nconmax = 5000 (1.3 GB of address space per MjData); a process
+# caching tens of those in adjacent mappings could no longer fork (Linux's heuristic overcommit
+# refuses any one mapping larger than RAM, and the kernel merges adjacent ones).
+KINEMATIC_ARENA_BYTES = 32 << 20
+
+
 def kinematic_spec(
     xml: str, keep: str = "handle", roots: dict[str, Path] | None = None
 ) -> mujoco.MjSpec:
     """The kinematic copy of ``xml`` as an ``MjSpec``: ``kinematic_text`` of it with asset
     paths rewritten to ``roots``, parsed by MuJoCo, any material left (one written with
     children) without textures, masses and inertias bounded (bodies left without geoms still
-    compile). Same joints, qpos addresses, body, site and kept-geom frames as the full model;
-    no Python XML tree (``kinematic_xml``, the former route, took twice as long)."""
+    compile), an arena of ``KINEMATIC_ARENA_BYTES``. Same joints, qpos addresses, body, site
+    and kept-geom frames as the full model; no Python XML tree (``kinematic_xml``, the former
+    route, took twice as long)."""
     text, _ = rewrite_asset_paths(kinematic_text(xml, keep), roots, check=False)
     spec = mujoco.MjSpec.from_string(text)
     for material in spec.materials:
         material.textures = [""] * len(material.textures)
     spec.compiler.boundmass = 1e-6
     spec.compiler.boundinertia = 1e-9
+    spec.memory = KINEMATIC_ARENA_BYTES
     return spec
 
 

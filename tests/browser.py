@@ -6,6 +6,7 @@ need nothing beyond the standard library and Debian's ``chromium`` package (inst
 from __future__ import annotations
 
 import base64
+import fcntl
 import json
 import os
 import select
@@ -111,14 +112,23 @@ class Browser:
         to_chrome_r, self._write = os.pipe()
         self._read, from_chrome_w = os.pipe()
 
-        def as_fds_3_and_4() -> None:  # runs in the child before exec
-            read, write = os.dup(to_chrome_r), os.dup(from_chrome_w)
-            os.dup2(read, 3)
-            os.dup2(write, 4)
-
         self.log = tempfile.TemporaryFile()
+        # --remote-debugging-pipe talks on fds 3 and 4; bash puts the pipes there, so that Popen
+        # needs no preexec_fn and spawns with vfork (a plain fork of a large test process can
+        # fail with ENOMEM). Both ends are above 4 first, so that no redirection overwrites one.
+        chrome_in, chrome_out = (
+            fcntl.fcntl(fd, fcntl.F_DUPFD, 10) for fd in (to_chrome_r, from_chrome_w)
+        )
+        os.close(to_chrome_r)
+        os.close(from_chrome_w)
+        as_fds_3_and_4 = (
+            f'exec "$0" "$@" 3<&{chrome_in} 4>&{chrome_out} {chrome_in}<&- {chrome_out}>&-'
+        )
         self.process = subprocess.Popen(
             [
+                "bash",
+                "-c",
+                as_fds_3_and_4,
                 chromium_executable(),
                 "--headless=new",
                 "--no-sandbox",
@@ -138,12 +148,11 @@ class Browser:
             stdin=subprocess.DEVNULL,
             stdout=self.log,
             stderr=self.log,
-            close_fds=False,
-            preexec_fn=as_fds_3_and_4,
+            pass_fds=(chrome_in, chrome_out),
             start_new_session=True,
         )
-        os.close(to_chrome_r)
-        os.close(from_chrome_w)
+        os.close(chrome_in)
+        os.close(chrome_out)
         return self
 
     def __exit__(self, *exc) -> None:

@@ -4,6 +4,7 @@ former ElementTree route gave (to 1e-9), on the Door data and on the RoboCasa-la
 from __future__ import annotations
 
 import gzip
+import os
 from functools import partial
 from pathlib import Path
 
@@ -195,3 +196,21 @@ def test_reused_replay_data_traces_what_a_fresh_one_does(door_dataset):
         fresh = trace_kinematics(model, states, doors, eef, fingers, mujoco.MjData(model))
         for name, values in vars(fresh).items():
             np.testing.assert_array_equal(getattr(shared, name), values, err_msg=name)
+
+
+def test_a_process_holding_many_replay_datas_can_still_fork(door_dataset):
+    """The replay cache keeps an ``MjData`` per model (32). At the arena robosuite's model asks
+    for (njmax = nconmax = 5000: 1.3 GB of address space each), enough of them to exceed RAM made
+    the kernel refuse a plain ``fork`` (CI's Chromium launch failed with ENOMEM). The kinematic
+    model's arena is small, and a forking child starts with that many held."""
+    import subprocess
+
+    import mujoco
+
+    path = open_dataset(door_dataset).extras(0).model_path
+    full, kinematic = load_model(path, kinematic=False, cache=None), load_model(path, cache=None)
+    ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    held = [mujoco.MjData(kinematic) for _ in range(max(32, ram // full.narena + 2))]
+    assert kinematic.narena * len(held) < ram / 4 < full.narena * len(held)
+    done = subprocess.run(["true"], preexec_fn=lambda: None, check=False)  # fork, not vfork
+    assert done.returncode == 0 and len(held) >= 32
