@@ -10,7 +10,6 @@ from __future__ import annotations
 import ast
 import os
 import re
-import resource
 import shutil
 import subprocess
 import sys
@@ -34,16 +33,15 @@ runner = CliRunner()
 def demoforge(
     *args: object, file_limit: int | None = None, timeout: float = 300, env: dict | None = None
 ) -> subprocess.CompletedProcess:
-    def limit() -> None:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (file_limit, file_limit))
-
+    # util-linux's prlimit sets the file-size limit, so that no preexec_fn makes Popen fork
+    # (rather than vfork) this large test process
+    limit = [] if file_limit is None else ["prlimit", f"--fsize={file_limit}:{file_limit}", "--"]
     return subprocess.run(
-        [str(DEMOFORGE), *map(str, args)],
+        [*limit, str(DEMOFORGE), *map(str, args)],
         capture_output=True,
         text=True,
         timeout=timeout,
         env={**(os.environ if env is None else env), "COLUMNS": "40"},
-        preexec_fn=limit if file_limit is not None else None,
     )
 
 
