@@ -39,11 +39,11 @@ VIDEOS_DIR = Path("videos")
 AUGMENT_EPISODES_PATH = Path("meta") / "augment_episodes.parquet"  # per-episode facts of augment
 MODALITY_PATH = Path("meta") / "modality.json"  # GR00T's layout of state/action (RoboCasa)
 SOURCE_STATS_PATH = Path("meta") / "source_stats.json"  # the input's stats.json, kept verbatim
-# meta/ entries that demoforge reads and rewrites itself; any other entry of an input's meta/
-# (RoboCasa's modality.json and embodiment.json) is copied to an output unchanged
 # per-episode stats of E episodes, column-wise: {feature: {stat: (E, L)}}, row e episode e's
 # stat flattened, floats as float64 and integers as int64 (as the episode table stores them)
 EpisodeStats = dict[str, dict[str, np.ndarray]]
+# meta/ entries that demoforge reads and rewrites itself; any other entry of an input's meta/
+# (RoboCasa's modality.json and embodiment.json) is copied to an output unchanged
 KNOWN_META_ENTRIES = frozenset(
     {
         "info.json",
@@ -460,11 +460,12 @@ def files_digest(paths: Iterable[Path]) -> str:
 _FOOTERS: BoundedCache[tuple, pq.FileMetaData] = BoundedCache(8)
 
 
-def parquet_file(path: Path) -> pq.ParquetFile:
+def parquet_file(path: Path, key: tuple | None = None) -> pq.ParquetFile:
     """``pq.ParquetFile(path)`` with its footer parsed once per process while the file keeps
-    its size and mtime: a lerobot data file's footer describes one row group per episode
-    (1.7 MB for 1,616 episodes), and every shard of a run opens the same files."""
-    key = _file_key(path)
+    its size and mtime (``key``: its ``_file_key``, when the caller has it): a lerobot data
+    file's footer describes one row group per episode (1.7 MB for 1,616 episodes), and every
+    shard of a run opens the same files."""
+    key = key or _file_key(path)
     return pq.ParquetFile(path, metadata=_FOOTERS.get(key, lambda: pq.read_metadata(path)))
 
 
@@ -489,8 +490,9 @@ def read_row_groups_of(path: Path, episodes: list[int]) -> pa.Table:
     judged by each group's ``episode_index`` min/max statistics (a group without them is
     read). A superset of those episodes' rows: callers select by ``episode_index``. A
     dataset filter would do the same, at several times the cost per call."""
-    file = parquet_file(path)
-    low, high = _episode_ranges(file.metadata, path, episodes)
+    key = _file_key(path)
+    file = parquet_file(path, key)
+    low, high = _episode_ranges(file.metadata, key, path, episodes)
     wanted = np.sort(np.asarray(episodes, dtype=np.int64))
     first = np.searchsorted(wanted, low, side="left")
     inside = first < len(wanted)
@@ -502,11 +504,12 @@ _RANGES: BoundedCache[tuple, np.ndarray | None] = BoundedCache(8)  # as _FOOTERS
 
 
 def _episode_ranges(
-    meta: pq.FileMetaData, path: Path, episodes: list[int]
+    meta: pq.FileMetaData, key: tuple, path: Path, episodes: list[int]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(G,) int64 min and max ``episode_index`` of each row group of a file's footer ``meta``
-    (a group without statistics spans every episode), read once per file (``_file_key``): a
-    100 MB lerobot data file has thousands of row groups, and every shard asks."""
+    """(G,) int64 min and max ``episode_index`` of each row group of the footer ``meta`` of
+    the file at ``path`` (a group without statistics spans every episode), read once per file
+    (``key``: its ``_file_key``): a 100 MB lerobot data file has thousands of row groups, and
+    every shard asks."""
 
     def ranges() -> np.ndarray | None:
         leaf = next(
@@ -523,7 +526,7 @@ def _episode_ranges(
                 bounds[g] = stats.min, stats.max
         return bounds
 
-    bounds = _RANGES.get(_file_key(path), ranges)
+    bounds = _RANGES.get(key, ranges)
     if bounds is None:
         raise DatasetError(f"{path}: episodes {episodes}: no episode_index column")
     return bounds[:, 0], bounds[:, 1]
@@ -699,15 +702,10 @@ def write_table_by_episode(table: pa.Table, path: Path) -> None:
             w.write_table(table.slice(start, stop - start))
 
 
-def stored_stats(stats: dict) -> dict[str, dict[str, np.ndarray]]:
-    """``{KEY: {STAT: array}}`` as ``stats_from_episode_rows`` reads it back from the episode
-    table: each array flattened and through Python numbers (float32 values as float64)."""
-    return {key: {stat: _as_python(value) for stat, value in v.items()} for key, v in stats.items()}
-
-
 def stored_columns(stats: dict[str, dict[str, np.ndarray]]) -> EpisodeStats:
     """``{KEY: {STAT: (E, ...)}}`` (``compute_episodes_stats``) as the episode table stores
-    it: ``EpisodeStats``, each row flattened and through Python numbers, as ``stored_stats``."""
+    it: ``EpisodeStats``, each row flattened and through Python numbers (float32 values as
+    float64), as ``stats_from_episode_rows`` reads it back."""
     return {
         key: {stat: _as_python(value).reshape(len(value), -1) for stat, value in v.items()}
         for key, v in stats.items()
